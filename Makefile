@@ -1,0 +1,38 @@
+# atrgen — the two commands a fresh machine needs are `make demo` and `make test`.
+PYTHON    ?= python3
+VENV      := .venv
+PY        := $(VENV)/bin/python
+ATRGEN    := $(VENV)/bin/atrgen
+# One cargo target directory for the runtime and every generated crate, so
+# serde & co. are compiled once per machine, not once per crate.
+export CARGO_TARGET_DIR ?= $(CURDIR)/target
+
+.PHONY: setup test test-rust test-python demo bench clean
+
+setup: $(VENV)/.installed
+
+$(VENV)/.installed: pyproject.toml
+	test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install --quiet --upgrade pip
+	$(PY) -m pip install --quiet -e '.[test]'
+	touch $@
+
+test: setup test-rust test-python
+
+test-rust:
+	cd solver_runtime && cargo fmt --check
+	cd solver_runtime && cargo clippy --all-targets --quiet -- -D warnings
+	cd solver_runtime && cargo test --quiet
+
+test-python: setup
+	$(PY) -m pytest -q
+
+demo: setup
+	$(ATRGEN) build
+	$(ATRGEN) sim --case 2 --out out/demo
+
+bench: setup
+	$(ATRGEN) bench --out out/bench
+
+clean:
+	rm -rf $(VENV) target generated/*/ out

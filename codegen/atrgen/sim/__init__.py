@@ -1,0 +1,1 @@
+"""Closed-loop simulation of two differential-drive transport robots carrying one object."""
