@@ -1,0 +1,459 @@
+"""Python mirrors of the runtime's constraint sets.
+
+Each class checks its data when it is built and renders the Rust expression that
+builds the same set in `atrgen_runtime`, so templates never look at class names.
+CasADi-free: the data are plain floats.
+"""
+
+from __future__ import annotations
+
+import math
+from abc import ABC, abstractmethod
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass, field
+
+from atrgen.errors import ConfigError
+
+__all__ = [
+    "Constraint",
+    "NoConstraints",
+    "Zero",
+    "Rectangle",
+    "Ball2",
+    "BallInf",
+    "Ball1",
+    "Sphere2",
+    "Halfspace",
+    "Simplex",
+    "FiniteSet",
+    "SecondOrderCone",
+    "AffineSpace",
+    "CartesianProduct",
+    "rust_f64",
+]
+
+_RT = "atrgen_runtime::constraints"
+
+
+def rust_f64(x: float) -> str:
+    """Render a float as a Rust `f64` literal that round-trips exactly."""
+    if math.isnan(x):
+        raise ConfigError("value: got NaN, expected a number")
+    if math.isinf(x):
+        return "f64::INFINITY" if x > 0 else "f64::NEG_INFINITY"
+    text = repr(float(x))
+    if "e" not in text and "." not in text and "inf" not in text:
+        text += ".0"
+    return f"{text}_f64"
+
+
+def _vec(xs: Sequence[float]) -> str:
+    return "vec![" + ", ".join(rust_f64(x) for x in xs) + "]"
+
+
+def _floats(name: str, values: object, *, allow_inf: bool = False, length: int | None = None) -> tuple[float, ...]:
+    """Coerce `values` to a tuple of floats, naming `name` in the error."""
+    if isinstance(values, (str, bytes)) or not isinstance(values, Iterable):
+        raise ConfigError(f"{name}: got {values!r}, expected a sequence of numbers")
+    out = []
+    for i, v in enumerate(values):
+        try:
+            f = float(v)
+        except (TypeError, ValueError):
+            raise ConfigError(f"{name}[{i}]: got {v!r}, expected a number") from None
+        if math.isnan(f) or (math.isinf(f) and not allow_inf):
+            raise ConfigError(f"{name}[{i}]: got {f}, expected a finite number")
+        out.append(f)
+    if not out:
+        raise ConfigError(f"{name}: got an empty sequence, expected at least one number")
+    if length is not None and len(out) != length:
+        raise ConfigError(f"{name}: got {len(out)} values, expected {length}")
+    return tuple(out)
+
+
+def _scalar(name: str, value: object, *, positive: bool = False, nonneg: bool = False) -> float:
+    try:
+        f = float(value)  # type: ignore[arg-type]
+    except (TypeError, ValueError):
+        raise ConfigError(f"{name}: got {value!r}, expected a number") from None
+    if not math.isfinite(f):
+        raise ConfigError(f"{name}: got {f}, expected a finite number")
+    if positive and f <= 0:
+        raise ConfigError(f"{name}: got {f}, expected a number > 0")
+    if nonneg and f < 0:
+        raise ConfigError(f"{name}: got {f}, expected a number >= 0")
+    return f
+
+
+def _center(name: str, center: object) -> tuple[float, ...] | None:
+    return None if center is None else _floats(name, center)
+
+
+class Constraint(ABC):
+    """A closed set the runtime can project onto."""
+
+    @abstractmethod
+    def dimension(self) -> int | None:
+        """Length of the vectors in the set, or None when it takes any length."""
+
+    @abstractmethod
+    def is_convex(self) -> bool:
+        """Whether the set is convex (ALM needs a convex C)."""
+
+    @abstractmethod
+    def render_rust(self) -> str:
+        """A Rust expression of type `Box<dyn atrgen_runtime::constraints::Constraint>`."""
+
+    def check_dimension(self, n: int, what: str) -> None:
+        """Raise ConfigError unless the set can hold vectors of length `n`."""
+        d = self.dimension()
+        if d is not None and d != n:
+            raise ConfigError(f"{what}: {type(self).__name__} has dimension {d}, expected {n}")
+
+
+@dataclass(frozen=True)
+class NoConstraints(Constraint):
+    """The whole space."""
+
+    def dimension(self) -> int | None:
+        return None
+
+    def is_convex(self) -> bool:
+        return True
+
+    def render_rust(self) -> str:
+        return f"Box::new({_RT}::NoConstraints::new())"
+
+
+@dataclass(frozen=True)
+class Zero(Constraint):
+    """The set {0}."""
+
+    def dimension(self) -> int | None:
+        return None
+
+    def is_convex(self) -> bool:
+        return True
+
+    def render_rust(self) -> str:
+        return f"Box::new({_RT}::Zero::new())"
+
+
+@dataclass(frozen=True)
+class Rectangle(Constraint):
+    """Box {x : xmin <= x <= xmax}; infinite bounds allowed, either side may be None."""
+
+    xmin: tuple[float, ...] | None = None
+    xmax: tuple[float, ...] | None = None
+
+    def __post_init__(self) -> None:
+        xmin = None if self.xmin is None else _floats("Rectangle.xmin", self.xmin, allow_inf=True)
+        xmax = None if self.xmax is None else _floats("Rectangle.xmax", self.xmax, allow_inf=True)
+        if xmin is None and xmax is None:
+            raise ConfigError("Rectangle: got xmin=None and xmax=None, expected at least one bound")
+        if xmin is not None and xmax is not None:
+            if len(xmin) != len(xmax):
+                raise ConfigError(
+                    f"Rectangle.xmax: got {len(xmax)} values, expected {len(xmin)} (the length of xmin)"
+                )
+            for i, (lo, hi) in enumerate(zip(xmin, xmax)):
+                if lo > hi:
+                    raise ConfigError(f"Rectangle.xmin[{i}]: got {lo}, expected <= xmax[{i}] = {hi}")
+        for i, lo in enumerate(xmin or ()):
+            if lo == math.inf:
+                raise ConfigError(f"Rectangle.xmin[{i}]: got inf, expected a value < inf")
+        for i, hi in enumerate(xmax or ()):
+            if hi == -math.inf:
+                raise ConfigError(f"Rectangle.xmax[{i}]: got -inf, expected a value > -inf")
+        object.__setattr__(self, "xmin", xmin)
+        object.__setattr__(self, "xmax", xmax)
+
+    def dimension(self) -> int | None:
+        return len(self.xmin) if self.xmin is not None else len(self.xmax)  # type: ignore[arg-type]
+
+    def is_convex(self) -> bool:
+        return True
+
+    def render_rust(self) -> str:
+        lo = "None" if self.xmin is None else f"Some({_vec(self.xmin)})"
+        hi = "None" if self.xmax is None else f"Some({_vec(self.xmax)})"
+        return f"Box::new({_RT}::Rectangle::new({lo}, {hi})?)"
+
+
+def _ball_center_dim(center: tuple[float, ...] | None) -> int | None:
+    return None if center is None else len(center)
+
+
+@dataclass(frozen=True)
+class Ball2(Constraint):
+    """Euclidean ball {x : ||x - center||_2 <= radius} (center None = origin)."""
+
+    radius: float
+    center: tuple[float, ...] | None = None
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "radius", _scalar("Ball2.radius", self.radius, positive=True))
+        object.__setattr__(self, "center", _center("Ball2.center", self.center))
+
+    def dimension(self) -> int | None:
+        return _ball_center_dim(self.center)
+
+    def is_convex(self) -> bool:
+        return True
+
+    def render_rust(self) -> str:
+        c = "None" if self.center is None else f"Some({_vec(self.center)})"
+        return f"Box::new({_RT}::Ball2::new({c}, {rust_f64(self.radius)})?)"
+
+
+@dataclass(frozen=True)
+class BallInf(Constraint):
+    """Infinity-norm ball {x : ||x - center||_inf <= radius}."""
+
+    radius: float
+    center: tuple[float, ...] | None = None
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "radius", _scalar("BallInf.radius", self.radius, positive=True))
+        object.__setattr__(self, "center", _center("BallInf.center", self.center))
+
+    def dimension(self) -> int | None:
+        return _ball_center_dim(self.center)
+
+    def is_convex(self) -> bool:
+        return True
+
+    def render_rust(self) -> str:
+        c = "None" if self.center is None else f"Some({_vec(self.center)})"
+        return f"Box::new({_RT}::BallInf::new({c}, {rust_f64(self.radius)})?)"
+
+
+@dataclass(frozen=True)
+class Ball1(Constraint):
+    """1-norm ball {x : ||x - center||_1 <= radius}."""
+
+    radius: float
+    center: tuple[float, ...] | None = None
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "radius", _scalar("Ball1.radius", self.radius, positive=True))
+        object.__setattr__(self, "center", _center("Ball1.center", self.center))
+
+    def dimension(self) -> int | None:
+        return _ball_center_dim(self.center)
+
+    def is_convex(self) -> bool:
+        return True
+
+    def render_rust(self) -> str:
+        c = "None" if self.center is None else f"Some({_vec(self.center)})"
+        return f"Box::new({_RT}::Ball1::new({c}, {rust_f64(self.radius)})?)"
+
+
+@dataclass(frozen=True)
+class Sphere2(Constraint):
+    """Euclidean sphere {x : ||x - center||_2 = radius} (not convex)."""
+
+    radius: float
+    center: tuple[float, ...] | None = None
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "radius", _scalar("Sphere2.radius", self.radius, positive=True))
+        object.__setattr__(self, "center", _center("Sphere2.center", self.center))
+
+    def dimension(self) -> int | None:
+        return _ball_center_dim(self.center)
+
+    def is_convex(self) -> bool:
+        return False
+
+    def render_rust(self) -> str:
+        c = "None" if self.center is None else f"Some({_vec(self.center)})"
+        return f"Box::new({_RT}::Sphere2::new({c}, {rust_f64(self.radius)})?)"
+
+
+@dataclass(frozen=True)
+class Halfspace(Constraint):
+    """Halfspace {x : <normal, x> <= offset}; the normal must be nonzero."""
+
+    normal: tuple[float, ...]
+    offset: float
+
+    def __post_init__(self) -> None:
+        normal = _floats("Halfspace.normal", self.normal)
+        if all(v == 0.0 for v in normal):
+            raise ConfigError(f"Halfspace.normal: got {list(normal)}, expected a nonzero vector")
+        object.__setattr__(self, "normal", normal)
+        object.__setattr__(self, "offset", _scalar("Halfspace.offset", self.offset))
+
+    def dimension(self) -> int | None:
+        return len(self.normal)
+
+    def is_convex(self) -> bool:
+        return True
+
+    def render_rust(self) -> str:
+        return f"Box::new({_RT}::Halfspace::new({_vec(self.normal)}, {rust_f64(self.offset)})?)"
+
+
+@dataclass(frozen=True)
+class Simplex(Constraint):
+    """Simplex {x : x >= 0, sum(x) = alpha}, alpha > 0, any length."""
+
+    alpha: float = 1.0
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "alpha", _scalar("Simplex.alpha", self.alpha, positive=True))
+
+    def dimension(self) -> int | None:
+        return None
+
+    def is_convex(self) -> bool:
+        return True
+
+    def render_rust(self) -> str:
+        return f"Box::new({_RT}::Simplex::new({rust_f64(self.alpha)})?)"
+
+
+@dataclass(frozen=True)
+class FiniteSet(Constraint):
+    """A finite set of points, all of one length (not convex unless it has one point)."""
+
+    points: tuple[tuple[float, ...], ...]
+
+    def __post_init__(self) -> None:
+        if isinstance(self.points, (str, bytes)) or not isinstance(self.points, Iterable):
+            raise ConfigError(f"FiniteSet.points: got {self.points!r}, expected a sequence of points")
+        pts = tuple(_floats(f"FiniteSet.points[{i}]", p) for i, p in enumerate(self.points))
+        if not pts:
+            raise ConfigError("FiniteSet.points: got no points, expected at least one")
+        n = len(pts[0])
+        for i, p in enumerate(pts):
+            if len(p) != n:
+                raise ConfigError(f"FiniteSet.points[{i}]: got {len(p)} values, expected {n} like points[0]")
+        object.__setattr__(self, "points", pts)
+
+    def dimension(self) -> int | None:
+        return len(self.points[0])
+
+    def is_convex(self) -> bool:
+        return len(self.points) == 1
+
+    def render_rust(self) -> str:
+        pts = ", ".join(_vec(p) for p in self.points)
+        return f"Box::new({_RT}::FiniteSet::new(vec![{pts}])?)"
+
+
+@dataclass(frozen=True)
+class SecondOrderCone(Constraint):
+    """Second-order cone {(z, t) : ||z||_2 <= alpha t}, alpha > 0, any length >= 2."""
+
+    alpha: float = 1.0
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "alpha", _scalar("SecondOrderCone.alpha", self.alpha, positive=True))
+
+    def dimension(self) -> int | None:
+        return None
+
+    def is_convex(self) -> bool:
+        return True
+
+    def render_rust(self) -> str:
+        return f"Box::new({_RT}::SecondOrderCone::new({rust_f64(self.alpha)})?)"
+
+
+@dataclass(frozen=True)
+class AffineSpace(Constraint):
+    """Affine space {x : A x = b}, A given row-major as `rows` (m x n, full row rank)."""
+
+    rows: tuple[tuple[float, ...], ...]
+    b: tuple[float, ...]
+
+    def __post_init__(self) -> None:
+        if isinstance(self.rows, (str, bytes)) or not isinstance(self.rows, Iterable):
+            raise ConfigError(f"AffineSpace.rows: got {self.rows!r}, expected a sequence of rows")
+        rows = tuple(_floats(f"AffineSpace.rows[{i}]", r) for i, r in enumerate(self.rows))
+        if not rows:
+            raise ConfigError("AffineSpace.rows: got no rows, expected at least one")
+        n = len(rows[0])
+        for i, r in enumerate(rows):
+            if len(r) != n:
+                raise ConfigError(f"AffineSpace.rows[{i}]: got {len(r)} values, expected {n} like rows[0]")
+        if len(rows) > n:
+            raise ConfigError(f"AffineSpace.rows: got {len(rows)} rows of length {n}, expected at most {n} rows")
+        b = _floats("AffineSpace.b", self.b, length=len(rows))
+        if _rank(rows) < len(rows):
+            raise ConfigError("AffineSpace.rows: got a rank-deficient matrix, expected full row rank")
+        object.__setattr__(self, "rows", rows)
+        object.__setattr__(self, "b", b)
+
+    def dimension(self) -> int | None:
+        return len(self.rows[0])
+
+    def is_convex(self) -> bool:
+        return True
+
+    def render_rust(self) -> str:
+        flat = [v for r in self.rows for v in r]
+        return f"Box::new({_RT}::AffineSpace::new({_vec(flat)}, {_vec(self.b)})?)"
+
+
+def _rank(rows: tuple[tuple[float, ...], ...]) -> int:
+    """Numerical rank by Gaussian elimination with partial pivoting (no numpy needed)."""
+    m = [list(r) for r in rows]
+    n_cols = len(m[0])
+    scale = max(abs(v) for r in m for v in r) or 1.0
+    rank = 0
+    for col in range(n_cols):
+        pivot = max(range(rank, len(m)), key=lambda i: abs(m[i][col]), default=None)
+        if pivot is None or abs(m[pivot][col]) <= 1e-12 * scale:
+            continue
+        m[rank], m[pivot] = m[pivot], m[rank]
+        for i in range(rank + 1, len(m)):
+            f = m[i][col] / m[rank][col]
+            m[i] = [a - f * b for a, b in zip(m[i], m[rank])]
+        rank += 1
+        if rank == len(m):
+            break
+    return rank
+
+
+@dataclass(frozen=True)
+class CartesianProduct(Constraint):
+    """Product of sets; part k acts on x[segments[k-1]:segments[k]] (segments are end indices)."""
+
+    segments: tuple[int, ...]
+    sets: tuple[Constraint, ...] = field(default=())
+
+    def __post_init__(self) -> None:
+        segs = tuple(self.segments)
+        sets = tuple(self.sets)
+        if not segs:
+            raise ConfigError("CartesianProduct.segments: got no segments, expected at least one")
+        if len(segs) != len(sets):
+            raise ConfigError(
+                f"CartesianProduct.sets: got {len(sets)} sets, expected {len(segs)} (one per segment)"
+            )
+        prev = 0
+        for k, (end, s) in enumerate(zip(segs, sets)):
+            if not isinstance(end, int) or isinstance(end, bool) or end <= prev:
+                raise ConfigError(
+                    f"CartesianProduct.segments[{k}]: got {end!r}, expected an integer > {prev} (strictly increasing)"
+                )
+            if not isinstance(s, Constraint):
+                raise ConfigError(f"CartesianProduct.sets[{k}]: got {s!r}, expected a constraint set")
+            s.check_dimension(end - prev, f"CartesianProduct.sets[{k}]")
+            prev = end
+        object.__setattr__(self, "segments", segs)
+        object.__setattr__(self, "sets", sets)
+
+    def dimension(self) -> int | None:
+        return self.segments[-1]
+
+    def is_convex(self) -> bool:
+        return all(s.is_convex() for s in self.sets)
+
+    def render_rust(self) -> str:
+        parts = "".join(f".add({end}, {s.render_rust()})?" for end, s in zip(self.segments, self.sets))
+        return f"Box::new({_RT}::CartesianProduct::new(){parts})"

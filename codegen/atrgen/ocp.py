@@ -1,0 +1,279 @@
+"""The optimal-control layer: states, inputs, dynamics, horizon, costs, bounds, path constraints.
+
+`OptimalControlProblem.to_problem()` lowers it to a single-shooting `Problem`: the decision
+vector is the stacked inputs `u = [u_0 .. u_{N-1}]`, the states are rolled out from
+`x_0 = p[:nx]` with the chosen discretisation, and the parameter vector is
+`p = [x_0 (nx) | params (n_params)]`.
+
+Like `Problem`, every `with_*` method returns a new object.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field, replace
+from typing import Any, Union
+
+import casadi as ca
+import numpy as np
+
+from atrgen.constraints import CartesianProduct, Constraint, NoConstraints, Rectangle
+from atrgen.errors import ConfigError
+from atrgen.problem import Problem
+
+__all__ = ["OptimalControlProblem", "rk4_step", "euler_step", "DISCRETISATIONS"]
+
+Vector = Any  # a CasADi SX/MX/DM column or a numpy array
+Dynamics = Callable[[Vector, Vector], Vector]
+Step = Callable[[Vector, Vector, float], Vector]
+
+
+def rk4_step(f: Dynamics, x: Vector, u: Vector, ts: float) -> Vector:
+    """Classic 4th-order Runge-Kutta step of dx/dt = f(x, u) with the input held over `ts` (thesis 3.10)."""
+    k1 = f(x, u)
+    k2 = f(x + ts / 2 * k1, u)
+    k3 = f(x + ts / 2 * k2, u)
+    k4 = f(x + ts * k3, u)
+    return x + ts / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+
+
+def euler_step(f: Dynamics, x: Vector, u: Vector, ts: float) -> Vector:
+    """Forward Euler step (thesis 3.9)."""
+    return x + ts * f(x, u)
+
+
+DISCRETISATIONS = ("rk4", "euler")
+
+
+@dataclass(frozen=True)
+class _PathConstraint:
+    fn: Callable[..., Any]
+    stages: tuple[int, ...]
+    c_set: Constraint | None  # None = penalty (F2 = 0)
+
+
+@dataclass(frozen=True)
+class OptimalControlProblem:
+    """A discrete-time optimal control problem over `horizon` steps of length `ts`.
+
+    dynamics: continuous `xdot = f(x, u)` (used with "rk4" or "euler"), or None when
+      `discretisation` is a callable `step(x, u, ts) -> x_next`.
+    n_params: length of the user parameter block after `x_0` in `p`.
+    Cost callables: `stage_cost(x_i, u_i, params, i)` for i = 0..N-1, `terminal_cost(x_N, params)`.
+    Path constraints: `fn(x_i, u_i, params, i)` at the given stages (default 1..N, the predicted
+      states); `u_i` is None at stage N.
+    """
+
+    nx: int
+    nu: int
+    horizon: int
+    ts: float
+    dynamics: Dynamics | None = None
+    discretisation: Union[str, Step] = "rk4"
+    n_params: int = 0
+    stage_cost: Callable[..., Any] | None = None
+    terminal_cost: Callable[..., Any] | None = None
+    input_lower: tuple[tuple[float, ...], ...] | None = None
+    input_upper: tuple[tuple[float, ...], ...] | None = None
+    path_constraints: tuple[_PathConstraint, ...] = field(default=())
+
+    def __post_init__(self) -> None:
+        for name in ("nx", "nu", "horizon"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+                raise ConfigError(f"OptimalControlProblem.{name}: got {v!r}, expected an integer >= 1")
+        if isinstance(self.n_params, bool) or not isinstance(self.n_params, int) or self.n_params < 0:
+            raise ConfigError(f"OptimalControlProblem.n_params: got {self.n_params!r}, expected an integer >= 0")
+        if isinstance(self.ts, bool) or not isinstance(self.ts, (int, float)) or not (
+            math.isfinite(self.ts) and self.ts > 0
+        ):
+            raise ConfigError(f"OptimalControlProblem.ts: got {self.ts!r}, expected a number > 0")
+        d = self.discretisation
+        if isinstance(d, str):
+            if d not in DISCRETISATIONS:
+                raise ConfigError(
+                    f"OptimalControlProblem.discretisation: got {d!r}, expected one of {list(DISCRETISATIONS)} "
+                    "or a callable step(x, u, ts)"
+                )
+            if not callable(self.dynamics):
+                raise ConfigError(
+                    f"OptimalControlProblem.dynamics: got {self.dynamics!r}, expected a callable f(x, u) -> xdot "
+                    f"(needed by discretisation {d!r})"
+                )
+        elif not callable(d):
+            raise ConfigError(f"OptimalControlProblem.discretisation: got {d!r}, expected a string or a callable")
+        for name in ("stage_cost", "terminal_cost"):
+            v = getattr(self, name)
+            if v is not None and not callable(v):
+                raise ConfigError(f"OptimalControlProblem.{name}: got {v!r}, expected a callable")
+
+    # -- builders ---------------------------------------------------------------------------
+
+    def with_stage_cost(self, fn: Callable[..., Any]) -> OptimalControlProblem:
+        """Set the stage cost `fn(x_i, u_i, params, i)` summed over i = 0..N-1."""
+        if not callable(fn):
+            raise ConfigError(f"stage_cost: got {fn!r}, expected a callable (x, u, params, i) -> scalar")
+        return replace(self, stage_cost=fn)
+
+    def with_terminal_cost(self, fn: Callable[..., Any]) -> OptimalControlProblem:
+        """Set the terminal cost `fn(x_N, params)`."""
+        if not callable(fn):
+            raise ConfigError(f"terminal_cost: got {fn!r}, expected a callable (x, params) -> scalar")
+        return replace(self, terminal_cost=fn)
+
+    def with_input_bounds(self, lower: Sequence[Any] | None, upper: Sequence[Any] | None) -> OptimalControlProblem:
+        """Bound the inputs: `lower`/`upper` of length nu (same every stage) or shape (N, nu) (per stage).
+
+        Use +-inf (or None for a whole side) where there is no bound.
+        """
+        lo = None if lower is None else self._stage_bounds("input lower bound", lower)
+        hi = None if upper is None else self._stage_bounds("input upper bound", upper)
+        if lo is not None and hi is not None:
+            for i, (a, b) in enumerate(zip(lo, hi)):
+                for j, (x, y) in enumerate(zip(a, b)):
+                    if x > y:
+                        raise ConfigError(f"input lower bound[{i}][{j}]: got {x}, expected <= upper bound {y}")
+        return replace(self, input_lower=lo, input_upper=hi)
+
+    def _stage_bounds(self, name: str, b: Sequence[Any]) -> tuple[tuple[float, ...], ...]:
+        arr = np.asarray(b, dtype=float) if not isinstance(b, (str, bytes)) else None
+        if arr is None or arr.ndim not in (1, 2):
+            raise ConfigError(f"{name}: got {b!r}, expected {self.nu} numbers or an ({self.horizon}, {self.nu}) array")
+        if arr.ndim == 1:
+            if arr.shape[0] != self.nu:
+                raise ConfigError(f"{name}: got {arr.shape[0]} values, expected nu = {self.nu}")
+            arr = np.tile(arr, (self.horizon, 1))
+        if arr.shape != (self.horizon, self.nu):
+            raise ConfigError(f"{name}: got shape {arr.shape}, expected ({self.horizon}, {self.nu})")
+        if np.isnan(arr).any():
+            raise ConfigError(f"{name}: got NaN, expected numbers or +-inf")
+        return tuple(tuple(float(v) for v in row) for row in arr)
+
+    def _stages(self, stages: Sequence[int] | None) -> tuple[int, ...]:
+        st = tuple(range(1, self.horizon + 1)) if stages is None else tuple(stages)
+        if not st:
+            raise ConfigError("stages: got no stages, expected at least one in 0..N")
+        for s in st:
+            if isinstance(s, bool) or not isinstance(s, int) or not 0 <= s <= self.horizon:
+                raise ConfigError(f"stages: got {s!r}, expected an integer in [0, {self.horizon}]")
+        return st
+
+    def with_penalty_constraint(
+        self, fn: Callable[..., Any], stages: Sequence[int] | None = None
+    ) -> OptimalControlProblem:
+        """Add `fn(x_i, u_i, params, i) = 0` at each stage, handled by the penalty method."""
+        if not callable(fn):
+            raise ConfigError(f"penalty constraint: got {fn!r}, expected a callable (x, u, params, i) -> vector")
+        pc = _PathConstraint(fn, self._stages(stages), None)
+        return replace(self, path_constraints=self.path_constraints + (pc,))
+
+    def with_alm_constraint(
+        self, fn: Callable[..., Any], c_set: Constraint, stages: Sequence[int] | None = None
+    ) -> OptimalControlProblem:
+        """Add `fn(x_i, u_i, params, i) in c_set` at each stage, handled by the augmented Lagrangian."""
+        if not callable(fn):
+            raise ConfigError(f"ALM constraint: got {fn!r}, expected a callable (x, u, params, i) -> vector")
+        if not isinstance(c_set, Constraint):
+            raise ConfigError(f"C: got {c_set!r}, expected a set from atrgen.constraints")
+        pc = _PathConstraint(fn, self._stages(stages), c_set)
+        return replace(self, path_constraints=self.path_constraints + (pc,))
+
+    # -- lowering ---------------------------------------------------------------------------
+
+    def step_function(self) -> Step:
+        """The discrete step `x_next = step(x, u, ts)` this problem uses."""
+        d = self.discretisation
+        if d == "rk4":
+            return lambda x, u, ts: rk4_step(self.dynamics, x, u, ts)  # type: ignore[arg-type]
+        if d == "euler":
+            return lambda x, u, ts: euler_step(self.dynamics, x, u, ts)  # type: ignore[arg-type]
+        return d  # type: ignore[return-value]
+
+    def to_problem(self) -> Problem:
+        """Lower to single shooting: u = [u_0 .. u_{N-1}], p = [x_0 | params]."""
+        if self.stage_cost is None and self.terminal_cost is None:
+            raise ConfigError("cost: got no stage or terminal cost, expected at least one (with_stage_cost)")
+        n, nx, nu = self.horizon, self.nx, self.nu
+        u = ca.SX.sym("u", nu * n)
+        p = ca.SX.sym("p", nx + self.n_params)
+        params = p[nx:]
+        step = self.step_function()
+
+        xs = [p[:nx]]
+        for i in range(n):
+            x_next = _column(f"step at stage {i}", step(xs[i], u[i * nu : (i + 1) * nu], float(self.ts)), nx)
+            xs.append(x_next)
+        us = [u[i * nu : (i + 1) * nu] for i in range(n)]
+
+        cost = ca.SX(0)
+        if self.stage_cost is not None:
+            for i in range(n):
+                cost += _scalar_expr(f"stage_cost at stage {i}", self.stage_cost(xs[i], us[i], params, i))
+        if self.terminal_cost is not None:
+            cost += _scalar_expr("terminal_cost", self.terminal_cost(xs[n], params))
+
+        prob = Problem(u, p, cost)
+        if self.input_lower is not None or self.input_upper is not None:
+            lo = None if self.input_lower is None else [v for row in self.input_lower for v in row]
+            hi = None if self.input_upper is None else [v for row in self.input_upper for v in row]
+            all_free = all(v == -math.inf for v in (lo or [-math.inf])) and all(
+                v == math.inf for v in (hi or [math.inf])
+            )
+            prob = prob.with_constraints(NoConstraints() if all_free else Rectangle(lo, hi))
+
+        f2_rows: list[Any] = []
+        f1_rows: list[Any] = []
+        c_parts: list[tuple[int, Constraint]] = []
+        for k, pc in enumerate(self.path_constraints):
+            for i in pc.stages:
+                ui = us[i] if i < n else None
+                expr = _column_any(f"path constraint {k} at stage {i}", pc.fn(xs[i], ui, params, i))
+                if pc.c_set is None:
+                    f2_rows.append(expr)
+                else:
+                    pc.c_set.check_dimension(expr.numel(), f"C of path constraint {k}")
+                    f1_rows.append(expr)
+                    c_parts.append((expr.numel(), pc.c_set))
+        if f2_rows:
+            prob = prob.with_penalty_constraints(ca.vertcat(*f2_rows))
+        if f1_rows:
+            if len(c_parts) == 1:
+                c_set = c_parts[0][1]
+            else:
+                ends, total = [], 0
+                for size, _ in c_parts:
+                    total += size
+                    ends.append(total)
+                c_set = CartesianProduct(tuple(ends), tuple(s for _, s in c_parts))
+            prob = prob.with_aug_lagrangian_constraints(ca.vertcat(*f1_rows), c_set)
+        return prob
+
+
+def _column_any(name: str, e: Any) -> ca.SX:
+    if isinstance(e, (list, tuple)):
+        e = ca.vertcat(*e)
+    try:
+        e = ca.SX(e)
+    except Exception:  # CasADi raises NotImplementedError/RuntimeError on foreign types
+        raise ConfigError(f"{name}: got {type(e).__name__}, expected a CasADi SX vector") from None
+    if e.size2() != 1:
+        if e.size1() == 1:
+            e = e.T
+        else:
+            raise ConfigError(f"{name}: got shape {e.shape}, expected a vector")
+    return e
+
+
+def _column(name: str, e: Any, n: int) -> ca.SX:
+    e = _column_any(name, e)
+    if e.numel() != n:
+        raise ConfigError(f"{name}: got {e.numel()} values, expected nx = {n}")
+    return e
+
+
+def _scalar_expr(name: str, e: Any) -> ca.SX:
+    e = _column_any(name, e)
+    if e.numel() != 1:
+        raise ConfigError(f"{name}: got shape {e.shape}, expected a scalar")
+    return e
