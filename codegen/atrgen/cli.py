@@ -1,0 +1,156 @@
+"""The `atrgen` command line: a click group; each step of the pipeline registers a subcommand here.
+
+Commands raise `AtrgenError` subclasses; the group turns them into a clean message and a
+non-zero exit code (1 for errors, 2 for bad usage as click does).
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import re
+import sys
+from pathlib import Path
+from typing import Any
+
+import click
+
+from atrgen import __version__
+from atrgen.errors import AtrgenError, ConfigError
+
+__all__ = ["atrgen", "main"]
+
+
+class AtrgenGroup(click.Group):
+    """A group whose commands report `AtrgenError`s as click errors instead of tracebacks."""
+
+    def invoke(self, ctx: click.Context) -> Any:
+        try:
+            return super().invoke(ctx)
+        except ConfigError as err:
+            raise click.UsageError(str(err), ctx) from None
+        except AtrgenError as err:
+            raise click.ClickException(str(err)) from None
+
+
+@click.group(cls=AtrgenGroup, context_settings={"help_option_names": ["-h", "--help"]})
+@click.version_option(__version__, prog_name="atrgen")
+def atrgen() -> None:
+    """Generate standalone Rust PANOC solvers with a TCP/JSON server from NMPC problems.
+
+    \b
+    Examples:
+      atrgen build                         # the two-ATR formation solver -> generated/atr_formation/
+      atrgen build --config atr.toml       # same, with N, Ts, weights ... from a TOML file
+      atrgen build my_problem.py --name rosen --out generated/rosen
+      atrgen build --help                  # every option of one command
+    """
+
+
+def _load_problem_file(path: Path) -> tuple[Any, Any]:
+    """Import a Python file and return (problem(), solver_settings() or None)."""
+    spec = importlib.util.spec_from_file_location(f"atrgen_user_problem_{abs(hash(str(path)))}", path)
+    if spec is None or spec.loader is None:
+        raise ConfigError(f"PROBLEM: got {str(path)!r}, expected a Python file")
+    module = importlib.util.module_from_spec(spec)
+    sys.path.insert(0, str(path.parent.resolve()))
+    try:
+        spec.loader.exec_module(module)
+    except AtrgenError:
+        raise
+    except Exception as err:  # the user's file may raise anything; report it as a config error
+        raise ConfigError(f"PROBLEM: importing {str(path)!r} failed: {type(err).__name__}: {err}") from None
+    finally:
+        sys.path.pop(0)
+    fn = getattr(module, "problem", None)
+    if not callable(fn):
+        raise ConfigError(f"PROBLEM: {str(path)!r} has no function problem(), expected one returning a Problem")
+    try:
+        prob = fn()
+    except AtrgenError:
+        raise
+    except Exception as err:  # same: user code
+        raise ConfigError(f"PROBLEM: problem() in {str(path)!r} failed: {type(err).__name__}: {err}") from None
+    settings_fn = getattr(module, "solver_settings", None)
+    return prob, (settings_fn() if callable(settings_fn) else None)
+
+
+def _default_name(path: Path) -> str:
+    name = re.sub(r"[^a-z0-9_]", "_", path.stem.lower())
+    return name if re.match(r"^[a-z]", name) else f"p_{name}"
+
+
+@atrgen.command("build")
+@click.argument("problem", required=False, type=click.Path(exists=True, dir_okay=False, path_type=Path))
+@click.option("--config", "config_path", type=click.Path(exists=True, dir_okay=False, path_type=Path),
+              help="TOML file: formation fields (N, Ts, q, qf, r, l, delta, v_max, w_max, discretisation, "
+                   "Q, Qf, R) and a [solver] table; with PROBLEM only [solver].")
+@click.option("--name", help="Crate / binary name, lowercase snake_case [default: atr_formation or the file name].")
+@click.option("--out", "out_dir", type=click.Path(file_okay=False, path_type=Path),
+              help="Crate directory [default: generated/NAME].")
+@click.option("--debug", is_flag=True, help="Build the debug profile instead of release.")
+@click.option("--no-build", is_flag=True, help="Only generate the crate; do not run cargo.")
+@click.option("--vendor", is_flag=True, help="Run `cargo vendor` so the crate builds offline (`cargo build --offline`).")
+@click.option("--target", help="Rust target triple to cross-compile for, e.g. aarch64-unknown-linux-gnu.")
+def build_command(problem: Path | None, config_path: Path | None, name: str | None, out_dir: Path | None,
+                  debug: bool, no_build: bool, vendor: bool, target: str | None) -> None:
+    """Generate a solver crate and build its server binary.
+
+    Without PROBLEM: the built-in two-robot formation problem. PROBLEM may be a Python file
+    whose problem() returns an atrgen Problem or OptimalControlProblem (an optional
+    solver_settings() returns SolverSettings). The server ends up in OUT/bin/NAME-server;
+    an unchanged problem is not rebuilt.
+
+    \b
+    Examples:
+      atrgen build
+      atrgen build --config atr.toml --out /tmp/atr
+      atrgen build rosenbrock.py --name rosenbrock --debug
+      atrgen build --no-build --vendor --out robot/atr_formation   # copy to the robot, build offline
+    """
+    from atrgen.build import build_crate
+    from atrgen.settings import BuildSettings, SolverSettings
+
+    extra: dict[str, Any] = {}
+    if problem is None:
+        from atrgen.formation import FormationConfig, formation_problem
+
+        cfg = FormationConfig.from_toml(config_path) if config_path else FormationConfig()
+        prob: Any = formation_problem(cfg)
+        solver = cfg.solver
+        name = name or "atr_formation"
+        description = "Two-ATR constant-distance NMPC (thesis approach C)"
+        extra = {"formation": {k: v for k, v in cfg.to_dict().items() if k != "solver"}}
+    else:
+        prob, solver = _load_problem_file(problem)
+        if config_path:
+            import toml
+
+            try:
+                data = toml.loads(config_path.read_text(encoding="utf-8"))
+            except (toml.TomlDecodeError, UnicodeDecodeError) as err:
+                raise ConfigError(f"--config: {str(config_path)!r} is not valid TOML ({err})") from None
+            unknown = sorted(set(data) - {"solver"})
+            if unknown:
+                raise ConfigError(f"--config: unknown key(s) {unknown} for a PROBLEM file, expected only [solver]")
+            solver = SolverSettings.from_dict(data.get("solver", {}))
+        if solver is not None and not isinstance(solver, SolverSettings):
+            raise ConfigError(f"solver_settings(): got {type(solver).__name__}, expected SolverSettings")
+        name = name or _default_name(problem)
+        description = f"atrgen solver for {problem.name}"
+    settings = BuildSettings(name=name, out_dir=out_dir or Path("generated") / name, debug=debug, target=target,
+                             vendor=vendor)
+    result = build_crate(prob, settings, solver, no_build=no_build, description=description, extra_manifest=extra,
+                         echo=click.echo)
+    if result.binary is not None:
+        click.echo(f"server: {result.binary}")
+    else:
+        click.echo(f"crate: {result.crate_dir} (not built; run `cargo build --release` there)")
+
+
+def main() -> None:
+    """Entry point of the `atrgen` console script."""
+    atrgen(prog_name="atrgen")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,225 @@
+"""Jinja templates + generated C + runtime sources -> the files of a standalone crate + `atrgen.json`.
+
+Everything is computed in memory first (`render_crate` returns {relative path: bytes}), so the
+output can be hashed, compared with what is on disk, and written only when it changed.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from dataclasses import dataclass
+from importlib import resources
+from importlib.resources.abc import Traversable
+from pathlib import Path
+from typing import Any
+
+import jinja2
+
+from atrgen import __version__
+from atrgen.casadi_codegen import GeneratedC, generate_c, generated_banner
+from atrgen.errors import CodegenError, ConfigError
+from atrgen.problem import Problem
+from atrgen.settings import BuildSettings, SolverSettings
+
+__all__ = ["RenderedCrate", "render_crate", "write_crate", "MANIFEST", "read_manifest", "template_files", "runtime_files"]
+
+MANIFEST = "atrgen.json"
+_TEMPLATE_ROOT = "crate"
+
+
+def _walk(root: Traversable, prefix: str = "") -> list[tuple[str, Traversable]]:
+    """All files below `root` as (relative posix path, entry), sorted for determinism."""
+    out: list[tuple[str, Traversable]] = []
+    for entry in sorted(root.iterdir(), key=lambda e: e.name):
+        rel = f"{prefix}{entry.name}"
+        if entry.is_dir():
+            if entry.name in {"__pycache__", "target"}:
+                continue
+            out.extend(_walk(entry, rel + "/"))
+        else:
+            out.append((rel, entry))
+    return out
+
+
+def _package_root(package: str, source_dir: str) -> Traversable:
+    """The files of a data package; in an editable install of a source checkout, the source folder.
+
+    (setuptools' editable finder cannot import a namespace sub-package such as `atrgen.runtime`,
+    which has no `__init__.py` because it is a Rust crate.)
+    """
+    try:
+        return resources.files(package)
+    except ModuleNotFoundError:
+        checkout = Path(__file__).resolve().parents[2] / source_dir
+        if (checkout / "Cargo.toml").is_file() or (checkout / "__init__.py").is_file():
+            return checkout
+        raise CodegenError(f"package data {package} is missing from the atrgen installation") from None
+
+
+def template_files() -> list[tuple[str, str]]:
+    """(path relative to templates/crate, source) of every `.jinja` template of the crate."""
+    root = _package_root("atrgen.templates", "templates") / _TEMPLATE_ROOT
+    if not root.is_dir():
+        raise CodegenError("the crate templates are missing from the atrgen package (atrgen.templates/crate)")
+    return [(rel, e.read_text(encoding="utf-8")) for rel, e in _walk(root) if rel.endswith(".jinja")]
+
+
+def runtime_files() -> list[tuple[str, bytes]]:
+    """(relative path, bytes) of the runtime crate sources shipped as `atrgen.runtime`."""
+    root = _package_root("atrgen.runtime", "solver_runtime")
+    files = []
+    for rel, e in _walk(root):
+        if rel == "Cargo.toml" or rel == "README.md" or (rel.startswith("src/") and rel.endswith(".rs")):
+            files.append((rel, e.read_bytes()))
+    if not any(rel == "Cargo.toml" for rel, _ in files):
+        raise CodegenError("the runtime sources are missing from the atrgen package (atrgen.runtime/Cargo.toml)")
+    return files
+
+
+def _jinja_env(sources: dict[str, str]) -> jinja2.Environment:
+    return jinja2.Environment(
+        loader=jinja2.DictLoader(sources),
+        autoescape=False,
+        undefined=jinja2.StrictUndefined,
+        keep_trailing_newline=True,
+        trim_blocks=True,
+        lstrip_blocks=True,
+    )
+
+
+@dataclass(frozen=True)
+class RenderedCrate:
+    """The files of one crate (relative path -> bytes) and the hash of everything they came from."""
+
+    name: str
+    files: dict[str, bytes]
+    input_hash: str
+    manifest: dict[str, Any]
+
+
+def _context(problem: Problem, gen: GeneratedC, solver: SolverSettings, build: BuildSettings, bins: list[str],
+             description: str) -> dict[str, Any]:
+    alm = None
+    if problem.f1 is not None:
+        assert problem.c_set is not None and problem.y_set is not None  # set together by with_aug_lagrangian
+        alm = {"c_set": problem.c_set.render_rust(), "y_set": problem.y_set.render_rust()}
+    return {
+        "name": build.name,
+        "version": __version__,
+        "description": description,
+        "banner": generated_banner,
+        "n_u": problem.n_u,
+        "n_p": problem.n_p,
+        "n_f1": problem.n_f1,
+        "n_f2": problem.n_f2,
+        "u_set": problem.u_set.render_rust(),
+        "u_set_name": type(problem.u_set).__name__,
+        "alm": alm,
+        "settings": solver.rust_fields(),
+        "solver_settings": solver.to_dict(),
+        "c_filename": gen.c_filename,
+        "h_filename": gen.h_filename,
+        "cost_grad_work": gen.cost_grad_work,
+        "constraints_work": gen.constraints_work,
+        "bins": bins,
+    }
+
+
+def render_crate(
+    problem: Problem,
+    build: BuildSettings,
+    solver: SolverSettings | None = None,
+    description: str = "",
+    extra_manifest: dict[str, Any] | None = None,
+) -> RenderedCrate:
+    """Produce every file of the crate for `problem`, named `build.name`, in memory."""
+    if not isinstance(problem, Problem):
+        raise ConfigError(f"problem: got {type(problem).__name__}, expected an atrgen Problem")
+    solver = solver or SolverSettings()
+    gen = generate_c(problem, build.name)
+    templates = template_files()
+    runtime = runtime_files()
+    bins = sorted(rel[len("src/bin/") : -len(".rs.jinja")] for rel, _ in templates if rel.startswith("src/bin/"))
+    ctx = _context(problem, gen, solver, build, bins, description or f"atrgen solver {build.name}")
+
+    files: dict[str, bytes] = {}
+    env = _jinja_env(dict(templates))
+    for rel, _ in templates:
+        try:
+            text = env.get_template(rel).render(**ctx)
+        except jinja2.TemplateError as err:
+            raise CodegenError(f"template {rel}: {err}") from None
+        files[rel[: -len(".jinja")]] = text.encode("utf-8")
+    files[f"c/{gen.c_filename}"] = gen.c_source.encode("utf-8")
+    files[f"c/{gen.h_filename}"] = gen.header.encode("utf-8")
+    for rel, data in runtime:
+        files[f"runtime/{rel}"] = data
+
+    # The hash covers what the crate is made of: C code, settings, templates and runtime sources.
+    h = hashlib.sha256()
+    settings_json = json.dumps(
+        {"solver": solver.to_dict(), "name": build.name, "debug": build.debug, "target": build.target,
+         "vendor": build.vendor, "extra": extra_manifest or {}},
+        sort_keys=True,
+    )
+    for label, data in (
+        [("c", gen.c_source.encode()), ("h", gen.header.encode()), ("settings", settings_json.encode())]
+        + [(f"template:{rel}", src.encode()) for rel, src in templates]
+        + [(f"runtime:{rel}", data) for rel, data in runtime]
+    ):
+        h.update(label.encode() + b"\0" + hashlib.sha256(data).digest())
+    input_hash = h.hexdigest()
+
+    manifest = {
+        "_generated": generated_banner("").strip(),
+        "atrgen_version": __version__,
+        "name": build.name,
+        "input_hash": input_hash,
+        "dimensions": {"n_u": problem.n_u, "n_p": problem.n_p, "n_f1": problem.n_f1, "n_f2": problem.n_f2},
+        "solver_settings": solver.to_dict(),
+        "build": {"debug": build.debug, "target": build.target, "vendor": build.vendor},
+        "constraints": {
+            "U": type(problem.u_set).__name__,
+            "C": None if problem.c_set is None else type(problem.c_set).__name__,
+        },
+        "problem": extra_manifest or {},
+        "files": {rel: hashlib.sha256(data).hexdigest() for rel, data in sorted(files.items())},
+    }
+    files[MANIFEST] = (json.dumps(manifest, indent=2, sort_keys=False, ensure_ascii=False) + "\n").encode("utf-8")
+    return RenderedCrate(build.name, dict(sorted(files.items())), input_hash, manifest)
+
+
+def read_manifest(crate_dir: Path) -> dict[str, Any] | None:
+    """The manifest of an existing crate, or None when there is none (or it is unreadable)."""
+    path = Path(crate_dir) / MANIFEST
+    try:
+        data = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return None
+    return data if isinstance(data, dict) else None
+
+
+def write_crate(rendered: RenderedCrate, crate_dir: Path) -> list[str]:
+    """Write the files below `crate_dir`, touching only those whose bytes changed; returns their paths.
+
+    Files atrgen generated earlier but no longer produces are removed (per the old manifest), so a
+    stale source never lingers; other files (Cargo.lock, vendor/, target/) are left alone.
+    """
+    crate_dir = Path(crate_dir)
+    old = read_manifest(crate_dir) or {}
+    changed = []
+    for rel, data in rendered.files.items():
+        path = crate_dir / rel
+        if path.is_file() and path.read_bytes() == data:
+            continue
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_bytes(data)
+        changed.append(rel)
+    for rel in sorted(set(old.get("files", {})) - set(rendered.files)):
+        if rel.startswith("/") or ".." in Path(rel).parts:
+            continue  # a manifest edited by hand must not make us delete outside the crate
+        stale = crate_dir / rel
+        if stale.is_file():
+            stale.unlink()
+    return changed
