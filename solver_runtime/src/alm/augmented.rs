@@ -1,0 +1,89 @@
+//! The augmented cost ψ and its gradient from one `constraints` and one `cost_gradient` call.
+
+use crate::constraints::Constraint;
+use crate::panoc::engine::Oracle;
+use crate::{ProblemFunctions, SolverError};
+
+/// Buffers of the outer loop: F1 values, the F1 weights w1, the multipliers y, and F2.
+#[derive(Debug)]
+pub(crate) struct AlmCache {
+    pub(crate) f1: Vec<f64>,
+    pub(crate) w1: Vec<f64>,
+    pub(crate) y: Vec<f64>,
+    /// F2(u), scaled in place to the weights w2 = c F2 once its norm is taken.
+    pub(crate) f2: Vec<f64>,
+}
+
+impl AlmCache {
+    pub(crate) fn new(n_f1: usize, n_f2: usize) -> Self {
+        AlmCache {
+            f1: vec![0.0; n_f1],
+            w1: vec![0.0; n_f1],
+            y: vec![0.0; n_f1],
+            f2: vec![0.0; n_f2],
+        }
+    }
+
+    pub(crate) fn floats(&self) -> usize {
+        3 * self.f1.len() + self.f2.len()
+    }
+}
+
+/// ψ for fixed (p, y, c).
+pub(crate) struct AugmentedCost<'a, P> {
+    pub(crate) problem: &'a mut P,
+    pub(crate) p: &'a [f64],
+    pub(crate) set_c: Option<&'a dyn Constraint>,
+    pub(crate) c: f64,
+    pub(crate) f1: &'a mut [f64],
+    pub(crate) w1: &'a mut [f64],
+    pub(crate) y: &'a [f64],
+    pub(crate) f2: &'a mut [f64],
+}
+
+impl<P: ProblemFunctions> AugmentedCost<'_, P> {
+    /// Evaluates the constraints at u and leaves the gradient weights in `w1` and `f2`:
+    /// w1 = c (t − Π_C t) with t = F1 + y/c (which is also y + c(F1 − Π_C(F1 + y/c)), the
+    /// multiplier update before Π_Y), and f2 = c F2. Returns (dist²_C(t), ‖F2‖²).
+    pub(crate) fn penalty_terms(&mut self, u: &[f64]) -> Result<(f64, f64), SolverError> {
+        if self.f1.is_empty() && self.f2.is_empty() {
+            return Ok((0.0, 0.0));
+        }
+        self.problem.constraints(u, self.p, self.f1, self.f2)?;
+        let c = self.c;
+        let mut dist_sq = 0.0;
+        if let Some(set_c) = self.set_c {
+            for (t, &y) in self.f1.iter_mut().zip(self.y) {
+                *t += y / c;
+            }
+            self.w1.copy_from_slice(self.f1);
+            set_c.project(self.w1);
+            for (w, &t) in self.w1.iter_mut().zip(self.f1.iter()) {
+                let s = t - *w;
+                dist_sq += s * s;
+                *w = c * s;
+            }
+        }
+        let mut f2_sq = 0.0;
+        for v in self.f2.iter_mut() {
+            f2_sq += *v * *v;
+            *v *= c;
+        }
+        if !dist_sq.is_finite() || !f2_sq.is_finite() {
+            return Err(SolverError::NotFiniteComputation {
+                what: "constraints",
+            });
+        }
+        Ok((dist_sq, f2_sq))
+    }
+}
+
+impl<P: ProblemFunctions> Oracle for AugmentedCost<'_, P> {
+    fn eval(&mut self, u: &[f64], grad: &mut [f64]) -> Result<(f64, f64), SolverError> {
+        let (dist_sq, f2_sq) = self.penalty_terms(u)?;
+        let f = self
+            .problem
+            .cost_gradient(u, self.p, self.w1, self.f2, grad)?;
+        Ok((f + 0.5 * self.c * (dist_sq + f2_sq), f))
+    }
+}

@@ -1,0 +1,288 @@
+//! [`Optimizer`]: construction with validation, and the outer loop.
+
+use super::augmented::{AlmCache, AugmentedCost};
+use crate::constraints::Constraint;
+use crate::panoc::cache::PanocCache;
+use crate::panoc::engine::{minimise, InnerStatus};
+use crate::{Dimensions, ExitStatus, ProblemFunctions, Settings, SolverError, SolverStatus};
+use std::time::Instant;
+
+/// The sets of the augmented Lagrangian constraints `F1(u, p) ∈ C`.
+pub struct AlmSets {
+    /// C, convex, of dimension n_f1.
+    pub c: Box<dyn Constraint>,
+    /// Y, where the multipliers y are kept (a compact set containing the optimal multipliers,
+    /// e.g. a large box), of dimension n_f1.
+    pub y: Box<dyn Constraint>,
+}
+
+/// PANOC with a penalty / augmented Lagrangian outer loop, with all its memory.
+///
+/// The memory is allocated by [`Optimizer::new`]; [`Optimizer::solve`] allocates nothing.
+pub struct Optimizer<P: ProblemFunctions> {
+    problem: P,
+    u_set: Box<dyn Constraint>,
+    alm_sets: Option<AlmSets>,
+    settings: Settings,
+    dims: Dimensions,
+    panoc: PanocCache,
+    alm: AlmCache,
+}
+
+fn check_len(what: &'static str, expected: usize, got: usize) -> Result<(), SolverError> {
+    if expected == got {
+        Ok(())
+    } else {
+        Err(SolverError::DimensionMismatch {
+            what,
+            expected,
+            got,
+        })
+    }
+}
+
+fn check_set_dim(what: &'static str, set: &dyn Constraint, n: usize) -> Result<(), SolverError> {
+    match set.dimension() {
+        Some(d) => check_len(what, n, d),
+        None => Ok(()),
+    }
+}
+
+impl<P: ProblemFunctions> Optimizer<P> {
+    /// Validates the settings and the sets against the problem's dimensions and allocates
+    /// the cache. `alm_sets` must be given exactly when n_f1 > 0, with a convex C.
+    pub fn new(
+        problem: P,
+        u_set: Box<dyn Constraint>,
+        alm_sets: Option<AlmSets>,
+        settings: Settings,
+    ) -> Result<Self, SolverError> {
+        settings.validate()?;
+        let dims = problem.dimensions();
+        if dims.n_u == 0 {
+            return Err(SolverError::InvalidSettings {
+                field: "n_u",
+                value: 0.0,
+                expected: "at least one decision variable",
+            });
+        }
+        check_set_dim("U", u_set.as_ref(), dims.n_u)?;
+        match (&alm_sets, dims.n_f1) {
+            (None, 0) => {}
+            (Some(_), 0) => {
+                return Err(SolverError::InvalidSettings {
+                    field: "alm_sets",
+                    value: 0.0,
+                    expected: "None when n_f1 = 0 (value is n_f1)",
+                })
+            }
+            (None, n) => {
+                return Err(SolverError::InvalidSettings {
+                    field: "alm_sets",
+                    value: n as f64,
+                    expected: "Some(AlmSets { c, y }) when n_f1 > 0 (value is n_f1)",
+                })
+            }
+            (Some(sets), n) => {
+                check_set_dim("C", sets.c.as_ref(), n)?;
+                check_set_dim("Y", sets.y.as_ref(), n)?;
+                if !sets.c.is_convex() {
+                    return Err(SolverError::InvalidSettings {
+                        field: "alm_sets.c",
+                        value: 0.0,
+                        expected: "a convex set C (value is is_convex() as 0/1)",
+                    });
+                }
+            }
+        }
+        Ok(Optimizer {
+            panoc: PanocCache::new(dims.n_u, settings.lbfgs_memory),
+            alm: AlmCache::new(dims.n_f1, dims.n_f2),
+            problem,
+            u_set,
+            alm_sets,
+            settings,
+            dims,
+        })
+    }
+
+    /// Solves for parameter `p`, from the initial guess in `u` (overwritten by the solution,
+    /// a point of U). `y0` (len n_f1, projected onto Y) and `c0` (> 0) warm-start the
+    /// multipliers and the penalty; by default y = 0 and c = `initial_penalty`.
+    ///
+    /// Not converging is reported in the status; errors are wrong lengths, non-finite inputs
+    /// or computations, and an invalid `c0`. Allocates nothing.
+    pub fn solve(
+        &mut self,
+        p: &[f64],
+        u: &mut [f64],
+        y0: Option<&[f64]>,
+        c0: Option<f64>,
+    ) -> Result<SolverStatus, SolverError> {
+        let start = Instant::now();
+        let dims = self.dims;
+        check_len("parameter", dims.n_p, p.len())?;
+        check_len("initial guess", dims.n_u, u.len())?;
+        if !p.iter().all(|v| v.is_finite()) {
+            return Err(SolverError::NotFiniteComputation { what: "parameter" });
+        }
+        if !u.iter().all(|v| v.is_finite()) {
+            return Err(SolverError::NotFiniteComputation {
+                what: "initial guess",
+            });
+        }
+        if let Some(y0) = y0 {
+            check_len("initial multipliers", dims.n_f1, y0.len())?;
+            if !y0.iter().all(|v| v.is_finite()) {
+                return Err(SolverError::NotFiniteComputation {
+                    what: "initial multipliers",
+                });
+            }
+        }
+        let mut c = match c0 {
+            Some(c0) if !(c0.is_finite() && c0 > 0.0) => {
+                return Err(SolverError::InvalidSettings {
+                    field: "initial penalty c0",
+                    value: c0,
+                    expected: "a finite number > 0",
+                })
+            }
+            Some(c0) => c0,
+            None => self.settings.initial_penalty,
+        };
+
+        let s = self.settings;
+        let deadline = start.checked_add(s.max_duration);
+        let Optimizer {
+            problem,
+            u_set,
+            alm_sets,
+            panoc,
+            alm,
+            ..
+        } = self;
+        let set_c = alm_sets.as_ref().map(|a| a.c.as_ref());
+        let set_y = alm_sets.as_ref().map(|a| a.y.as_ref());
+
+        match y0 {
+            Some(y0) => alm.y.copy_from_slice(y0),
+            None => alm.y.fill(0.0),
+        }
+        if let Some(set_y) = set_y {
+            set_y.project(&mut alm.y);
+        }
+        panoc.u.copy_from_slice(u);
+
+        let mut tolerance = s.initial_tolerance;
+        let (mut prev_f2, mut prev_dy) = (0.0, 0.0);
+        let mut status = SolverStatus {
+            exit_status: ExitStatus::NotConvergedIterations,
+            num_outer_iterations: 0,
+            num_inner_iterations: 0,
+            last_problem_norm_fpr: f64::NAN,
+            delta_y_norm_over_c: 0.0,
+            f2_norm: 0.0,
+            solve_time: start.elapsed(),
+            penalty: c,
+            cost: f64::NAN,
+        };
+        for outer in 0..s.max_outer_iterations {
+            let mut cost = AugmentedCost {
+                problem: &mut *problem,
+                p,
+                set_c,
+                c,
+                f1: &mut alm.f1,
+                w1: &mut alm.w1,
+                y: &alm.y,
+                f2: &mut alm.f2,
+            };
+            let inner = minimise(
+                panoc,
+                &mut cost,
+                u_set.as_ref(),
+                tolerance,
+                s.max_inner_iterations,
+                deadline,
+            )?;
+            // Constraint values at the inner solution; w1 becomes y + c(F1 − Π_C(F1 + y/c)).
+            let (_, f2_sq) = cost.penalty_terms(&panoc.u)?;
+            let f2_norm = f2_sq.sqrt();
+            let mut dy_sq = 0.0;
+            if let Some(set_y) = set_y {
+                set_y.project(&mut alm.w1);
+                if !alm.w1.iter().all(|v| v.is_finite()) {
+                    return Err(SolverError::ProjectionFailed { what: "Y" });
+                }
+                for (y, &w) in alm.y.iter_mut().zip(alm.w1.iter()) {
+                    dy_sq += (w - *y) * (w - *y);
+                    *y = w;
+                }
+            }
+            let dy_norm = dy_sq.sqrt();
+
+            status.num_outer_iterations = outer + 1;
+            status.num_inner_iterations += inner.iterations;
+            status.last_problem_norm_fpr = inner.fpr_norm;
+            status.delta_y_norm_over_c = dy_norm / c;
+            status.f2_norm = f2_norm;
+            status.penalty = c;
+            status.cost = inner.cost;
+
+            let at_final_tolerance = tolerance <= s.tolerance;
+            if inner.status == InnerStatus::Converged
+                && at_final_tolerance
+                && dy_norm / c <= s.delta_tolerance
+                && f2_norm <= s.delta_tolerance
+            {
+                status.exit_status = ExitStatus::Converged;
+                break;
+            }
+            if inner.status == InnerStatus::OutOfTime
+                || deadline.is_some_and(|d| Instant::now() >= d)
+            {
+                status.exit_status = ExitStatus::NotConvergedOutOfTime;
+                break;
+            }
+            // Raise the penalty when a violation still above tolerance did not shrink by the
+            // sufficient-decrease factor (on the first iteration: whenever it is above tolerance).
+            let theta = s.sufficient_decrease_coefficient;
+            let f2_stalled = f2_norm > s.delta_tolerance && f2_norm > theta * prev_f2;
+            let y_stalled = dy_norm / c > s.delta_tolerance && dy_norm > theta * prev_dy;
+            if (f2_stalled || y_stalled) && outer + 1 < s.max_outer_iterations {
+                c *= s.penalty_update_factor;
+            }
+            prev_f2 = f2_norm;
+            prev_dy = dy_norm;
+            tolerance = (tolerance * s.tolerance_update_factor).max(s.tolerance);
+        }
+        u.copy_from_slice(&panoc.u);
+        status.solve_time = start.elapsed();
+        Ok(status)
+    }
+
+    /// The multipliers y after the last solve (len n_f1).
+    pub fn multipliers(&self) -> &[f64] {
+        &self.alm.y
+    }
+
+    /// Size of the cache in `f64`s: (13 + 2m)·n_u + 2m + 3·n_f1 + n_f2, m the L-BFGS memory.
+    pub fn cache_size_floats(&self) -> usize {
+        self.panoc.floats() + self.alm.floats()
+    }
+
+    /// The problem's dimensions.
+    pub fn dimensions(&self) -> Dimensions {
+        self.dims
+    }
+
+    /// The settings in use.
+    pub fn settings(&self) -> &Settings {
+        &self.settings
+    }
+
+    /// The problem, e.g. to inspect it after a solve.
+    pub fn problem(&self) -> &P {
+        &self.problem
+    }
+}

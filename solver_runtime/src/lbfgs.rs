@@ -1,0 +1,172 @@
+//! Limited-memory BFGS on the fixed-point residual, with the cautious-BFGS safeguard.
+//!
+//! Pairs are `s = u⁺ − u`, `y = R(u⁺) − R(u)`; a pair is stored only if
+//! `⟨s, y⟩ / ‖s‖² ≥ ε ‖R‖` (Li & Fukushima's cautious update), which keeps the inverse-Hessian
+//! estimate positive definite on nonconvex problems.
+
+/// ε of the cautious update.
+const CBFGS_EPSILON: f64 = 1e-8;
+/// Pairs with ⟨s, y⟩ below this are never stored (curvature lost in rounding).
+const MIN_SY: f64 = 1e-14;
+
+/// Ring buffer of the last `memory` pairs and the two-loop recursion.
+#[derive(Debug)]
+pub(crate) struct Lbfgs {
+    n: usize,
+    memory: usize,
+    s: Vec<f64>,
+    y: Vec<f64>,
+    rho: Vec<f64>,
+    alpha: Vec<f64>,
+    /// Number of stored pairs.
+    len: usize,
+    /// Slot of the newest pair (valid when `len > 0`).
+    newest: usize,
+    /// Scaling of the initial inverse Hessian, ⟨s, y⟩ / ⟨y, y⟩ of the newest pair.
+    h0: f64,
+}
+
+impl Lbfgs {
+    pub(crate) fn new(n: usize, memory: usize) -> Self {
+        Lbfgs {
+            n,
+            memory,
+            s: vec![0.0; n * memory],
+            y: vec![0.0; n * memory],
+            rho: vec![0.0; memory],
+            alpha: vec![0.0; memory],
+            len: 0,
+            newest: 0,
+            h0: 1.0,
+        }
+    }
+
+    /// Floats held by the buffers.
+    pub(crate) fn floats(&self) -> usize {
+        2 * self.n * self.memory + 2 * self.memory
+    }
+
+    pub(crate) fn reset(&mut self) {
+        self.len = 0;
+    }
+
+    pub(crate) fn is_empty(&self) -> bool {
+        self.len == 0
+    }
+
+    /// Offers the pair `s = u_new − u_old`, `y = r_new − r_old`; returns whether it was kept.
+    pub(crate) fn update(
+        &mut self,
+        u_new: &[f64],
+        u_old: &[f64],
+        r_new: &[f64],
+        r_old: &[f64],
+        r_norm: f64,
+    ) -> bool {
+        // Decide before writing, so a rejected pair never overwrites the oldest stored one.
+        let (mut sy, mut ss, mut yy) = (0.0, 0.0, 0.0);
+        for i in 0..self.n {
+            let s = u_new[i] - u_old[i];
+            let y = r_new[i] - r_old[i];
+            sy += s * y;
+            ss += s * s;
+            yy += y * y;
+        }
+        if !(sy > MIN_SY && ss > 0.0 && yy > 0.0 && sy.is_finite() && yy.is_finite())
+            || sy / ss < CBFGS_EPSILON * r_norm
+        {
+            return false;
+        }
+        let slot = if self.len == 0 {
+            0
+        } else {
+            (self.newest + 1) % self.memory
+        };
+        let range = slot * self.n..(slot + 1) * self.n;
+        for (((s, y), (un, uo)), (rn, ro)) in self.s[range.clone()]
+            .iter_mut()
+            .zip(&mut self.y[range])
+            .zip(u_new.iter().zip(u_old))
+            .zip(r_new.iter().zip(r_old))
+        {
+            *s = un - uo;
+            *y = rn - ro;
+        }
+        self.rho[slot] = 1.0 / sy;
+        self.h0 = sy / yy;
+        self.newest = slot;
+        self.len = (self.len + 1).min(self.memory);
+        true
+    }
+
+    /// Replaces `q` by H q, H the L-BFGS inverse-Hessian estimate (two-loop recursion).
+    pub(crate) fn apply(&mut self, q: &mut [f64]) {
+        let (n, m) = (self.n, self.memory);
+        for k in 0..self.len {
+            let i = (self.newest + m - k) % m;
+            let (s, y) = (&self.s[i * n..(i + 1) * n], &self.y[i * n..(i + 1) * n]);
+            let a = self.rho[i] * dot(s, q);
+            self.alpha[i] = a;
+            q.iter_mut().zip(y).for_each(|(qj, yj)| *qj -= a * yj);
+        }
+        q.iter_mut().for_each(|qj| *qj *= self.h0);
+        for k in (0..self.len).rev() {
+            let i = (self.newest + m - k) % m;
+            let (s, y) = (&self.s[i * n..(i + 1) * n], &self.y[i * n..(i + 1) * n]);
+            let b = self.rho[i] * dot(y, q);
+            let c = self.alpha[i] - b;
+            q.iter_mut().zip(s).for_each(|(qj, sj)| *qj += c * sj);
+        }
+    }
+}
+
+#[inline]
+pub(crate) fn dot(a: &[f64], b: &[f64]) -> f64 {
+    a.iter().zip(b).map(|(x, y)| x * y).sum()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The two-loop recursion must satisfy the secant equation H y = s for the newest pair and
+    /// keep H positive definite (R(u) = A u, A SPD, so every pair has positive curvature).
+    #[test]
+    fn satisfies_the_secant_equation_and_stays_positive_definite() {
+        let a = [[4.0, 1.0, 0.0], [1.0, 3.0, 0.5], [0.0, 0.5, 2.0]];
+        let mul = |v: &[f64]| -> Vec<f64> { (0..3).map(|i| dot(&a[i], v)).collect() };
+        let mut lb = Lbfgs::new(3, 2);
+        let points = [
+            [0.0, 0.0, 0.0],
+            [1.0, 0.0, 0.0],
+            [1.0, 1.0, 0.0],
+            [0.5, 1.0, 1.0],
+        ];
+        for w in points.windows(2) {
+            let (r0, r1) = (mul(&w[0]), mul(&w[1]));
+            assert!(lb.update(&w[1], &w[0], &r1, &r0, 1.0));
+            let s: Vec<f64> = w[1].iter().zip(&w[0]).map(|(x, y)| x - y).collect();
+            let mut q: Vec<f64> = r1.iter().zip(&r0).map(|(x, y)| x - y).collect();
+            lb.apply(&mut q);
+            for (qi, si) in q.iter().zip(&s) {
+                assert!((qi - si).abs() < 1e-12, "H y = {q:?}, s = {s:?}");
+            }
+        }
+        for v in [[1.0, 0.0, 0.0], [0.3, -1.2, 2.0], [-1.0, 1.0, 1.0]] {
+            let mut q = v.to_vec();
+            lb.apply(&mut q);
+            assert!(dot(&q, &v) > 0.0);
+        }
+    }
+
+    #[test]
+    fn cautious_update_rejects_negative_curvature() {
+        let mut lb = Lbfgs::new(2, 3);
+        assert!(!lb.update(&[1.0, 0.0], &[0.0, 0.0], &[-1.0, 0.0], &[0.0, 0.0], 1.0));
+        assert!(lb.is_empty());
+        assert!(lb.update(&[1.0, 0.0], &[0.0, 0.0], &[1.0, 0.0], &[0.0, 0.0], 1.0));
+        // Memory full of one good pair: rejecting a bad one keeps it.
+        assert!(!lb.update(&[0.0, 1.0], &[0.0, 0.0], &[0.0, -1.0], &[0.0, 0.0], 1.0));
+        assert!(!lb.is_empty());
+    }
+}

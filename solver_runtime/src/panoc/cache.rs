@@ -1,0 +1,61 @@
+//! Every buffer PANOC needs, allocated once.
+
+use crate::lbfgs::Lbfgs;
+
+/// Vectors of length n_u held by the cache (the L-BFGS memory comes on top).
+pub(crate) const VECTORS: usize = 13;
+
+/// Working memory of the inner solver for n_u decision variables.
+#[derive(Debug)]
+pub(crate) struct PanocCache {
+    /// Current iterate u (on entry the initial guess, on exit the solution).
+    pub(crate) u: Vec<f64>,
+    /// ∇ψ(u).
+    pub(crate) grad: Vec<f64>,
+    /// Forward-backward point ū = Π_U(u − γ∇ψ(u)).
+    pub(crate) u_bar: Vec<f64>,
+    /// ∇ψ(ū).
+    pub(crate) grad_bar: Vec<f64>,
+    /// Fixed-point residual R = (u − ū)/γ.
+    pub(crate) r: Vec<f64>,
+    /// Previous iterate and residual, for the L-BFGS pair.
+    pub(crate) u_prev: Vec<f64>,
+    pub(crate) r_prev: Vec<f64>,
+    /// L-BFGS direction H R.
+    pub(crate) d: Vec<f64>,
+    /// Line-search candidate and its gradient, forward-backward point and residual.
+    pub(crate) u_trial: Vec<f64>,
+    pub(crate) grad_trial: Vec<f64>,
+    pub(crate) u_bar_trial: Vec<f64>,
+    pub(crate) r_trial: Vec<f64>,
+    /// Best forward-backward point seen, returned on early exit.
+    pub(crate) best_u: Vec<f64>,
+    pub(crate) lbfgs: Lbfgs,
+}
+
+impl PanocCache {
+    pub(crate) fn new(n: usize, memory: usize) -> Self {
+        let v = || vec![0.0; n];
+        PanocCache {
+            u: v(),
+            grad: v(),
+            u_bar: v(),
+            grad_bar: v(),
+            r: v(),
+            u_prev: v(),
+            r_prev: v(),
+            d: v(),
+            u_trial: v(),
+            grad_trial: v(),
+            u_bar_trial: v(),
+            r_trial: v(),
+            best_u: v(),
+            lbfgs: Lbfgs::new(n, memory),
+        }
+    }
+
+    /// Floats held, L-BFGS memory included.
+    pub(crate) fn floats(&self) -> usize {
+        VECTORS * self.u.len() + self.lbfgs.floats()
+    }
+}

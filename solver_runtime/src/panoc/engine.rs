@@ -1,0 +1,259 @@
+//! The PANOC iteration on a smooth cost ψ over a set U.
+
+use super::cache::PanocCache;
+use crate::constraints::Constraint;
+use crate::lbfgs::dot;
+use crate::SolverError;
+use std::time::Instant;
+
+/// γ = GAMMA_L_COEFF / L: the step stays strictly inside (0, 1/L).
+const GAMMA_L_COEFF: f64 = 0.95;
+/// Relative and absolute finite-difference steps of the initial Lipschitz estimate.
+const FD_REL: f64 = 1e-6;
+const FD_ABS: f64 = 1e-8;
+/// Floor of the Lipschitz estimate (a linear cost has L = 0).
+const MIN_LIPSCHITZ: f64 = 1e-10;
+/// Relative slack of the quadratic upper bound, so rounding does not trigger backtracking.
+const LIPSCHITZ_SLACK: f64 = 1e-6;
+/// At most this many doublings of L per iteration.
+const MAX_LIPSCHITZ_BACKTRACKS: usize = 80;
+/// At most this many halvings of τ before falling back to the safe step τ = 0.
+const MAX_LINE_SEARCH: usize = 10;
+
+/// A smooth cost ψ and its gradient.
+pub(crate) trait Oracle {
+    /// Writes ∇ψ(u) into `grad` and returns (ψ(u), f(u)), f being the plain cost.
+    fn eval(&mut self, u: &[f64], grad: &mut [f64]) -> Result<(f64, f64), SolverError>;
+}
+
+/// How an inner solve ended.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub(crate) enum InnerStatus {
+    Converged,
+    MaxIterations,
+    OutOfTime,
+}
+
+/// Result of an inner solve; the point itself is left in `cache.u`.
+#[derive(Clone, Copy, Debug)]
+pub(crate) struct InnerOutcome {
+    pub(crate) status: InnerStatus,
+    pub(crate) iterations: usize,
+    /// ‖R‖∞ at the returned point.
+    pub(crate) fpr_norm: f64,
+    /// f at the returned point.
+    pub(crate) cost: f64,
+}
+
+/// Evaluates ψ and ∇ψ, turning NaN or infinity into an error.
+fn eval_checked<O: Oracle>(
+    oracle: &mut O,
+    u: &[f64],
+    grad: &mut [f64],
+) -> Result<(f64, f64), SolverError> {
+    let (psi, f) = oracle.eval(u, grad)?;
+    if !psi.is_finite() || !f.is_finite() {
+        return Err(SolverError::NotFiniteComputation { what: "cost" });
+    }
+    if !grad.iter().all(|g| g.is_finite()) {
+        return Err(SolverError::NotFiniteComputation { what: "gradient" });
+    }
+    Ok((psi, f))
+}
+
+/// ū = Π_U(u − γ g), R = (u − ū)/γ; returns ‖R‖².
+fn forward_backward(
+    u: &[f64],
+    grad: &[f64],
+    gamma: f64,
+    u_set: &dyn Constraint,
+    u_bar: &mut [f64],
+    r: &mut [f64],
+) -> Result<f64, SolverError> {
+    for ((b, &ui), &gi) in u_bar.iter_mut().zip(u).zip(grad) {
+        *b = ui - gamma * gi;
+    }
+    u_set.project(u_bar);
+    let mut r_sq = 0.0;
+    for ((ri, &ui), &bi) in r.iter_mut().zip(u).zip(u_bar.iter()) {
+        *ri = (ui - bi) / gamma;
+        r_sq += *ri * *ri;
+    }
+    if r_sq.is_finite() {
+        Ok(r_sq)
+    } else {
+        Err(SolverError::ProjectionFailed { what: "U" })
+    }
+}
+
+/// L ≈ ‖∇ψ(u + h) − ∇ψ(u)‖ / ‖h‖ with h_i = max(FD_REL |u_i|, FD_ABS).
+fn estimate_lipschitz<O: Oracle>(
+    oracle: &mut O,
+    u: &[f64],
+    grad: &[f64],
+    u_h: &mut [f64],
+    grad_h: &mut [f64],
+) -> Result<f64, SolverError> {
+    let mut h_sq = 0.0;
+    for (uh, &ui) in u_h.iter_mut().zip(u) {
+        *uh = ui + (FD_REL * ui.abs()).max(FD_ABS);
+        // The step actually taken, after rounding.
+        let h = *uh - ui;
+        h_sq += h * h;
+    }
+    eval_checked(oracle, u_h, grad_h)?;
+    let dg_sq: f64 = grad_h
+        .iter()
+        .zip(grad)
+        .map(|(a, b)| (a - b) * (a - b))
+        .sum();
+    Ok((dg_sq / h_sq).sqrt().max(MIN_LIPSCHITZ))
+}
+
+/// Minimises ψ over U from `cache.u`, leaving the solution (a point of U) in `cache.u`.
+///
+/// Stops when max(‖R‖∞, AKKT) ≤ `tolerance`, the AKKT measure being
+/// ‖R − ∇ψ(u) + ∇ψ(ū)‖∞, the residual of the optimality condition at ū. On reaching
+/// `max_iterations` or `deadline`, it returns the best forward-backward point seen.
+pub(crate) fn minimise<O: Oracle>(
+    cache: &mut PanocCache,
+    oracle: &mut O,
+    u_set: &dyn Constraint,
+    tolerance: f64,
+    max_iterations: usize,
+    deadline: Option<Instant>,
+) -> Result<InnerOutcome, SolverError> {
+    let c = cache;
+    let (mut psi, _) = eval_checked(oracle, &c.u, &mut c.grad)?;
+    let mut lip = estimate_lipschitz(oracle, &c.u, &c.grad, &mut c.u_trial, &mut c.grad_trial)?;
+    let mut gamma = GAMMA_L_COEFF / lip;
+    c.lbfgs.reset();
+    let mut r_sq = forward_backward(&c.u, &c.grad, gamma, u_set, &mut c.u_bar, &mut c.r)?;
+
+    let mut best = (f64::INFINITY, f64::INFINITY, f64::NAN); // (criterion, ‖R‖∞, f)
+    let mut k = 0;
+    loop {
+        // Backtrack on L until ψ(ū) ≤ ψ(u) − γ⟨∇ψ(u), R⟩ + (L γ²/2)‖R‖²: the quadratic upper
+        // bound that makes γ = 0.95/L a valid step.
+        let mut backtracks = 0;
+        let (grad_dot_r, psi_bar, f_bar) = loop {
+            let (psi_bar, f_bar) = eval_checked(oracle, &c.u_bar, &mut c.grad_bar)?;
+            let grad_dot_r = dot(&c.grad, &c.r);
+            let bound = psi - gamma * grad_dot_r
+                + 0.5 * lip * gamma * gamma * r_sq
+                + LIPSCHITZ_SLACK * psi.abs();
+            if psi_bar <= bound || backtracks >= MAX_LIPSCHITZ_BACKTRACKS {
+                break (grad_dot_r, psi_bar, f_bar);
+            }
+            backtracks += 1;
+            lip *= 2.0;
+            gamma *= 0.5;
+            // The residual changes with γ, so the stored curvature pairs no longer apply.
+            c.lbfgs.reset();
+            r_sq = forward_backward(&c.u, &c.grad, gamma, u_set, &mut c.u_bar, &mut c.r)?;
+        };
+
+        let mut fpr_inf = 0.0f64;
+        let mut akkt = 0.0f64;
+        for ((&ri, &gi), &gbi) in c.r.iter().zip(&c.grad).zip(&c.grad_bar) {
+            fpr_inf = fpr_inf.max(ri.abs());
+            akkt = akkt.max((ri - gi + gbi).abs());
+        }
+        let criterion = fpr_inf.max(akkt);
+        if criterion < best.0 {
+            best = (criterion, fpr_inf, f_bar);
+            c.best_u.copy_from_slice(&c.u_bar);
+        }
+        if criterion <= tolerance {
+            c.u.copy_from_slice(&c.u_bar);
+            return Ok(InnerOutcome {
+                status: InnerStatus::Converged,
+                iterations: k,
+                fpr_norm: fpr_inf,
+                cost: f_bar,
+            });
+        }
+        let out_of_time = deadline.is_some_and(|d| Instant::now() >= d);
+        if k >= max_iterations || out_of_time {
+            c.u.copy_from_slice(&c.best_u);
+            return Ok(InnerOutcome {
+                status: if out_of_time {
+                    InnerStatus::OutOfTime
+                } else {
+                    InnerStatus::MaxIterations
+                },
+                iterations: k,
+                fpr_norm: best.1,
+                cost: best.2,
+            });
+        }
+
+        if k > 0 {
+            c.lbfgs
+                .update(&c.u, &c.u_prev, &c.r, &c.r_prev, r_sq.sqrt());
+        }
+        // Forward-backward envelope at u and the decrease the next point must achieve.
+        let fbe = psi - gamma * grad_dot_r + 0.5 * gamma * r_sq;
+        let sigma = (1.0 - gamma * lip) / (4.0 * gamma);
+        let threshold = fbe - sigma * gamma * gamma * r_sq;
+        c.u_prev.copy_from_slice(&c.u);
+        c.r_prev.copy_from_slice(&c.r);
+
+        // Line search u⁺ = u − (1 − τ)γR − τ H R, halving τ; τ = 0 gives u⁺ = ū, which always
+        // satisfies the decrease once L is valid.
+        let mut accepted = false;
+        if !c.lbfgs.is_empty() {
+            c.d.copy_from_slice(&c.r);
+            c.lbfgs.apply(&mut c.d);
+            let mut tau = 1.0;
+            for _ in 0..MAX_LINE_SEARCH {
+                let a = (1.0 - tau) * gamma;
+                for (((t, &ui), &ri), &di) in c.u_trial.iter_mut().zip(&c.u).zip(&c.r).zip(&c.d) {
+                    *t = ui - a * ri - tau * di;
+                }
+                match eval_checked(oracle, &c.u_trial, &mut c.grad_trial) {
+                    Ok((psi_t, _)) => {
+                        let rt_sq = forward_backward(
+                            &c.u_trial,
+                            &c.grad_trial,
+                            gamma,
+                            u_set,
+                            &mut c.u_bar_trial,
+                            &mut c.r_trial,
+                        )?;
+                        let fbe_t =
+                            psi_t - gamma * dot(&c.grad_trial, &c.r_trial) + 0.5 * gamma * rt_sq;
+                        if fbe_t <= threshold {
+                            psi = psi_t;
+                            r_sq = rt_sq;
+                            accepted = true;
+                            break;
+                        }
+                    }
+                    // A blow-up along the quasi-Newton direction: step back towards ū.
+                    Err(SolverError::NotFiniteComputation { .. }) => {}
+                    Err(e) => return Err(e),
+                }
+                tau *= 0.5;
+            }
+        }
+        if !accepted {
+            c.u_trial.copy_from_slice(&c.u_bar);
+            c.grad_trial.copy_from_slice(&c.grad_bar);
+            psi = psi_bar;
+            r_sq = forward_backward(
+                &c.u_trial,
+                &c.grad_trial,
+                gamma,
+                u_set,
+                &mut c.u_bar_trial,
+                &mut c.r_trial,
+            )?;
+        }
+        std::mem::swap(&mut c.u, &mut c.u_trial);
+        std::mem::swap(&mut c.grad, &mut c.grad_trial);
+        std::mem::swap(&mut c.u_bar, &mut c.u_bar_trial);
+        std::mem::swap(&mut c.r, &mut c.r_trial);
+        k += 1;
+    }
+}
