@@ -1,0 +1,49 @@
+"""Shared fixtures. Crates are built once per session into pytest tmp dirs, with one shared
+CARGO_TARGET_DIR (default `<repo>/target`) so dependencies compile once per machine."""
+
+from __future__ import annotations
+
+import os
+import shutil
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+# Before any test spawns cargo: one target dir for the runtime and every generated crate.
+os.environ.setdefault("CARGO_TARGET_DIR", str(REPO / "target"))
+
+
+@pytest.fixture(scope="session")
+def repo_root() -> Path:
+    """The atrgen source checkout."""
+    return REPO
+
+
+@pytest.fixture(scope="session")
+def cargo_target_dir() -> Path:
+    """The shared cargo target directory."""
+    return Path(os.environ["CARGO_TARGET_DIR"])
+
+
+@pytest.fixture(scope="session")
+def require_cargo() -> str:
+    """Path of cargo; integration tests fail loudly (not skip) when it is missing."""
+    cargo = shutil.which("cargo")
+    if cargo is None:
+        pytest.fail("cargo is not on PATH; integration tests (marked `cargo`) need a Rust toolchain")
+    return cargo
+
+
+@pytest.fixture(scope="session")
+def atr_formation_crate(tmp_path_factory: pytest.TempPathFactory, require_cargo: str) -> Path:
+    """The two-ATR solver crate, built (release) once per session; its server is `bin/atr_formation-server`."""
+    from atrgen.build import build_crate
+    from atrgen.formation import FormationConfig, formation_problem
+    from atrgen.settings import BuildSettings
+
+    cfg = FormationConfig()
+    out = tmp_path_factory.mktemp("crates") / "atr_formation"
+    result = build_crate(formation_problem(cfg), BuildSettings(name="atr_formation", out_dir=out), cfg.solver)
+    assert result.binary is not None and result.binary.is_file()
+    return out
