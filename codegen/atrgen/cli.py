@@ -147,6 +147,11 @@ def build_command(problem: Path | None, config_path: Path | None, name: str | No
         click.echo(f"crate: {result.crate_dir} (not built; run `cargo build --release` there)")
 
 
+from atrgen.sim.command import sim_command  # noqa: E402 - registered after the group exists
+
+atrgen.add_command(sim_command)
+
+
 def main() -> None:
     """Entry point of the `atrgen` console script."""
     atrgen(prog_name="atrgen")

@@ -1,0 +1,116 @@
+"""PNG figures of a run, in the style of the thesis's Figures 6.21-6.30 (matplotlib, Agg backend)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")  # files only: no display on servers and in CI
+
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+from atrgen.sim.runner import RunResult  # noqa: E402
+
+__all__ = ["plot_paths", "plot_errors", "plot_solve_times", "write_plots"]
+
+_ROBOT_COLOURS = ("tab:blue", "tab:orange")
+_REF_COLOURS = ("navy", "goldenrod")
+
+
+def plot_paths(result: RunResult, path: Path, n_snapshots: int = 7) -> Path:
+    """Both robots' paths over their references, with the ring l ± delta around robot 1 where robot 2 may be."""
+    traj = result.trajectory
+    x = result.states
+    fig, ax = plt.subplots(figsize=(8, 7))
+    for j in (0, 1):
+        ax.plot(traj.X[:, j], traj.Y[:, j], "--", color=_REF_COLOURS[j], lw=1.0, label=f"reference T{j + 1}")
+        ax.plot(x[:, 3 * j], x[:, 3 * j + 1], "-", color=_ROBOT_COLOURS[j], lw=1.5, label=f"ATR{j + 1}")
+    theta = np.linspace(0.0, 2.0 * np.pi, 200)
+    snaps = np.unique(np.linspace(0, x.shape[0] - 1, n_snapshots).astype(int))
+    for n, k in enumerate(snaps):
+        for radius in (result.distance - result.delta, result.distance + result.delta):
+            ax.plot(x[k, 0] + radius * np.cos(theta), x[k, 1] + radius * np.sin(theta), "k-", lw=0.6,
+                    label="allowed distance l ± δ" if n == 0 and radius > result.distance else None)
+        for j in (0, 1):
+            ax.plot(*_triangle(x[k, 3 * j : 3 * j + 3], 0.06), color=_ROBOT_COLOURS[j], lw=1.0)
+            r = min(k, traj.n_steps - 1)
+            ax.plot(traj.X[r, j], traj.Y[r, j], "o", color="tab:green", ms=3,
+                    label="trajectory point" if n == 0 and j == 0 else None)
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.set_xlabel("X [m]")
+    ax.set_ylabel("Y [m]")
+    ax.set_title(f"{traj.name}: {result.controller}, {'noise' if result.noise else 'no noise'}, seed {result.seed}")
+    ax.grid(True, lw=0.3)
+    ax.legend(loc="best", fontsize=8)
+    return _save(fig, path)
+
+
+def _triangle(pose: np.ndarray, size: float) -> tuple[np.ndarray, np.ndarray]:
+    """A closed triangle pointing along the robot's heading."""
+    X, Y, phi = pose
+    pts = np.array([[size, 0.0], [-0.5 * size, 0.4 * size], [-0.5 * size, -0.4 * size], [size, 0.0]])
+    c, s = np.cos(phi), np.sin(phi)
+    return X + c * pts[:, 0] - s * pts[:, 1], Y + s * pts[:, 0] + c * pts[:, 1]
+
+
+def plot_errors(result: RunResult, out_dir: Path) -> list[Path]:
+    """The four error-versus-time plots: trajectory point, distance, path angle, path."""
+    e = result.errors
+    t = np.arange(result.states.shape[0]) * result.ts
+    written = []
+    specs = [
+        ("error_trajectory.png", "position error w.r.t. trajectory point [m]", e["traj"], None),
+        ("error_distance.png", "error in relative distance |d - l| [m]", e["distance"][:, None], result.delta),
+        ("error_angle.png", "angle error w.r.t. reference path angle [rad]", e["angle"], None),
+        ("error_path.png", "position error w.r.t. reference path [m]", e["path"], None),
+    ]
+    for name, label, data, limit in specs:
+        fig, ax = plt.subplots(figsize=(8, 3.5))
+        for j in range(data.shape[1]):
+            ax.plot(t, data[:, j], lw=0.8, color=_ROBOT_COLOURS[j], label=f"ATR{j + 1}" if data.shape[1] > 1 else "|d - l|")
+        if limit is not None:
+            ax.axhline(limit, color="red", ls="--", lw=0.8, label=f"δ = {limit} m")
+        ax.set_xlabel("time [s]")
+        ax.set_ylabel(label, fontsize=8)
+        ax.grid(True, lw=0.3)
+        ax.legend(fontsize=8)
+        written.append(_save(fig, out_dir / name))
+    return written
+
+
+def plot_solve_times(results: list[RunResult], path: Path) -> Path:
+    """Histogram of the solver's time per step, and the controller round trip, over all runs."""
+    solve = np.concatenate([r.solve_time_ms for r in results])
+    step = np.concatenate([r.step_time_ms for r in results])
+    fig, ax = plt.subplots(figsize=(7, 4))
+    finite = solve[np.isfinite(solve)]
+    hi = max(np.percentile(step, 99.5), np.percentile(finite, 99.5) if finite.size else 0.0)
+    bins = np.linspace(0.0, hi * 1.05 if hi > 0 else 1.0, 60)
+    if finite.size:
+        ax.hist(finite, bins=bins, alpha=0.7, label="solver time")
+    ax.hist(step, bins=bins, alpha=0.5, label="controller call (round trip)")
+    ax.set_xlabel("time per step [ms]")
+    ax.set_ylabel("steps")
+    ax.set_title(f"{results[0].controller}: {step.size} steps, max round trip {step.max():.3g} ms")
+    ax.grid(True, lw=0.3)
+    ax.legend(fontsize=8)
+    return _save(fig, path)
+
+
+def write_plots(results: list[RunResult], out_dir: Path) -> list[Path]:
+    """All PNGs of a batch (paths and errors of the first run, times of all runs) into `out_dir`."""
+    out_dir.mkdir(parents=True, exist_ok=True)
+    first = results[0]
+    files = [plot_paths(first, out_dir / "paths.png")]
+    files += plot_errors(first, out_dir)
+    files.append(plot_solve_times(results, out_dir / "solve_time_hist.png"))
+    return files
+
+
+def _save(fig: plt.Figure, path: Path) -> Path:
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
