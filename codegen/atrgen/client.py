@@ -504,7 +504,7 @@ class SolverServer:
             try:
                 if request_one_shot(self.host, self.port, {"Ping": 1}, timeout=1.0) == {"Pong": 1}:
                     return
-            except (AtrgenError, SolverError):
+            except AtrgenError:
                 pass
             if time.monotonic() > deadline:
                 raise self._died(f"did not answer Ping within {self.startup_timeout} s")
@@ -518,9 +518,11 @@ class SolverServer:
         if process.poll() is None and self._listening:
             try:
                 request_one_shot(self.host, self.port, {"Kill": 1}, timeout=1.0)
-            except (AtrgenError, SolverError):
+            except AtrgenError:
                 pass
-        for escalate in (None, process.terminate, process.kill):
+        # Without a Kill sent there is nothing to wait for: go straight to SIGTERM.
+        steps = (None, process.terminate, process.kill) if self._listening else (process.terminate, process.kill)
+        for escalate in steps:
             if escalate is not None and process.poll() is None:
                 escalate()
             try:

@@ -1,0 +1,298 @@
+"""Unit tests of atrgen.client that need no cargo: input validation, framing against a scripted fake
+server, the launcher's error paths, and the server template's Jinja hygiene."""
+
+from __future__ import annotations
+
+import json
+import socket
+import stat
+import sys
+import threading
+from pathlib import Path
+from typing import Callable, Iterator
+
+import jinja2
+import numpy as np
+import pytest
+
+from atrgen.client import (
+    SolverClient,
+    SolverServer,
+    find_server_binary,
+    parse_listening_line,
+    request_one_shot,
+    run_request,
+    solve_one_shot,
+)
+from atrgen.errors import AtrgenError, ConfigError, SolverError
+
+REPO = Path(__file__).resolve().parents[1]
+
+REPLY = {
+    "exit_status": "Converged",
+    "num_outer_iterations": 2,
+    "num_inner_iterations": 17,
+    "last_problem_norm_fpr": 1.5e-6,
+    "delta_y_norm_over_c": 0.0,
+    "f2_norm": 3.0e-5,
+    "solve_time_ms": 0.042,
+    "penalty": 150.0,
+    "solution": [0.1, -0.2, 0.30000000000000004],
+    "lagrange_multipliers": [],
+    "cost": 1.25,
+}
+
+
+# -- request building ------------------------------------------------------------------------------
+def test_run_request_carries_exact_floats_and_only_given_fields() -> None:
+    p = np.array([0.1, 1 / 3, -2.5e-300, 7.0])
+    request = run_request(p)
+    assert list(request) == ["Run"] and list(request["Run"]) == ["parameter"]
+    decoded = json.loads(json.dumps(request))["Run"]["parameter"]
+    assert np.array_equal(np.array(decoded), p)  # repr round-trips every double exactly
+    full = run_request([1, 2], initial_guess=[0.5], initial_y=(1.0,), initial_penalty=15)
+    assert full["Run"] == {
+        "parameter": [1.0, 2.0],
+        "initial_guess": [0.5],
+        "initial_lagrange_multipliers": [1.0],
+        "initial_penalty": 15.0,
+    }
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "message"),
+    [
+        ({"parameter": [1.0, float("nan")]}, "parameter[1] = nan: expected a finite number"),
+        ({"parameter": [float("inf")]}, "parameter[0] = inf: expected a finite number"),
+        ({"parameter": [[1.0, 2.0]]}, "parameter has shape (1, 2): expected a 1-D sequence"),
+        ({"parameter": 3.0}, "parameter has shape (): expected a 1-D sequence"),
+        ({"parameter": ["a"]}, "parameter = ['a']: expected a 1-D sequence of numbers"),
+        ({"parameter": [1.0], "initial_guess": [-np.inf]}, "initial_guess[0] = -inf"),
+        ({"parameter": [1.0], "initial_y": [[1.0]]}, "initial_y has shape (1, 1)"),
+        ({"parameter": [1.0], "initial_penalty": 0.0}, "initial_penalty = 0.0: expected a positive finite number"),
+        ({"parameter": [1.0], "initial_penalty": float("nan")}, "initial_penalty = nan"),
+        ({"parameter": [1.0], "initial_penalty": "x"}, "initial_penalty = 'x'"),
+    ],
+)
+def test_run_request_rejects_bad_input_naming_the_field(kwargs: dict, message: str) -> None:
+    with pytest.raises(ConfigError) as err:
+        run_request(**kwargs)
+    assert message in str(err.value)
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "message"),
+    [
+        ({"port": 0}, "port = 0: expected an integer in 1..65535"),
+        ({"port": 70000}, "port = 70000"),
+        ({"port": True}, "port = True"),
+        ({"host": ""}, "host = ''"),
+        ({"timeout": 0}, "timeout = 0: expected a positive number"),
+    ],
+)
+def test_client_rejects_bad_endpoints(kwargs: dict, message: str) -> None:
+    with pytest.raises(ConfigError) as err:
+        SolverClient(**{"host": "127.0.0.1", "port": 8333, "timeout": 1.0, **kwargs})
+    assert message in str(err.value)
+
+
+def test_parse_listening_line() -> None:
+    assert parse_listening_line("listening on 127.0.0.1:8333\n") == ("127.0.0.1", 8333)
+    assert parse_listening_line("listening on [::1]:40000") == ("::1", 40000)
+    for bad in ["Listening on 127.0.0.1:1", "listening on 127.0.0.1", "listening on host:port"]:
+        with pytest.raises(AtrgenError):
+            parse_listening_line(bad)
+
+
+# -- framing against a scripted fake server ----------------------------------------------------------
+@pytest.fixture
+def fake_server() -> Iterator[Callable[[Callable[[socket.socket], None]], int]]:
+    """Starts a one-connection server running `script(conn)` and returns its port."""
+    listeners: list[socket.socket] = []
+    threads: list[threading.Thread] = []
+
+    def start(script: Callable[[socket.socket], None]) -> int:
+        listener = socket.create_server(("127.0.0.1", 0))
+        listeners.append(listener)
+
+        def run() -> None:
+            conn, _ = listener.accept()
+            with conn:
+                script(conn)
+
+        thread = threading.Thread(target=run, daemon=True)
+        thread.start()
+        threads.append(thread)
+        return listener.getsockname()[1]
+
+    yield start
+    for thread in threads:
+        thread.join(timeout=5)
+    for listener in listeners:
+        listener.close()
+
+
+def _read_line(conn: socket.socket) -> bytes:
+    data = b""
+    while not data.endswith(b"\n"):
+        chunk = conn.recv(1)
+        if not chunk:
+            break
+        data += chunk
+    return data
+
+
+def test_client_line_mode_framing(fake_server) -> None:
+    seen: list[bytes] = []
+
+    def script(conn: socket.socket) -> None:
+        seen.append(_read_line(conn))
+        conn.sendall(b'{"Pong":1}\n')
+        seen.append(_read_line(conn))
+        # A reply split in two segments, followed at once by the next reply.
+        text = json.dumps(REPLY).encode()
+        conn.sendall(text[:10])
+        conn.sendall(text[10:] + b"\n" + b'{"type":"Error","code":3003,"message":"wrong length of parameter: provided 1, expected 3"}\n')
+        seen.append(_read_line(conn))
+
+    port = fake_server(script)
+    with SolverClient("127.0.0.1", port, timeout=5.0) as client:
+        assert client.ping()
+        result = client.solve([1.0, 2.0, 3.0])
+        with pytest.raises(SolverError) as err:
+            client.solve([1.0])
+    assert seen[0] == b'{"Ping":1}\n'
+    assert json.loads(seen[1]) == {"Run": {"parameter": [1.0, 2.0, 3.0]}}
+    assert err.value.code == 3003
+    assert err.value.message == "wrong length of parameter: provided 1, expected 3"
+    assert result.exit_status == "Converged" and result.num_inner_iterations == 17
+    assert result.solution.tolist() == REPLY["solution"] and result.lagrange_multipliers.shape == (0,)
+    assert result.penalty == 150.0 and result.round_trip_ms > 0
+    with pytest.raises(ValueError):
+        result.solution[0] = 1.0  # results are read-only
+
+
+def test_client_reports_a_closed_connection_and_a_missing_field(fake_server) -> None:
+    def script(conn: socket.socket) -> None:
+        _read_line(conn)
+        conn.sendall(json.dumps({k: v for k, v in REPLY.items() if k != "cost"}).encode() + b"\n")
+        _read_line(conn)
+
+    port = fake_server(script)
+    with SolverClient("127.0.0.1", port, timeout=5.0) as client:
+        with pytest.raises(AtrgenError, match=r"missing fields \['cost'\]"):
+            client.solve([1.0])
+        with pytest.raises(AtrgenError, match="closed the connection"):
+            client.solve([1.0])
+
+
+def test_client_surfaces_the_last_error_before_a_close(fake_server) -> None:
+    def script(conn: socket.socket) -> None:
+        _read_line(conn)
+        conn.sendall(b'{"type":"Error","code":1000,"message":"request too large: 9 bytes, the limit is 8 bytes"}')
+
+    port = fake_server(script)
+    with SolverClient("127.0.0.1", port, timeout=5.0) as client:
+        with pytest.raises(SolverError) as err:
+            client.solve([1.0])
+    assert err.value.code == 1000 and "request too large" in err.value.message
+
+
+def test_client_times_out_and_drops_the_connection(fake_server) -> None:
+    release = threading.Event()
+
+    def script(conn: socket.socket) -> None:
+        _read_line(conn)
+        release.wait(5)
+
+    port = fake_server(script)
+    client = SolverClient("127.0.0.1", port, timeout=0.2)
+    with pytest.raises(AtrgenError, match="no reply within 0.2 s"):
+        client.ping()
+    release.set()
+    with pytest.raises(AtrgenError, match="is closed"):
+        client.ping()
+
+
+def test_one_shot_form_half_closes_and_reads_to_the_end(fake_server) -> None:
+    seen: list[bytes] = []
+
+    def script(conn: socket.socket) -> None:
+        data = b""
+        while chunk := conn.recv(4096):
+            data += chunk
+        seen.append(data)
+        conn.sendall(json.dumps(REPLY).encode())
+
+    port = fake_server(script)
+    result = solve_one_shot("127.0.0.1", port, [1.0, 2.0], initial_penalty=10.0)
+    assert json.loads(seen[0]) == {"Run": {"parameter": [1.0, 2.0], "initial_penalty": 10.0}}
+    assert not seen[0].endswith(b"\n")  # the OpEn form: no newline, end of stream instead
+    assert result.cost == 1.25
+
+
+def test_connection_refused_is_a_clear_error() -> None:
+    with socket.create_server(("127.0.0.1", 0)) as probe:
+        port = probe.getsockname()[1]
+    with pytest.raises(AtrgenError, match=f"cannot connect to the solver server at 127.0.0.1:{port}"):
+        request_one_shot("127.0.0.1", port, {"Ping": 1}, timeout=1.0)
+
+
+# -- launcher ----------------------------------------------------------------------------------------
+def _script(path: Path, body: str) -> Path:
+    path.write_text(f"#!{sys.executable}\n{body}")
+    path.chmod(path.stat().st_mode | stat.S_IXUSR)
+    return path
+
+
+def test_find_server_binary(tmp_path: Path) -> None:
+    with pytest.raises(ConfigError, match="does not exist"):
+        find_server_binary(tmp_path / "nope")
+    with pytest.raises(ConfigError, match="no built server in .*run `atrgen build` first"):
+        find_server_binary(tmp_path)
+    (tmp_path / "bin").mkdir()
+    binary = _script(tmp_path / "bin" / "demo-server", "")
+    assert find_server_binary(tmp_path) == binary
+    assert find_server_binary(binary) == binary
+    (tmp_path / "atrgen.json").write_text(json.dumps({"name": "demo"}))
+    _script(tmp_path / "bin" / "other-server", "")
+    assert find_server_binary(tmp_path) == binary
+    plain = tmp_path / "plain"
+    plain.write_text("")
+    with pytest.raises(ConfigError, match="not executable"):
+        find_server_binary(plain)
+
+
+def test_server_that_dies_at_startup_reports_its_stderr(tmp_path: Path) -> None:
+    binary = _script(tmp_path / "dies-server", "import sys\nsys.stderr.write('cannot listen on 127.0.0.1:1: denied\\n')\nsys.exit(1)\n")
+    with pytest.raises(AtrgenError) as err:
+        SolverServer(binary, startup_timeout=5.0).start()
+    assert "exited before listening (exit code 1)" in str(err.value)
+    assert "cannot listen on 127.0.0.1:1: denied" in str(err.value)
+
+
+def test_server_with_a_bad_first_line_is_stopped(tmp_path: Path) -> None:
+    binary = _script(tmp_path / "odd-server", "import time\nprint('hello', flush=True)\ntime.sleep(30)\n")
+    server = SolverServer(binary, startup_timeout=5.0)
+    with pytest.raises(AtrgenError, match="to start with 'listening on '"):
+        server.start()
+    assert server.returncode is not None  # terminated, not left running
+
+
+def test_launcher_validates_its_arguments(tmp_path: Path) -> None:
+    binary = _script(tmp_path / "x-server", "")
+    with pytest.raises(ConfigError, match="port = -1"):
+        SolverServer(binary, port=-1)
+    with pytest.raises(ConfigError, match="log_level = 'loud'"):
+        SolverServer(binary, log_level="loud")
+
+
+# -- the server template -------------------------------------------------------------------------------
+def test_server_template_renders_only_its_header() -> None:
+    source = (REPO / "templates" / "crate" / "src" / "server.rs.jinja").read_text(encoding="utf-8")
+    env = jinja2.Environment(undefined=jinja2.StrictUndefined, keep_trailing_newline=True, autoescape=False)
+    rendered = env.from_string(source).render(version="9.9.9")
+    first, _, rest = rendered.partition("\n")
+    assert first == "// generated by atrgen 9.9.9 — do not edit"
+    assert rest == source.partition("\n")[2]  # the Rust body is static
+    assert "unwrap()" not in rest.split("#[cfg(test)]")[0]
