@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import contextlib
 import re
+import sys
 from pathlib import Path
 from typing import Any, Iterator
 
@@ -103,7 +104,7 @@ def sim_command(ctx: click.Context, case: str, controllers: tuple[str, ...], ser
                 controller = IpoptController(cfg)
             label = f"case {case_number}" if case_number else traj.name
             with click.progressbar(length=runs * traj.n_steps, label=f"{label}, {name}, {runs} run(s)",
-                                   file=click.get_text_stream("stderr"), show_eta=True) as bar:
+                                   file=sys.stderr, show_eta=True) as bar:
                 seen = {"in_run": 0}  # steps of the current run already on the bar
 
                 def on_step(k: int) -> None:
