@@ -254,7 +254,11 @@ impl<P: ProblemFunctions> Optimizer<P> {
             }
             prev_f2 = f2_norm;
             prev_dy = dy_norm;
-            tolerance = (tolerance * s.tolerance_update_factor).max(s.tolerance);
+            // Snap to the final tolerance when within rounding of it (1e-4 · 0.1⁴ ≠ 1e-8).
+            tolerance *= s.tolerance_update_factor;
+            if tolerance <= s.tolerance * (1.0 + 1e-9) {
+                tolerance = s.tolerance;
+            }
         }
         u.copy_from_slice(&panoc.u);
         status.solve_time = start.elapsed();

@@ -1,0 +1,85 @@
+//! Problems given as plain functions, for the integration tests.
+#![allow(dead_code)]
+
+use atrgen_runtime::{Dimensions, ProblemFunctions, SolverError};
+
+/// f and grad = ∇f + J1ᵀ w1 + J2ᵀ w2, as in `ProblemFunctions::cost_gradient`.
+pub type CostFn = fn(&[f64], &[f64], &[f64], &[f64], &mut [f64]) -> f64;
+/// Writes F1 and F2.
+pub type ConstraintsFn = fn(&[f64], &[f64], &mut [f64], &mut [f64]);
+
+pub struct Fns {
+    pub dims: Dimensions,
+    pub cost: CostFn,
+    pub constraints: ConstraintsFn,
+    pub evaluations: usize,
+}
+
+impl Fns {
+    pub fn new(
+        n_u: usize,
+        n_p: usize,
+        n_f1: usize,
+        n_f2: usize,
+        cost: CostFn,
+        constraints: ConstraintsFn,
+    ) -> Self {
+        Fns {
+            dims: Dimensions {
+                n_u,
+                n_p,
+                n_f1,
+                n_f2,
+            },
+            cost,
+            constraints,
+            evaluations: 0,
+        }
+    }
+    pub fn unconstrained(n_u: usize, n_p: usize, cost: CostFn) -> Self {
+        Fns::new(n_u, n_p, 0, 0, cost, |_, _, _, _| {})
+    }
+}
+
+impl ProblemFunctions for Fns {
+    fn dimensions(&self) -> Dimensions {
+        self.dims
+    }
+    fn constraints(
+        &mut self,
+        u: &[f64],
+        p: &[f64],
+        f1: &mut [f64],
+        f2: &mut [f64],
+    ) -> Result<(), SolverError> {
+        (self.constraints)(u, p, f1, f2);
+        Ok(())
+    }
+    fn cost_gradient(
+        &mut self,
+        u: &[f64],
+        p: &[f64],
+        w1: &[f64],
+        w2: &[f64],
+        grad: &mut [f64],
+    ) -> Result<f64, SolverError> {
+        self.evaluations += 1;
+        Ok((self.cost)(u, p, w1, w2, grad))
+    }
+}
+
+/// Rosenbrock (a - x)² + b (y - x²)² with p = [a, b].
+pub fn rosenbrock(u: &[f64], p: &[f64], _: &[f64], _: &[f64], g: &mut [f64]) -> f64 {
+    let (a, b) = (p[0], p[1]);
+    let (x, y) = (u[0], u[1]);
+    g[0] = -2.0 * (a - x) - 4.0 * b * x * (y - x * x);
+    g[1] = 2.0 * b * (y - x * x);
+    (a - x).powi(2) + b * (y - x * x).powi(2)
+}
+
+pub fn max_abs_diff(a: &[f64], b: &[f64]) -> f64 {
+    a.iter()
+        .zip(b)
+        .map(|(x, y)| (x - y).abs())
+        .fold(0.0, f64::max)
+}
