@@ -152,6 +152,28 @@ from atrgen.sim.command import sim_command  # noqa: E402 - registered after the 
 atrgen.add_command(sim_command)
 
 
+@atrgen.command("bench")
+@click.option("--out", "out_dir", type=click.Path(file_okay=False, path_type=Path), default=Path("out/bench"),
+              show_default=True, help="Directory for bench.json, bench.md, bench_times.png and the workload.")
+@click.option("--quick", is_flag=True, help="Every 10th problem of the workload, no cold-cache build timing.")
+@click.option("--no-open", is_flag=True, help="Leave Optimization Engine out (it needs opengen and a cargo build).")
+def bench_command(out_dir: Path, quick: bool, no_open: bool) -> None:
+    """Benchmark the generated two-robot solver against IPOPT, sqpmethod, alpaqa and Optimization Engine.
+
+    Every solver replays the same recorded workload (the case-2 closed loop with noise), warm- and
+    cold-started; the table gives median / p90 / p99 / max solve times, the ratio to atrgen and the
+    accuracy against IPOPT on each instance.
+
+    \b
+    Examples:
+      atrgen bench --quick
+      atrgen bench --out out/bench
+    """
+    from atrgen.bench.harness import run_bench
+
+    run_bench(out_dir, quick=quick, include_open=not no_open, log=click.echo)
+
+
 def main() -> None:
     """Entry point of the `atrgen` console script."""
     atrgen(prog_name="atrgen")

@@ -1,0 +1,1 @@
+"""Benchmarks of the generated two-robot solver against its peers (IPOPT, sqpmethod, alpaqa, OpEn)."""

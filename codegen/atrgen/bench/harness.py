@@ -1,0 +1,446 @@
+"""`atrgen bench`: replay one recorded workload through atrgen and its peers, side by side.
+
+Runs (each a sequence of solves of the same problems, in the closed loop's order):
+
+* atrgen in-process, warm and cold: the generated crate's `NAME-bench` binary;
+* atrgen over TCP from Python: a persistent line-mode connection (`atrgen.client.SolverClient`, the server
+  warm-starts within the connection) and the one-shot form (`solve_one_shot`, a new connection per solve,
+  the previous solution sent as `initial_guess`);
+* CasADi `ipopt`, `sqpmethod` (qrqp) and `alpaqa` through `nlpsol`, warm (previous solution) and cold;
+* Optimization Engine: in-process (a Rust program linking its generated crate), warm and cold, and its TCP
+  server in the one-shot form (the only one it speaks), when `opengen` is installed.
+
+The accuracy reference is IPOPT warm-started on the same instance (hard distance band); every solution
+is judged by the same CasADi function: its cost and its predicted distances d_1..d_N.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import platform
+import shutil
+import subprocess
+import tempfile
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from atrgen.bench import casadi_peers, opengen_peer, stats
+from atrgen.bench.formulation import BenchProblem, bench_problem
+from atrgen.bench.records import Results, read_results, write_workload
+from atrgen.bench.workload import load_or_record, subset
+from atrgen.errors import BuildError, ConfigError
+
+Log = Callable[[str], None]
+
+#: `--quick` replays every QUICK_EVERY-th problem of the workload.
+QUICK_EVERY = 10
+#: A solve is "within tolerance" of IPOPT when its cost is within this relative gap (or cheaper) ...
+COST_TOLERANCE = 1e-3
+#: ... and every predicted |d - l| <= delta + this [m]. The penalty method stops at ||F2|| <= 1e-4 (in m^2),
+#: i.e. d up to ~1e-4 m beyond the band: that is the solver's stated constraint tolerance.
+DISTANCE_TOLERANCE = 1e-4
+CRATE_NAME = "atr_formation"
+
+
+@dataclass
+class Run:
+    """One replay of the workload by one solver through one channel."""
+
+    name: str
+    solver: str
+    channel: str  # in-process | tcp-persistent | tcp-one-shot | casadi-nlpsol
+    start: str  # warm | cold
+    results: Results
+    baseline: str  # the atrgen run this one is compared with
+    note: str = ""
+
+
+# -- atrgen -------------------------------------------------------------------------------------------
+
+
+def _target_dir() -> Path:
+    return Path(os.environ.get("CARGO_TARGET_DIR") or Path.cwd() / "target").resolve()
+
+
+def build_atrgen(crate_dir: Path, log: Log, target_dir: Path | None = None) -> dict[str, Any]:
+    """`atrgen build` of the two-ATR crate into `crate_dir` (hash-skipped when unchanged) + its bench binary."""
+    from atrgen.build import build_crate
+    from atrgen.formation import FormationConfig, formation_problem
+    from atrgen.settings import BuildSettings
+
+    cfg = FormationConfig()
+    env_before = os.environ.get("CARGO_TARGET_DIR")
+    if target_dir is not None:
+        os.environ["CARGO_TARGET_DIR"] = str(target_dir)
+    try:
+        t0 = time.perf_counter()
+        result = build_crate(
+            formation_problem(cfg),
+            BuildSettings(name=CRATE_NAME, out_dir=crate_dir),
+            cfg.solver,
+            description="Two-ATR constant-distance NMPC (thesis approach C)",
+            extra_manifest={"formation": {k: v for k, v in cfg.to_dict().items() if k != "solver"}},
+            echo=lambda line: None,
+        )
+        build_s = time.perf_counter() - t0
+        bench_bin = _bench_binary(crate_dir)
+    finally:
+        if target_dir is not None:
+            if env_before is None:
+                os.environ.pop("CARGO_TARGET_DIR", None)
+            else:
+                os.environ["CARGO_TARGET_DIR"] = env_before
+    return {"server_binary": result.binary, "bench_binary": bench_bin, "build_s": build_s, "skipped": result.skipped}
+
+
+def _bench_binary(crate_dir: Path) -> Path:
+    """Path of `NAME-bench` (cargo already built it with `--bins`; this call is a no-op build)."""
+    cmd = [
+        "cargo", "build", "--release", "--quiet", "--manifest-path", str(Path(crate_dir).resolve() / "Cargo.toml"),
+        "--bin", f"{CRATE_NAME}-bench", "--message-format=json",
+    ]
+    proc = subprocess.run(cmd, capture_output=True, text=True)
+    if proc.returncode != 0:
+        raise BuildError(f"cargo could not build {CRATE_NAME}-bench", cmd, proc.stderr[-3000:])
+    for line in proc.stdout.splitlines():
+        try:
+            msg = json.loads(line)
+        except ValueError:
+            continue
+        if msg.get("reason") == "compiler-artifact" and msg.get("executable"):
+            return Path(msg["executable"])
+    raise BuildError(f"cargo built no {CRATE_NAME}-bench executable", cmd, proc.stderr[-3000:])
+
+
+def replay_binary(binary: Path, workload: Path, mode: str, work_dir: Path) -> tuple[Results, dict[str, Any]]:
+    """Run a Rust bench program (atrgen's or OpEn's) over the workload file; returns its records and summary."""
+    out = work_dir / f"{binary.name}-{mode}.res"
+    args = [str(binary), str(workload), str(out), "--mode", mode]
+    proc = subprocess.run(args, capture_output=True, text=True)
+    if proc.returncode != 0:
+        raise BuildError(f"{binary.name} failed (exit code {proc.returncode})", args, proc.stderr[-3000:])
+    summary: dict[str, Any] = {}
+    for line in proc.stdout.splitlines():
+        if line.startswith("{"):
+            summary = json.loads(line)
+    return read_results(out), summary
+
+
+def _results_from_replies(replies: list[Any], wall: list[float], n_u: int) -> Results:
+    n = len(replies)
+    sols = np.zeros((n, n_u))
+    status, outer, inner, cost, own = [], np.zeros(n, int), np.zeros(n, int), np.zeros(n), np.zeros(n)
+    for k, r in enumerate(replies):
+        sols[k] = r.solution
+        status.append(r.exit_status)
+        outer[k] = r.num_outer_iterations
+        inner[k] = r.num_inner_iterations
+        cost[k] = r.cost
+        own[k] = r.solve_time_ms / 1e3
+    return Results(np.array(wall), own, status, outer, inner, cost, sols)
+
+
+def vm_status(pid: int) -> dict[str, int]:
+    """VmRSS and VmHWM (peak) of a process, in bytes, from /proc/PID/status."""
+    out = {}
+    try:
+        text = Path(f"/proc/{pid}/status").read_text()
+    except OSError:
+        return out
+    for line in text.splitlines():
+        key, _, value = line.partition(":")
+        if key in ("VmRSS", "VmHWM"):
+            out[key] = int(value.split()[0]) * 1024
+    return out
+
+
+def replay_tcp_persistent(server_binary: Path, params: np.ndarray, n_u: int) -> tuple[Results, dict[str, int]]:
+    """One persistent connection; the server warm-starts each Run from the previous one."""
+    from atrgen.client import SolverServer
+
+    replies, wall = [], []
+    with SolverServer(server_binary) as server:
+        with server.client(timeout=10.0) as client:
+            for p in params:
+                t0 = time.perf_counter()
+                replies.append(client.solve(p))
+                wall.append(time.perf_counter() - t0)
+            memory = vm_status(server.process.pid) if server.process is not None else {}
+    return _results_from_replies(replies, wall, n_u), memory
+
+
+def replay_tcp_one_shot(port: int, params: np.ndarray, n_u: int) -> Results:
+    """A new connection per solve (OpEn's form), the previous solution sent as `initial_guess`."""
+    from atrgen.client import solve_one_shot
+
+    replies, wall = [], []
+    guess = None
+    for p in params:
+        t0 = time.perf_counter()
+        r = solve_one_shot("127.0.0.1", port, p, initial_guess=guess, timeout=10.0)
+        wall.append(time.perf_counter() - t0)
+        replies.append(r)
+        guess = r.solution
+    return _results_from_replies(replies, wall, n_u)
+
+
+def measure_build_times(work: Path, cold: bool, log: Log) -> dict[str, Any]:
+    """`atrgen build` into a fresh crate dir: with the shared (warm) target dir, and (cold) with an empty one."""
+    out: dict[str, Any] = {}
+    with tempfile.TemporaryDirectory(prefix="atrgen-bench-build-", dir=work) as tmp:
+        tmp_path = Path(tmp)
+        log("timing `atrgen build` with a warm cargo cache ...")
+        warm = build_atrgen(tmp_path / "warm" / CRATE_NAME, log)
+        out["warm_s"] = warm["build_s"]
+        if cold:
+            log("timing `atrgen build` with an empty CARGO_TARGET_DIR (cold; compiles every dependency) ...")
+            res = build_atrgen(tmp_path / "cold" / CRATE_NAME, log, target_dir=tmp_path / "cold-target")
+            out["cold_s"] = res["build_s"]
+    return out
+
+
+# -- the whole benchmark ------------------------------------------------------------------------------
+
+
+def _evaluate(problem: BenchProblem, params: np.ndarray, solutions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    fn = problem.metrics_function().map(params.shape[0])
+    cost, dist = fn(solutions.T, params.T)
+    return np.asarray(cost).reshape(-1), np.asarray(dist).T
+
+
+def summarize(runs: list[Run], problem: BenchProblem, params: np.ndarray, reference: Results) -> dict[str, Any]:
+    """Per run: time and iteration statistics, exit statuses, accuracy against `reference`, ratio to its baseline."""
+    ref_cost, _ = _evaluate(problem, params, reference.solutions)
+    out: dict[str, Any] = {}
+    for run in runs:
+        res = run.results
+        cost, dist = _evaluate(problem, params, res.solutions)
+        statuses: dict[str, int] = {}
+        for s in res.exit_status:
+            statuses[s] = statuses.get(s, 0) + 1
+        out[run.name] = {
+            "solver": run.solver,
+            "channel": run.channel,
+            "start": run.start,
+            "baseline": run.baseline,
+            "note": run.note,
+            "wall": stats.time_summary(res.wall_s),
+            "solver_time": stats.time_summary(np.maximum(res.solver_s, 0.0)),
+            "iterations": stats.iteration_summary(res.inner_iterations),
+            "outer_iterations": stats.iteration_summary(res.outer_iterations),
+            "exit_status": statuses,
+            "accuracy": stats.accuracy_summary(
+                cost, ref_cost, dist, problem.length, problem.delta, COST_TOLERANCE, DISTANCE_TOLERANCE
+            ),
+        }
+    for name, s in out.items():
+        base = out.get(s["baseline"])
+        s["ratio_to_baseline_median"] = stats.ratio(s["wall"]["median_us"], base["wall"]["median_us"]) if base else None
+        s["ratio_to_baseline_p99"] = stats.ratio(s["wall"]["p99_us"], base["wall"]["p99_us"]) if base else None
+    return out
+
+
+def format_table(summary: dict[str, Any], skipped: dict[str, str]) -> str:
+    """The Markdown table of the runs (times in µs, ratio = run median / its atrgen baseline's median)."""
+    head = (
+        "| run | median µs | p90 µs | p99 µs | max µs | × atrgen (median) | iterations (median / max) "
+        "| max rel. cost gap | max dist. violation [mm] | within tol. | not converged |\n"
+        "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|\n"
+    )
+    rows = []
+    for name, s in summary.items():
+        w, a, it = s["wall"], s["accuracy"], s["iterations"]
+        ratio = s["ratio_to_baseline_median"]
+        ratio_txt = "—" if name == s["baseline"] else f"{ratio:.1f} (vs {s['baseline']})"
+        not_conv = sum(v for k, v in s["exit_status"].items() if k != "Converged")
+        rows.append(
+            f"| {name} | {w['median_us']:.1f} | {w['p90_us']:.1f} | {w['p99_us']:.1f} | {w['max_us']:.1f} "
+            f"| {ratio_txt} | {it['median']:.0f} / {it['max']:.0f} | {a['max_abs_rel_cost_gap']:.1e} "
+            f"| {1e3 * a['max_distance_violation_m']:+.4f} | {a['solves_within_tolerance']}/{a['solves']} | {not_conv} |"
+        )
+    for name, why in skipped.items():
+        rows.append(f"| {name} | skipped: {why} | | | | | | | | | |")
+    return head + "\n".join(rows) + "\n"
+
+
+def plot(summary_runs: list[Run], path: Path) -> None:
+    """Box plot of the per-solve wall times of every run (log scale)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(9, 0.45 * len(summary_runs) + 1.5))
+    data = [np.maximum(r.results.wall_s * 1e6, 1e-3) for r in summary_runs]
+    ax.boxplot(data, vert=False, whis=(1, 99), showfliers=True, flierprops={"markersize": 2})
+    ax.set_yticks(range(1, len(summary_runs) + 1), [r.name for r in summary_runs])
+    ax.set_xscale("log")
+    ax.set_xlabel("wall time per solve [µs] (box: quartiles, whiskers: p1-p99)")
+    ax.invert_yaxis()
+    ax.grid(True, axis="x", which="both", alpha=0.3)
+    ax.set_title("Two-ATR NMPC, recorded case-2 closed loop with noise")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def machine() -> dict[str, Any]:
+    """nproc, the CPU model and the versions that produced the figures."""
+    import casadi
+
+    info: dict[str, Any] = {"nproc": os.cpu_count(), "platform": platform.platform(), "python": platform.python_version()}
+    try:
+        info["lscpu"] = subprocess.run(["lscpu"], capture_output=True, text=True).stdout.splitlines()[:10]
+    except OSError:
+        info["lscpu"] = []
+    for line in info["lscpu"]:
+        if line.startswith("Model name:"):
+            info["cpu"] = line.split(":", 1)[1].strip()
+    info["casadi"] = casadi.__version__
+    try:
+        info["rustc"] = subprocess.run(["rustc", "--version"], capture_output=True, text=True).stdout.strip()
+    except OSError:
+        info["rustc"] = None
+    if opengen_peer.available():
+        from importlib.metadata import version
+
+        info["opengen"] = version("opengen")
+    return info
+
+
+def run_bench(
+    out_dir: Path,
+    quick: bool = False,
+    crate_dir: Path = Path("generated") / CRATE_NAME,
+    open_dir: Path = Path("generated") / "bench_open",
+    limit: int | None = None,
+    include_open: bool = True,
+    measure_builds: bool = True,
+    log: Log = print,
+) -> dict[str, Any]:
+    """Run every solver over the workload; writes DIR/bench.json, DIR/bench.md and DIR/bench_times.png.
+
+    `limit` keeps only the first `limit` problems (for tests); `quick` every 10th.
+    """
+    t_start = time.perf_counter()
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    work = out_dir / "work"
+    work.mkdir(exist_ok=True)
+
+    params_all, wl_meta = load_or_record(out_dir, log=log)
+    params = subset(params_all, QUICK_EVERY) if quick else params_all
+    if limit is not None:
+        if limit < 1:
+            raise ConfigError(f"limit: got {limit!r}, expected an integer >= 1")
+        params = params[:limit]
+    wl_path = work / "replayed.f64"
+    write_workload(wl_path, params)
+    n = params.shape[0]
+    log(f"workload: {n} problems ({'every %dth of ' % QUICK_EVERY if quick else ''}{params_all.shape[0]} recorded)")
+
+    problem = bench_problem()
+    runs: list[Run] = []
+    skipped: dict[str, str] = {}
+    extra: dict[str, Any] = {}
+
+    log("building the atrgen solver (`atrgen build`, skipped when up to date) ...")
+    built = build_atrgen(Path(crate_dir), log)
+    extra["atrgen_build"] = {"build_s": built["build_s"], "skipped": built["skipped"]}
+    for mode in ("warm", "cold"):
+        res, summ = replay_binary(built["bench_binary"], wl_path, mode, work)
+        runs.append(Run(f"atrgen in-process {mode}", "atrgen", "in-process", mode, res, f"atrgen in-process {mode}"))
+        extra.setdefault("cache_size_bytes", summ.get("cache_size_bytes"))
+        extra.setdefault("cache_size_floats", summ.get("cache_size_floats"))
+    log("atrgen over TCP ...")
+    res, memory = replay_tcp_persistent(built["server_binary"], params, problem.n_u)
+    runs.append(Run("atrgen TCP persistent", "atrgen", "tcp-persistent", "warm", res, "atrgen TCP persistent",
+                    "Python client, line mode; server-side warm start"))
+    extra["server_memory_bytes"] = memory
+    from atrgen.client import SolverServer
+
+    with SolverServer(built["server_binary"]) as server:
+        res = replay_tcp_one_shot(server.port, params, problem.n_u)
+    runs.append(Run("atrgen TCP one-shot", "atrgen", "tcp-one-shot", "warm", res, "atrgen TCP one-shot",
+                    "new connection per solve, previous solution as initial_guess"))
+
+    for peer in casadi_peers.PEERS:
+        for mode in ("warm", "cold"):
+            log(f"CasADi {peer.name} {mode} ...")
+            res = casadi_peers.replay(problem, peer, params, warm=(mode == "warm"))
+            runs.append(Run(f"casadi {peer.name} {mode}", peer.name, "casadi-nlpsol", mode, res,
+                            f"atrgen in-process {mode}"))
+
+    if not include_open:
+        skipped["OpEn"] = "disabled (--no-open)"
+    elif not opengen_peer.available():
+        skipped["OpEn"] = "opengen not installed (pip install 'atrgen[bench]')"
+    else:
+        log("building the Optimization Engine solver (opengen; skipped when up to date) ...")
+        from atrgen.formation import FormationConfig
+
+        ob = opengen_peer.build(problem, FormationConfig().solver.to_dict(), Path(open_dir), log)
+        extra["open_build"] = {"build_s": ob["build_s"], "cached": ob["cached"]}
+        for mode in ("warm", "cold"):
+            res, _ = replay_binary(ob["bench_binary"], wl_path, mode, work)
+            runs.append(Run(f"OpEn in-process {mode}", "OpEn", "in-process", mode, res, f"atrgen in-process {mode}",
+                            "warm: previous solution only (OpEn's server policy)"))
+        with opengen_peer.tcp_server(ob["tcp_binary"]) as (port, pid):
+            res = replay_tcp_one_shot(port, params, problem.n_u)
+            extra["open_server_memory_bytes"] = vm_status(pid)
+        runs.append(Run("OpEn TCP one-shot", "OpEn", "tcp-one-shot", "warm", res, "atrgen TCP one-shot",
+                        "its only form; previous solution as initial_guess"))
+
+    if measure_builds:
+        extra["build_times"] = measure_build_times(work, cold=not quick, log=log)
+
+    reference = next(r.results for r in runs if r.name == "casadi ipopt warm")
+    summary = summarize(runs, problem, params, reference)
+    table = format_table(summary, skipped)
+    plot(runs, out_dir / "bench_times.png")
+    doc = {
+        "command": "atrgen bench" + (" --quick" if quick else "") + f" --out {out_dir}",
+        "quick": quick,
+        "problems": n,
+        "workload": wl_meta,
+        "problem_source": problem.source,
+        "reference": "casadi ipopt warm (hard distance band, same instance)",
+        "cost_tolerance": COST_TOLERANCE,
+        "distance_tolerance_m": DISTANCE_TOLERANCE,
+        "machine": machine(),
+        "runs": summary,
+        "skipped": skipped,
+        **extra,
+        "total_s": time.perf_counter() - t_start,
+    }
+    (out_dir / "bench.json").write_text(json.dumps(doc, indent=2) + "\n")
+    (out_dir / "bench.md").write_text(table)
+    log(table)
+    log(_extras_text(doc))
+    shutil.rmtree(work, ignore_errors=True)
+    return doc
+
+
+def _extras_text(doc: dict[str, Any]) -> str:
+    lines = []
+    if doc.get("cache_size_bytes") is not None:
+        lines.append(f"solver cache: {doc['cache_size_bytes']} bytes ({doc['cache_size_floats']} f64)")
+    mem = doc.get("server_memory_bytes") or {}
+    if mem:
+        lines.append(f"atrgen server memory: VmRSS {mem.get('VmRSS', 0) / 2**20:.1f} MiB, peak {mem.get('VmHWM', 0) / 2**20:.1f} MiB")
+    mem = doc.get("open_server_memory_bytes") or {}
+    if mem:
+        lines.append(f"OpEn server memory: VmRSS {mem.get('VmRSS', 0) / 2**20:.1f} MiB, peak {mem.get('VmHWM', 0) / 2**20:.1f} MiB")
+    bt = doc.get("build_times") or {}
+    if "warm_s" in bt:
+        lines.append(f"atrgen build, warm cargo cache: {bt['warm_s']:.1f} s")
+    if "cold_s" in bt:
+        lines.append(f"atrgen build, empty CARGO_TARGET_DIR: {bt['cold_s']:.1f} s")
+    lines.append(f"bench.json, bench.md and bench_times.png written; total {doc['total_s']:.0f} s")
+    return "\n".join(lines)
