@@ -12,6 +12,7 @@ Common subexpressions are eliminated (`cse`), and the output is byte-for-byte de
 
 from __future__ import annotations
 
+import re
 import tempfile
 from dataclasses import dataclass
 from pathlib import Path
@@ -81,8 +82,19 @@ def build_functions(problem: Problem, name: str) -> tuple[ca.Function, ca.Functi
     return cost_grad, constraints
 
 
-def _work(fn: ca.Function) -> WorkSizes:
-    return WorkSizes(int(fn.sz_arg()), int(fn.sz_res()), int(fn.sz_iw()), int(fn.sz_w()))
+def _work(header: str, fn_name: str) -> WorkSizes:
+    """The buffer sizes the generated C code itself declares (`#define NAME_SZ_ARG 4` ...).
+
+    They can differ from the CasADi Function's own `sz_w()`: generated SX code keeps its
+    temporaries in local variables.
+    """
+    sizes = {}
+    for key in ("ARG", "RES", "IW", "W"):
+        m = re.search(rf"^#define {re.escape(fn_name)}_SZ_{key} (\d+)$", header, re.MULTILINE)
+        if m is None:
+            raise CodegenError(f"generated header lacks {fn_name}_SZ_{key}; unsupported CasADi version?")
+        sizes[key] = int(m.group(1))
+    return WorkSizes(sizes["ARG"], sizes["RES"], sizes["IW"], sizes["W"])
 
 
 def generate_c(problem: Problem, name: str) -> GeneratedC:
@@ -119,8 +131,8 @@ def generate_c(problem: Problem, name: str) -> GeneratedC:
         h_filename=h_name,
         c_source=_normalise(banner, c_src),
         header=_normalise(banner, h_src),
-        cost_grad_work=_work(cost_grad),
-        constraints_work=_work(constraints),
+        cost_grad_work=_work(h_src, cost_grad.name()),
+        constraints_work=_work(h_src, constraints.name()),
     )
 
 

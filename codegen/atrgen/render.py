@@ -156,19 +156,17 @@ def render_crate(
     for rel, data in runtime:
         files[f"runtime/{rel}"] = data
 
-    # The hash covers what the crate is made of: C code, settings, templates and runtime sources.
+    # The hash covers everything the crate is made of: the C code, the settings, the rendered templates
+    # and the runtime sources -- i.e. every generated file, so any change to the generator shows too.
     h = hashlib.sha256()
     settings_json = json.dumps(
         {"solver": solver.to_dict(), "name": build.name, "debug": build.debug, "target": build.target,
          "vendor": build.vendor, "extra": extra_manifest or {}},
         sort_keys=True,
     )
-    for label, data in (
-        [("c", gen.c_source.encode()), ("h", gen.header.encode()), ("settings", settings_json.encode())]
-        + [(f"template:{rel}", src.encode()) for rel, src in templates]
-        + [(f"runtime:{rel}", data) for rel, data in runtime]
-    ):
-        h.update(label.encode() + b"\0" + hashlib.sha256(data).digest())
+    h.update(b"settings\0" + hashlib.sha256(settings_json.encode()).digest())
+    for rel, data in sorted(files.items()):
+        h.update(rel.encode() + b"\0" + hashlib.sha256(data).digest())
     input_hash = h.hexdigest()
 
     manifest = {
