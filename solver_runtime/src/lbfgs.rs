@@ -100,29 +100,107 @@ impl Lbfgs {
     }
 
     /// Replaces `q` by H q, H the L-BFGS inverse-Hessian estimate (two-loop recursion).
+    ///
+    /// Each update of q is fused with the inner product the next step needs, so q is read
+    /// once per stored pair and loop.
     pub(crate) fn apply(&mut self, q: &mut [f64]) {
         let (n, m) = (self.n, self.memory);
+        if self.len == 0 {
+            q.iter_mut().for_each(|qj| *qj *= self.h0);
+            return;
+        }
+        let slot = |k: usize| (self.newest + m - k) % m;
+        // First loop, newest to oldest: α_i = ρ_i ⟨s_i, q⟩, q −= α_i y_i.
+        let mut sq = dot(&self.s[slot(0) * n..][..n], q);
         for k in 0..self.len {
-            let i = (self.newest + m - k) % m;
-            let (s, y) = (&self.s[i * n..(i + 1) * n], &self.y[i * n..(i + 1) * n]);
-            let a = self.rho[i] * dot(s, q);
+            let i = slot(k);
+            let a = self.rho[i] * sq;
             self.alpha[i] = a;
-            q.iter_mut().zip(y).for_each(|(qj, yj)| *qj -= a * yj);
+            let y = &self.y[i * n..][..n];
+            if k + 1 < self.len {
+                sq = axpy_dot(q, -a, y, &self.s[slot(k + 1) * n..][..n]);
+            } else {
+                q.iter_mut().zip(y).for_each(|(qj, yj)| *qj -= a * yj);
+            }
         }
         q.iter_mut().for_each(|qj| *qj *= self.h0);
+        // Second loop, oldest to newest: β = ρ_i ⟨y_i, q⟩, q += (α_i − β) s_i.
+        let mut yq = dot(&self.y[slot(self.len - 1) * n..][..n], q);
         for k in (0..self.len).rev() {
-            let i = (self.newest + m - k) % m;
-            let (s, y) = (&self.s[i * n..(i + 1) * n], &self.y[i * n..(i + 1) * n]);
-            let b = self.rho[i] * dot(y, q);
-            let c = self.alpha[i] - b;
-            q.iter_mut().zip(s).for_each(|(qj, sj)| *qj += c * sj);
+            let i = slot(k);
+            let c = self.alpha[i] - self.rho[i] * yq;
+            let s = &self.s[i * n..][..n];
+            if k > 0 {
+                yq = axpy_dot(q, c, s, &self.y[slot(k - 1) * n..][..n]);
+            } else {
+                q.iter_mut().zip(s).for_each(|(qj, sj)| *qj += c * sj);
+            }
         }
     }
 }
 
+/// q += a x, returning ⟨z, q⟩ of the updated q (eight partial sums, see [`dot`]).
+#[inline]
+fn axpy_dot(q: &mut [f64], a: f64, x: &[f64], z: &[f64]) -> f64 {
+    let n = q.len().min(x.len()).min(z.len());
+    let (q, x, z) = (&mut q[..n], &x[..n], &z[..n]);
+    let split = n - n % 8;
+    let (qh, qt) = q.split_at_mut(split);
+    let mut acc = [0.0f64; 8];
+    for ((qc, xc), zc) in qh
+        .chunks_exact_mut(8)
+        .zip(x.chunks_exact(8))
+        .zip(z.chunks_exact(8))
+    {
+        for k in 0..8 {
+            qc[k] += a * xc[k];
+            acc[k] += zc[k] * qc[k];
+        }
+    }
+    let mut tail = 0.0;
+    for ((qj, xj), zj) in qt.iter_mut().zip(&x[split..]).zip(&z[split..]) {
+        *qj += a * xj;
+        tail += zj * *qj;
+    }
+    ((acc[0] + acc[1]) + (acc[2] + acc[3])) + ((acc[4] + acc[5]) + (acc[6] + acc[7])) + tail
+}
+
+/// Whether every entry is finite, without an early exit so that it vectorises
+/// (x · 0 is NaN exactly for NaN and ±∞).
+#[inline]
+pub(crate) fn all_finite(v: &[f64]) -> bool {
+    let mut acc = [0.0f64; 8];
+    let chunks = v.chunks_exact(8);
+    let mut tail = 0.0;
+    for x in chunks.remainder() {
+        tail += x * 0.0;
+    }
+    for c in chunks {
+        for k in 0..8 {
+            acc[k] += c[k] * 0.0;
+        }
+    }
+    acc.iter().sum::<f64>() + tail == 0.0
+}
+
+/// ⟨a, b⟩ with eight partial sums: a single running sum would make every product wait for
+/// the previous addition, which dominated the two-loop recursion.
 #[inline]
 pub(crate) fn dot(a: &[f64], b: &[f64]) -> f64 {
-    a.iter().zip(b).map(|(x, y)| x * y).sum()
+    let n = a.len().min(b.len());
+    let (a, b) = (&a[..n], &b[..n]);
+    let (ca, cb) = (a.chunks_exact(8), b.chunks_exact(8));
+    let mut tail = 0.0;
+    for (x, y) in ca.remainder().iter().zip(cb.remainder()) {
+        tail += x * y;
+    }
+    let mut acc = [0.0f64; 8];
+    for (x, y) in ca.zip(cb) {
+        for k in 0..8 {
+            acc[k] += x[k] * y[k];
+        }
+    }
+    ((acc[0] + acc[1]) + (acc[2] + acc[3])) + ((acc[4] + acc[5]) + (acc[6] + acc[7])) + tail
 }
 
 #[cfg(test)]

@@ -2,7 +2,7 @@
 
 use super::cache::PanocCache;
 use crate::constraints::Constraint;
-use crate::lbfgs::dot;
+use crate::lbfgs::{all_finite, dot};
 use crate::SolverError;
 use std::time::Instant;
 
@@ -55,7 +55,7 @@ fn eval_checked<O: Oracle>(
     if !psi.is_finite() || !f.is_finite() {
         return Err(SolverError::NotFiniteComputation { what: "cost" });
     }
-    if !grad.iter().all(|g| g.is_finite()) {
+    if !all_finite(grad) {
         return Err(SolverError::NotFiniteComputation { what: "gradient" });
     }
     Ok((psi, f))
