@@ -81,9 +81,10 @@ def summarise(label: str, times_ms: NDArray[np.float64]) -> str:
 
 def _run(host: str, port: int, requests: int, warmup: int) -> list[str]:
     n_p = _probe_parameter_length(host, port)
-    if (n_p - NX) % (NX + NU) != 0:
-        raise ConfigError(f"the server expects {n_p} parameters, which is not a two-ATR problem (6 + 10 N)")
-    horizon = (n_p - NX) // (NX + NU)
+    # n_p = 6 (x0) + 6 (N + 1) (xref) + 4 N (uref) = 12 + 10 N
+    if n_p <= 2 * NX or (n_p - 2 * NX) % (NX + NU) != 0:
+        raise ConfigError(f"the server expects {n_p} parameters, which is not a two-ATR problem (12 + 10 N)")
+    horizon = (n_p - 2 * NX) // (NX + NU)
     params = formation_parameters(requests + warmup, horizon=horizon)
     lines = [f"server {host}:{port}, two-ATR problem with N = {horizon} ({n_p} parameters)"]
     with SolverClient(host, port, timeout=10.0) as client:
