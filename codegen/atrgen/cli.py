@@ -174,6 +174,42 @@ def bench_command(out_dir: Path, quick: bool, no_open: bool) -> None:
     run_bench(out_dir, quick=quick, include_open=not no_open, log=click.echo)
 
 
+@atrgen.command("serve")
+@click.argument("crate", required=False, type=click.Path(path_type=Path), default=Path("generated/atr_formation"))
+@click.option("--host", default="127.0.0.1", show_default=True, help="Address to bind.")
+@click.option("--port", type=click.IntRange(0, 65535), default=8333, show_default=True,
+              help="Port to bind; 0 picks a free one (the first stdout line says which).")
+@click.option("--log-level", type=click.Choice(["error", "warn", "info", "debug"]), default="info",
+              show_default=True, help="Verbosity of the server's stderr log.")
+@click.option("--max-request-bytes", type=click.IntRange(min=64), help="Largest request [default: 1048576].")
+def serve_command(crate: Path, host: str, port: int, log_level: str, max_request_bytes: int | None) -> None:
+    """Run a built solver server in the foreground until Kill, Ctrl-C or SIGTERM.
+
+    CRATE is a crate directory made by `atrgen build` (its bin/NAME-server is run) or a server
+    binary [default: generated/atr_formation]. The protocol is in docs/PROTOCOL.md.
+
+    \b
+    Examples:
+      atrgen serve
+      atrgen serve generated/atr_formation --port 0 --log-level debug
+    """
+    import os
+
+    from atrgen.client import find_server_binary
+
+    binary = find_server_binary(crate)
+    args = [str(binary), "--host", host, "--port", str(port), "--log-level", log_level]
+    if max_request_bytes is not None:
+        args += ["--max-request-bytes", str(max_request_bytes)]
+    sys.stdout.flush()
+    sys.stderr.flush()
+    try:
+        # Replace this process: signals reach the server directly and its exit code is ours.
+        os.execv(binary, args)
+    except OSError as err:
+        raise AtrgenError(f"cannot run the server {binary}: {err}") from None
+
+
 def main() -> None:
     """Entry point of the `atrgen` console script."""
     atrgen(prog_name="atrgen")
