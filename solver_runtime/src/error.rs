@@ -60,3 +60,43 @@ impl fmt::Display for SolverError {
 }
 
 impl std::error::Error for SolverError {}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn messages_name_what_value_and_expectation() {
+        let cases = [
+            (
+                SolverError::NotFiniteComputation { what: "gradient" },
+                "non-finite value (NaN or infinity) in the gradient",
+            ),
+            (
+                SolverError::ProjectionFailed { what: "U" },
+                "projection onto U produced a non-finite point",
+            ),
+            (
+                SolverError::DimensionMismatch {
+                    what: "parameter",
+                    expected: 112,
+                    got: 3,
+                },
+                "parameter: got length 3, expected 112",
+            ),
+            (
+                SolverError::InvalidSettings {
+                    field: "lbfgs_memory",
+                    value: 0.0,
+                    expected: "an integer in [1, 1000]",
+                },
+                "invalid lbfgs_memory: got 0, expected an integer in [1, 1000]",
+            ),
+        ];
+        for (e, msg) in cases {
+            assert_eq!(e.to_string(), msg);
+            let boxed: Box<dyn std::error::Error> = Box::new(e);
+            assert_eq!(boxed.to_string(), msg);
+        }
+    }
+}

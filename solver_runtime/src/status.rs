@@ -35,7 +35,8 @@ pub struct SolverStatus {
     pub num_inner_iterations: usize,
     /// Infinity norm of the fixed-point residual `(u - ū)/γ` at the returned point.
     pub last_problem_norm_fpr: f64,
-    /// `‖y⁺ - y‖₂ / c` of the last multiplier update (0 without F1).
+    /// `‖y⁺ - y‖₂ / c` of the last multiplier update, y⁺ taken before the projection onto Y,
+    /// i.e. `‖F1 − Π_C(F1 + y/c)‖₂` (0 without F1).
     pub delta_y_norm_over_c: f64,
     /// `‖F2(u, p)‖₂` at the returned point (0 without F2).
     pub f2_norm: f64,

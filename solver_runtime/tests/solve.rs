@@ -283,3 +283,46 @@ fn sphere_constrained_problems_reach_their_minimisers() {
     let expected: Vec<f64> = z.iter().map(|v| v / 0.3).collect();
     assert!(max_abs_diff(&u, &expected) < 1e-8, "{u:?}");
 }
+
+/// With Y too small to hold the optimal multiplier, y stays in Y (the outer loop then leans on
+/// the penalty, and u still approaches the projection as c grows).
+#[test]
+fn multipliers_are_kept_in_y() {
+    fn cost(u: &[f64], p: &[f64], w1: &[f64], _: &[f64], g: &mut [f64]) -> f64 {
+        let mut f = 0.0;
+        for i in 0..2 {
+            g[i] = u[i] - p[i] + w1[i];
+            f += 0.5 * (u[i] - p[i]).powi(2);
+        }
+        f
+    }
+    fn cons(u: &[f64], _: &[f64], f1: &mut [f64], _: &mut [f64]) {
+        f1.copy_from_slice(u);
+    }
+    let sets = AlmSets {
+        c: Box::new(Ball2::new(None, 1.0).unwrap()),
+        y: Box::new(BallInf::new(None, 0.25).unwrap()),
+    };
+    let settings = Settings {
+        max_outer_iterations: 30,
+        ..Settings::default()
+    };
+    let mut opt = Optimizer::new(
+        Fns::new(2, 2, 2, 0, cost, cons),
+        Box::new(NoConstraints::new()),
+        Some(sets),
+        settings,
+    )
+    .unwrap();
+    let mut u = [0.0; 2];
+    let z = [3.0, 4.0]; // y* = z − z/5 = (2.4, 3.2), outside Y
+    let st = opt.solve(&z, &mut u, Some(&[5.0, -5.0]), None).unwrap();
+    assert!(
+        opt.multipliers().iter().all(|y| y.abs() <= 0.25),
+        "{:?}",
+        opt.multipliers()
+    );
+    assert!(st.penalty > 100.0, "{st:?}");
+    // Minimiser of ½‖u − z‖² + c/2 dist²_ball(u + y/c): close to z/5 for large c.
+    assert!(max_abs_diff(&u, &[0.6, 0.8]) < 0.1, "{u:?}");
+}

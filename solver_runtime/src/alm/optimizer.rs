@@ -7,6 +7,10 @@ use crate::panoc::engine::{minimise, InnerStatus};
 use crate::{Dimensions, ExitStatus, ProblemFunctions, Settings, SolverError, SolverStatus};
 use std::time::Instant;
 
+/// The penalty stops growing here (a warm-start `c0` above it is kept): beyond it ψ is so
+/// ill-conditioned that larger values only risk overflow.
+const MAX_PENALTY: f64 = 1e12;
+
 /// The sets of the augmented Lagrangian constraints `F1(u, p) ∈ C`.
 pub struct AlmSets {
     /// C, convex, of dimension n_f1.
@@ -208,16 +212,19 @@ impl<P: ProblemFunctions> Optimizer<P> {
             // Constraint values at the inner solution; w1 becomes y + c(F1 − Π_C(F1 + y/c)).
             let (_, f2_sq) = cost.penalty_terms(&panoc.u)?;
             let f2_norm = f2_sq.sqrt();
+            // ‖Δy‖ is measured before Π_Y: ‖w1 − y‖/c = ‖F1 − Π_C(F1 + y/c)‖, the violation
+            // of F1 ∈ C and of complementarity. (After Π_Y it would vanish whenever Y clips y,
+            // and report convergence at an infeasible point.)
             let mut dy_sq = 0.0;
+            for (y, &w) in alm.y.iter().zip(alm.w1.iter()) {
+                dy_sq += (w - *y) * (w - *y);
+            }
             if let Some(set_y) = set_y {
                 set_y.project(&mut alm.w1);
                 if !alm.w1.iter().all(|v| v.is_finite()) {
                     return Err(SolverError::ProjectionFailed { what: "Y" });
                 }
-                for (y, &w) in alm.y.iter_mut().zip(alm.w1.iter()) {
-                    dy_sq += (w - *y) * (w - *y);
-                    *y = w;
-                }
+                alm.y.copy_from_slice(&alm.w1);
             }
             let dy_norm = dy_sq.sqrt();
 
@@ -250,7 +257,7 @@ impl<P: ProblemFunctions> Optimizer<P> {
             let f2_stalled = f2_norm > s.delta_tolerance && f2_norm > theta * prev_f2;
             let y_stalled = dy_norm / c > s.delta_tolerance && dy_norm > theta * prev_dy;
             if (f2_stalled || y_stalled) && outer + 1 < s.max_outer_iterations {
-                c *= s.penalty_update_factor;
+                c = (c * s.penalty_update_factor).min(MAX_PENALTY.max(c));
             }
             prev_f2 = f2_norm;
             prev_dy = dy_norm;
