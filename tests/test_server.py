@@ -496,3 +496,27 @@ def test_server_module_unit_tests_pass(crate: Path, require_cargo: str) -> None:
                           capture_output=True, text=True, timeout=590)
     assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
     assert "test result: ok" in done.stdout
+
+
+def test_atrgen_serve_runs_the_built_server_in_the_foreground(crate: Path) -> None:
+    import shutil
+    import sys
+
+    atrgen = shutil.which("atrgen", path=str(Path(sys.executable).parent))
+    assert atrgen is not None, "the atrgen console script is not installed next to this Python"
+    process = subprocess.Popen([atrgen, "serve", str(crate), "--port", "0", "--log-level", "error"],
+                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        assert process.stdout is not None
+        first = process.stdout.readline()
+        assert first.startswith("listening on 127.0.0.1:"), first
+        port = int(first.rsplit(":", 1)[1])
+        assert request_one_shot("127.0.0.1", port, {"Ping": 1}) == {"Pong": 1}
+        process.send_signal(signal.SIGTERM)
+        assert process.wait(timeout=10) == 0
+    finally:
+        if process.poll() is None:
+            process.kill()
+            process.wait()
+    done = subprocess.run([atrgen, "serve", str(crate / "missing")], capture_output=True, text=True, timeout=30)
+    assert done.returncode == 2 and "expected a built crate directory or a server binary" in done.stderr
