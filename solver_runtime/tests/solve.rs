@@ -326,3 +326,126 @@ fn multipliers_are_kept_in_y() {
     // Minimiser of ½‖u − z‖² + c/2 dist²_ball(u + y/c): close to z/5 for large c.
     assert!(max_abs_diff(&u, &[0.6, 0.8]) < 0.1, "{u:?}");
 }
+
+/// Random strictly convex QPs over random boxes, each built from a chosen KKT point with a
+/// random active set (as in the fixed QP test), solved from random starts.
+#[test]
+fn random_box_qps_match_their_kkt_points() {
+    struct Rng(u64);
+    impl Rng {
+        fn uniform(&mut self, lo: f64, hi: f64) -> f64 {
+            self.0 ^= self.0 << 13;
+            self.0 ^= self.0 >> 7;
+            self.0 ^= self.0 << 17;
+            lo + (hi - lo) * ((self.0 >> 11) as f64 / (1u64 << 53) as f64)
+        }
+    }
+    const N: usize = 8;
+    // p = [Q row-major (N²) | q (N)].
+    fn qp(u: &[f64], p: &[f64], _: &[f64], _: &[f64], g: &mut [f64]) -> f64 {
+        let mut f = 0.0;
+        for i in 0..N {
+            let qu: f64 = (0..N).map(|j| p[i * N + j] * u[j]).sum();
+            g[i] = qu + p[N * N + i];
+            f += 0.5 * u[i] * qu + p[N * N + i] * u[i];
+        }
+        f
+    }
+    let mut rng = Rng(0x1234_5678_9abc_def1);
+    for case in 0..20 {
+        // Q = MᵀM + 0.5 I.
+        let m: Vec<f64> = (0..N * N).map(|_| rng.uniform(-1.0, 1.0)).collect();
+        let mut p = vec![0.0; N * N + N];
+        for i in 0..N {
+            for j in 0..N {
+                p[i * N + j] = (0..N).map(|k| m[k * N + i] * m[k * N + j]).sum::<f64>()
+                    + if i == j { 0.5 } else { 0.0 };
+            }
+        }
+        let lo: Vec<f64> = (0..N).map(|_| rng.uniform(-2.0, -0.5)).collect();
+        let hi: Vec<f64> = (0..N).map(|_| rng.uniform(0.5, 2.0)).collect();
+        let mut u_star = vec![0.0; N];
+        let mut nu = [0.0; N];
+        for i in 0..N {
+            match (rng.uniform(0.0, 3.0)) as usize {
+                0 => {
+                    u_star[i] = lo[i];
+                    nu[i] = -rng.uniform(0.1, 2.0);
+                }
+                1 => {
+                    u_star[i] = hi[i];
+                    nu[i] = rng.uniform(0.1, 2.0);
+                }
+                _ => u_star[i] = rng.uniform(lo[i] + 0.1, hi[i] - 0.1),
+            }
+        }
+        for i in 0..N {
+            p[N * N + i] = -(0..N).map(|j| p[i * N + j] * u_star[j]).sum::<f64>() - nu[i];
+        }
+        let mut opt = Optimizer::new(
+            Fns::unconstrained(N, N * N + N, qp),
+            rect(&lo, &hi),
+            None,
+            tight(),
+        )
+        .unwrap();
+        let mut u: Vec<f64> = (0..N).map(|_| rng.uniform(-3.0, 3.0)).collect();
+        let st = opt.solve(&p, &mut u, None, None).unwrap();
+        assert_eq!(st.exit_status, ExitStatus::Converged, "case {case}: {st:?}");
+        // Smallest eigenvalue of Q ≥ 0.5 and AKKT ≤ 1e-9: |u − u*| ≤ 2e-9 up to rounding.
+        assert!(
+            max_abs_diff(&u, &u_star) < 1e-7,
+            "case {case}: {u:?} vs {u_star:?}"
+        );
+    }
+}
+
+/// Nonconvex: min ½ uᵀAu on the unit sphere is attained at an eigenvector of the smallest
+/// eigenvalue, with value λ_min/2. A = R diag(λ) Rᵀ with R a rotation in the (0,1) and (2,3)
+/// planes, so the eigenvectors are known.
+#[test]
+fn smallest_eigenvector_on_the_sphere() {
+    const N: usize = 4;
+    let (c, s) = (0.6f64, 0.8f64);
+    let r = [
+        [c, -s, 0.0, 0.0],
+        [s, c, 0.0, 0.0],
+        [0.0, 0.0, c, s],
+        [0.0, 0.0, -s, c],
+    ];
+    let lambda = [3.0, 0.5, 2.0, 5.0];
+    let mut p = vec![0.0; N * N];
+    for i in 0..N {
+        for j in 0..N {
+            p[i * N + j] = (0..N).map(|k| r[i][k] * lambda[k] * r[j][k]).sum();
+        }
+    }
+    fn quad(u: &[f64], p: &[f64], _: &[f64], _: &[f64], g: &mut [f64]) -> f64 {
+        let mut f = 0.0;
+        for i in 0..N {
+            g[i] = (0..N).map(|j| p[i * N + j] * u[j]).sum();
+            f += 0.5 * u[i] * g[i];
+        }
+        f
+    }
+    let v_min = [r[0][1], r[1][1], r[2][1], r[3][1]];
+    for start in [
+        [1.0, 0.0, 0.0, 0.0],
+        [0.2, -0.3, 0.9, 0.1],
+        [-1.0, 1.0, 1.0, -1.0],
+    ] {
+        let mut opt = Optimizer::new(
+            Fns::unconstrained(N, N * N, quad),
+            Box::new(Sphere2::new(None, 1.0).unwrap()),
+            None,
+            tight(),
+        )
+        .unwrap();
+        let mut u = start;
+        let st = opt.solve(&p, &mut u, None, None).unwrap();
+        assert_eq!(st.exit_status, ExitStatus::Converged, "{st:?}");
+        assert!((st.cost - 0.25).abs() < 1e-9, "{st:?}");
+        let align: f64 = u.iter().zip(&v_min).map(|(a, b)| a * b).sum();
+        assert!((align.abs() - 1.0).abs() < 1e-8, "{u:?}");
+    }
+}

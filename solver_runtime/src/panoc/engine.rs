@@ -188,7 +188,8 @@ pub(crate) fn minimise<O: Oracle>(
             });
         }
 
-        if k > 0 {
+        // A pair is consistent only if both residuals used the same γ.
+        if k > 0 && backtracks == 0 {
             c.lbfgs
                 .update(&c.u, &c.u_prev, &c.r, &c.r_prev, r_sq.sqrt());
         }
