@@ -449,3 +449,20 @@ fn smallest_eigenvector_on_the_sphere() {
         assert!((align.abs() - 1.0).abs() < 1e-8, "{u:?}");
     }
 }
+
+/// f(u) = −u + exp(u − 30): nearly linear at the start, so the finite-difference Lipschitz
+/// estimate is tiny (≈ e⁻³⁰), the first step is ~10¹⁰ long and exp overflows. Backtracking on
+/// L must recover (not report NotFiniteComputation) and reach the minimum u = 30, f = −29.
+#[test]
+fn overflow_on_a_long_first_step_is_recovered_by_backtracking() {
+    fn cost(u: &[f64], _: &[f64], _: &[f64], _: &[f64], g: &mut [f64]) -> f64 {
+        g[0] = -1.0 + (u[0] - 30.0).exp();
+        -u[0] + (u[0] - 30.0).exp()
+    }
+    let mut opt = Optimizer::new(Fns::unconstrained(1, 0, cost), Box::new(NoConstraints::new()), None, tight()).unwrap();
+    let mut u = [0.0];
+    let st = opt.solve(&[], &mut u, None, None).unwrap();
+    assert_eq!(st.exit_status, ExitStatus::Converged, "{st:?}");
+    assert!((u[0] - 30.0).abs() < 1e-8, "{u:?}");
+    assert!((st.cost + 29.0).abs() < 1e-10);
+}

@@ -137,13 +137,20 @@ pub(crate) fn minimise<O: Oracle>(
         // bound that makes γ = 0.95/L a valid step.
         let mut backtracks = 0;
         let (grad_dot_r, psi_bar, f_bar) = loop {
-            let (psi_bar, f_bar) = eval_checked(oracle, &c.u_bar, &mut c.grad_bar)?;
             let grad_dot_r = dot(&c.grad, &c.r);
-            let bound = psi - gamma * grad_dot_r
-                + 0.5 * lip * gamma * gamma * r_sq
-                + LIPSCHITZ_SLACK * psi.abs();
-            if psi_bar <= bound || backtracks >= MAX_LIPSCHITZ_BACKTRACKS {
-                break (grad_dot_r, psi_bar, f_bar);
+            match eval_checked(oracle, &c.u_bar, &mut c.grad_bar) {
+                Ok((psi_bar, f_bar)) => {
+                    let bound = psi - gamma * grad_dot_r
+                        + 0.5 * lip * gamma * gamma * r_sq
+                        + LIPSCHITZ_SLACK * psi.abs();
+                    if psi_bar <= bound || backtracks >= MAX_LIPSCHITZ_BACKTRACKS {
+                        break (grad_dot_r, psi_bar, f_bar);
+                    }
+                }
+                // A step too long for L overflowed the cost: a shorter one may not.
+                Err(SolverError::NotFiniteComputation { .. })
+                    if backtracks < MAX_LIPSCHITZ_BACKTRACKS => {}
+                Err(e) => return Err(e),
             }
             backtracks += 1;
             lip *= 2.0;
