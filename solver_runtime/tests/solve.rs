@@ -459,7 +459,13 @@ fn overflow_on_a_long_first_step_is_recovered_by_backtracking() {
         g[0] = -1.0 + (u[0] - 30.0).exp();
         -u[0] + (u[0] - 30.0).exp()
     }
-    let mut opt = Optimizer::new(Fns::unconstrained(1, 0, cost), Box::new(NoConstraints::new()), None, tight()).unwrap();
+    let mut opt = Optimizer::new(
+        Fns::unconstrained(1, 0, cost),
+        Box::new(NoConstraints::new()),
+        None,
+        tight(),
+    )
+    .unwrap();
     let mut u = [0.0];
     let st = opt.solve(&[], &mut u, None, None).unwrap();
     assert_eq!(st.exit_status, ExitStatus::Converged, "{st:?}");
