@@ -60,11 +60,15 @@ def _tcp_controller(ctx: click.Context, server: str | None, config_path: Path | 
 @click.option("--seed", default=0, show_default=True, type=int, help="Noise seed; run i uses seed + i.")
 @click.option("--runs", default=1, show_default=True, type=click.IntRange(min=1), help="Number of runs.")
 @click.option("--no-noise", is_flag=True, help="No sensor noise: the controller sees the true state.")
+@click.option("--localise-steps", "localisation_steps", default=100, show_default=True, type=click.IntRange(min=0),
+              help="Camera frames the Kalman filter takes of the standing robots before they start; "
+                   "0 starts at once as in the thesis (the first solves are then often infeasible).")
 @click.option("--out", "out_dir", default=Path("out") / "sim", show_default=True,
               type=click.Path(file_okay=False, path_type=Path), help="Directory for metrics.json and the PNGs.")
 @click.pass_context
 def sim_command(ctx: click.Context, case: str, controllers: tuple[str, ...], server: str | None,
-                config_path: Path | None, seed: int, runs: int, no_noise: bool, out_dir: Path) -> None:
+                config_path: Path | None, seed: int, runs: int, no_noise: bool, localisation_steps: int,
+                out_dir: Path) -> None:
     """Simulate both robots in closed loop and compare with the thesis.
 
     Each step: Kalman estimate -> controller -> exact motion of the robots -> odometry and camera noise
@@ -115,16 +119,19 @@ def sim_command(ctx: click.Context, case: str, controllers: tuple[str, ...], ser
                         bar.update(1)
                         seen["in_run"] += 1
 
-                results = simulate_runs(traj, controller, cfg, seed=seed, runs=runs, noise=noise, on_step=on_step)
+                results = simulate_runs(traj, controller, cfg, seed=seed, runs=runs, noise=noise, on_step=on_step,
+                                        localisation_steps=localisation_steps)
                 bar.update(traj.n_steps - seen["in_run"])
         target = out_dir if len(controllers) == 1 else out_dir / name
         meta = {"case": case_number if case_number else str(case), "controller": name, "seed": seed, "noise": noise,
+                "localisation_steps": localisation_steps if noise else 0,
                 "formation": {k: v for k, v in cfg.to_dict().items() if k != "solver"}}
         write_metrics(target / "metrics.json", metrics_document(results, meta))
         pngs = write_plots(results, target)
         columns.append((f"atrgen {name}", aggregate(results)))
         click.echo(f"{name}: wrote {target / 'metrics.json'} and {len(pngs)} plots in {target}", err=True)
-    click.echo(f"\n{traj.name}, {'with' if noise else 'without'} noise, seed {seed}, {runs} run(s)"
+    start = f"{localisation_steps} localisation frames" if noise else "true state to the controller"
+    click.echo(f"\n{traj.name}, {'with' if noise else 'without'} noise ({start}), seed {seed}, {runs} run(s)"
                f"{' (worst over runs)' if runs > 1 else ''}:")
     click.echo(format_table(columns, case_number))
     failed = [label for label, agg in columns if not agg["reached_goal"]]

@@ -8,6 +8,13 @@ increment and the cameras the noisy pose, and the filters fuse both into the nex
 The run stops when both robots are within `goal_tolerance` (1 cm) of the end of their trajectories,
 or after `max_steps` (by default the trajectory's length plus 1000 steps), whichever comes first.
 Run i of a batch draws its noise from ``numpy.random.default_rng(seed + i)``.
+
+Before the robots move, the filter takes `localisation_steps` camera frames of the standing robots
+(default 100, one second), as a real system localises its robots before a mission. The thesis starts
+the controller at once (``localisation_steps=0``): its P0 then makes the first update take ~98 % of one
+camera frame, whose ~4.5 mm noise on each robot shows the controller a formation up to a centimetre off,
+which no input can correct within one sampling period. Those first problems are infeasible, so the
+solver reports them as not converged and the robots jerk to correct a distance error that is not there.
 """
 
 from __future__ import annotations
@@ -28,10 +35,12 @@ from atrgen.sim.plant import unicycle_step
 from atrgen.sim.sensors import Odometry, Photogrammetry
 from atrgen.sim.trajectories import Trajectory, check_formation
 
-__all__ = ["RunResult", "simulate", "simulate_runs", "aggregate", "EXTRA_STEPS", "GOAL_TOLERANCE"]
+__all__ = ["RunResult", "simulate", "simulate_runs", "aggregate", "EXTRA_STEPS", "GOAL_TOLERANCE", "LOCALISATION_STEPS"]
 
 #: Default stop rule: both robots this close [m] to the end of their trajectories.
 GOAL_TOLERANCE = 0.01
+#: Camera frames the filter takes of the standing robots before they start (see `simulate`).
+LOCALISATION_STEPS = 100
 #: Steps allowed past the end of the reference before a run is stopped as not having reached the goal.
 EXTRA_STEPS = 1000
 
@@ -56,6 +65,7 @@ class RunResult:
     step_time_ms: NDArray[np.float64]  # wall time of the controller call (round trip for TCP)
     total_time_s: float
     reached_goal: bool
+    localisation_steps: int = 0
     errors: dict[str, NDArray[np.float64]] = field(default_factory=dict)
 
     @property
@@ -93,6 +103,7 @@ class RunResult:
         return {
             "seed": self.seed,
             "noise": self.noise,
+            "localisation_steps": self.localisation_steps,
             "controller": self.controller,
             "trajectory": self.trajectory.name,
             "reached_goal": bool(self.reached_goal),
@@ -125,6 +136,7 @@ def simulate(
     noise: bool = True,
     goal_tolerance: float = GOAL_TOLERANCE,
     max_steps: int | None = None,
+    localisation_steps: int = LOCALISATION_STEPS,
     on_step: Callable[[int], None] | None = None,
 ) -> RunResult:
     """Run the closed loop once along `trajectory` from its first point; see the module docstring."""
@@ -137,18 +149,29 @@ def simulate(
     cap = trajectory.n_steps + EXTRA_STEPS if max_steps is None else int(max_steps)
     if cap < 1:
         raise ConfigError(f"max_steps: got {max_steps!r}, expected an integer >= 1")
+    if isinstance(localisation_steps, bool) or not isinstance(localisation_steps, int) or localisation_steps < 0:
+        raise ConfigError(f"localisation_steps: got {localisation_steps!r}, expected an integer >= 0")
 
     rng = np.random.default_rng(seed)
     odometry = Odometry(rng, noise=noise)
     camera = Photogrammetry(rng, noise=noise)
     x = trajectory.states()[0].copy()
     kf = KalmanFilter(x.reshape(2, 3), P0)
+    if noise:
+        # The robots stand still at the start while the cameras localise them: zero odometry increment
+        # (no noise, as nothing moved), one photogrammetry update per period.
+        for _ in range(localisation_steps):
+            kf.predict(np.zeros((2, 3)), ds=np.zeros(2))
+            kf.update(camera.measure(x.reshape(2, 3)))
+        x_hat0 = kf.state
+    else:
+        x_hat0 = x.copy()
     end = trajectory.end_positions()
     lower = np.array([-cfg.v_max, -cfg.w_max, -cfg.v_max, -cfg.w_max])
     upper = -lower
 
     states = [x.copy()]
-    estimates = [x.copy()]
+    estimates = [x_hat0]
     inputs: list[NDArray[np.float64]] = []
     statuses: list[str] = []
     iterations: list[int] = []
@@ -202,6 +225,7 @@ def simulate(
         step_time_ms=np.array(step_ms),
         total_time_s=total,
         reached_goal=reached,
+        localisation_steps=localisation_steps if noise else 0,
     )
     result.compute_errors()
     return result

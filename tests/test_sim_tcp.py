@@ -1,0 +1,85 @@
+"""Closed loop through the generated two-ATR solver over TCP (builds the crate once per session)."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+from click.testing import CliRunner
+
+from atrgen.cli import atrgen
+from atrgen.client import SolverClient, SolverServer
+from atrgen.formation import FormationConfig
+from atrgen.sim.controllers import IpoptController, TcpController
+from atrgen.sim.report import format_table
+from atrgen.sim.runner import aggregate, simulate
+from atrgen.sim.trajectories import thesis_case
+
+pytestmark = pytest.mark.cargo
+
+
+@pytest.fixture(scope="module")
+def server(atr_formation_crate):
+    with SolverServer(atr_formation_crate) as srv:
+        yield srv
+
+
+@pytest.fixture
+def tcp(server):
+    with SolverClient(server.host, server.port, timeout=10.0) as client:
+        yield TcpController(client, FormationConfig())
+
+
+@pytest.fixture(scope="module")
+def case1_tcp(server):
+    with SolverClient(server.host, server.port, timeout=10.0) as client:
+        return simulate(thesis_case(1), TcpController(client), seed=0, noise=True)
+
+
+def check_thesis_goal(result, distance_limit: float) -> None:
+    m = result.metrics()
+    assert m["reached_goal"], m
+    assert max(m["final_goal_error_m"]) <= 0.01
+    assert m["max_distance_error_m"] < distance_limit, m
+    assert m["not_converged"] == 0, m["exit_status"]
+    assert m["exit_status"] == {"Converged": m["steps"]}
+
+
+def test_case_1_with_noise_keeps_the_object(case1_tcp):
+    check_thesis_goal(case1_tcp, 0.005)
+
+
+def test_case_2_with_noise_keeps_the_object(tcp):
+    check_thesis_goal(simulate(thesis_case(2), tcp, seed=0, noise=True), 0.005)
+
+
+@pytest.mark.parametrize("case", [1, 2])
+def test_without_noise_the_distance_error_is_below_a_millimetre(tcp, case):
+    check_thesis_goal(simulate(thesis_case(case), tcp, seed=0, noise=False), 0.001)
+
+
+def test_ipopt_baseline_runs_case_1_into_the_same_table(case1_tcp):
+    ipopt = simulate(thesis_case(1), IpoptController(), seed=0, noise=True)
+    m = ipopt.metrics()
+    assert m["reached_goal"] and max(m["final_goal_error_m"]) <= 0.01
+    # Same noise (same seed) and the same cost: both controllers keep the robots on their paths.
+    assert max(m["max_path_error_m"]) < 0.02 and max(case1_tcp.metrics()["max_path_error_m"]) < 0.02
+    table = format_table([("atrgen tcp", aggregate([case1_tcp])), ("atrgen ipopt", aggregate([ipopt]))], 1)
+    header = table.splitlines()[0]
+    for column in ("atrgen tcp", "atrgen ipopt", "thesis C (PANOC) c1", "thesis B (IPOPT) c1"):
+        assert column in header
+    row = next(line for line in table.splitlines() if line.startswith("max distance error"))
+    assert len(row.split("|")) == 5
+
+
+def test_cli_sim_over_a_running_server(server, tmp_path):
+    out = tmp_path / "demo"
+    res = CliRunner().invoke(atrgen, ["sim", "--case", "1", "--server", f"{server.host}:{server.port}",
+                                      "--runs", "2", "--out", str(out)])
+    assert res.exit_code == 0, res.output
+    assert "thesis C (PANOC) c1" in res.output
+    doc = json.loads((out / "metrics.json").read_text())
+    assert doc["runs"] == 2 and [r["seed"] for r in doc["per_run"]] == [0, 1]
+    assert doc["max_distance_error_m"] == max(r["max_distance_error_m"] for r in doc["per_run"])
+    assert doc["not_converged"] == 0 and doc["max_distance_error_m"] < 0.005
+    assert (out / "paths.png").is_file() and (out / "solve_time_hist.png").is_file()
