@@ -442,10 +442,11 @@ class SolverServer:
     ) -> None:
         self.stop()
 
-    def _drain(self, stream: Any, sink: Any) -> None:
+    def _drain(self, stream: Any, sink: Any, at_end: Any) -> None:
         for raw in iter(stream.readline, b""):
             sink(raw.decode("utf-8", errors="replace").rstrip("\n"))
         stream.close()
+        at_end()
 
     def start(self) -> SolverServer:
         """Launches the binary and returns once it answers Ping (AtrgenError with its stderr otherwise)."""
@@ -458,8 +459,12 @@ class SolverServer:
         except OSError as exc:
             raise AtrgenError(f"cannot start the server {self.binary}: {exc}") from exc
         assert self.process.stdout is not None and self.process.stderr is not None
-        for stream, sink in ((self.process.stdout, self._stdout_lines.put), (self.process.stderr, self._stderr.append)):
-            thread = threading.Thread(target=self._drain, args=(stream, sink), daemon=True)
+        drains = (
+            (self.process.stdout, self._stdout_lines.put, lambda: self._stdout_lines.put(None)),
+            (self.process.stderr, self._stderr.append, lambda: None),
+        )
+        for stream, sink, at_end in drains:
+            thread = threading.Thread(target=self._drain, args=(stream, sink, at_end), daemon=True)
             thread.start()
             self._threads.append(thread)
         deadline = time.monotonic() + self.startup_timeout
@@ -493,7 +498,11 @@ class SolverServer:
                     raise self._died("exited before listening") from None
                 continue
             if line is None:
-                raise self._died("closed stdout before listening")
+                try:  # stdout ends when the process does: tell which happened
+                    self.process.wait(timeout=1.0)
+                except subprocess.TimeoutExpired:
+                    raise self._died("closed stdout before listening") from None
+                raise self._died("exited before listening")
             return line
 
     def _wait_for_pong(self, deadline: float) -> None:
