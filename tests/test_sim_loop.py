@@ -114,7 +114,10 @@ def test_simulate_rejects_a_mismatched_controller_and_trajectory():
         simulate_runs(traj, ReferenceFollower(), runs=0)
 
 
-@pytest.mark.parametrize("text, expected", [("127.0.0.1:8333", ("127.0.0.1", 8333)), ("[::1]:9", ("::1", 9)), ("localhost:1", ("localhost", 1))])
+@pytest.mark.parametrize(
+    "text, expected",
+    [("127.0.0.1:8333", ("127.0.0.1", 8333)), ("[::1]:9", ("::1", 9)), ("localhost:1", ("localhost", 1))],
+)
 def test_parse_server(text, expected):
     assert parse_server(text) == expected
 
@@ -129,18 +132,29 @@ def test_cli_sim_with_ipopt_on_a_trajectory_file(tmp_path):
     traj = straight_line(n_steps=400)
     rows = [",".join(CSV_COLUMNS)]
     for k in range(traj.n_steps):
-        rows.append(",".join(repr(float(getattr(traj, f)[k, j])) for j in (0, 1) for f in ("X", "Y", "phi", "v", "omega")))
+        rows.append(
+            ",".join(repr(float(getattr(traj, f)[k, j])) for j in (0, 1) for f in ("X", "Y", "phi", "v", "omega"))
+        )
     path = tmp_path / "line.csv"
     path.write_text("\n".join(rows) + "\n")
     out = tmp_path / "out"
-    res = CliRunner().invoke(atrgen, ["sim", "--case", str(path), "--controller", "ipopt", "--out", str(out), "--seed", "3", "--no-noise"])
+    res = CliRunner().invoke(
+        atrgen, ["sim", "--case", str(path), "--controller", "ipopt", "--out", str(out), "--seed", "3", "--no-noise"]
+    )
     assert res.exit_code == 0, res.output
     assert "max distance error [m]" in res.output and "atrgen ipopt" in res.output
     doc = json.loads((out / "metrics.json").read_text())
     assert METRIC_KEYS <= set(doc) and doc["seed"] == 3 and doc["controller"] == "ipopt" and doc["noise"] is False
     assert len(doc["per_run"]) == 1 and METRIC_KEYS <= set(doc["per_run"][0])
     assert doc["max_distance_error_m"] < 0.001 and doc["not_converged"] == 0
-    for png in ("paths.png", "error_trajectory.png", "error_distance.png", "error_angle.png", "error_path.png", "solve_time_hist.png"):
+    for png in (
+        "paths.png",
+        "error_trajectory.png",
+        "error_distance.png",
+        "error_angle.png",
+        "error_path.png",
+        "solve_time_hist.png",
+    ):
         assert (out / png).stat().st_size > 1000
         assert (out / png).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 

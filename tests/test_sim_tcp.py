@@ -74,8 +74,9 @@ def test_ipopt_baseline_runs_case_1_into_the_same_table(case1_tcp):
 
 def test_cli_sim_over_a_running_server(server, tmp_path):
     out = tmp_path / "demo"
-    res = CliRunner().invoke(atrgen, ["sim", "--case", "1", "--server", f"{server.host}:{server.port}",
-                                      "--runs", "2", "--out", str(out)])
+    res = CliRunner().invoke(
+        atrgen, ["sim", "--case", "1", "--server", f"{server.host}:{server.port}", "--runs", "2", "--out", str(out)]
+    )
     assert res.exit_code == 0, res.output
     assert "thesis C (PANOC) c1" in res.output
     doc = json.loads((out / "metrics.json").read_text())

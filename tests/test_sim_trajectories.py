@@ -107,7 +107,9 @@ def test_check_formation_names_the_bad_step():
 def write_csv(path, traj: Trajectory) -> None:
     rows = [",".join(CSV_COLUMNS)]
     for k in range(traj.n_steps):
-        rows.append(",".join(repr(float(getattr(traj, f)[k, j])) for j in (0, 1) for f in ("X", "Y", "phi", "v", "omega")))
+        rows.append(
+            ",".join(repr(float(getattr(traj, f)[k, j])) for j in (0, 1) for f in ("X", "Y", "phi", "v", "omega"))
+        )
     path.write_text("# two robots\n" + "\n".join(rows) + "\n")
 
 
@@ -117,7 +119,12 @@ def test_csv_and_json_round_trip(tmp_path):
     write_csv(csv_path, t)
     json_path = tmp_path / "t.json"
     json_path.write_text(
-        json.dumps({"ts": 0.01, "robots": [{f: getattr(t, f)[:, j].tolist() for f in ("X", "Y", "phi", "v", "omega")} for j in (0, 1)]})
+        json.dumps(
+            {
+                "ts": 0.01,
+                "robots": [{f: getattr(t, f)[:, j].tolist() for f in ("X", "Y", "phi", "v", "omega")} for j in (0, 1)],
+            }
+        )
     )
     for path in (csv_path, json_path):
         got = load_trajectory(path, ts=0.01)
@@ -129,7 +136,9 @@ def test_csv_and_json_round_trip(tmp_path):
 def test_csv_columns_in_any_order(tmp_path):
     cols = list(reversed(CSV_COLUMNS))
     path = tmp_path / "r.csv"
-    path.write_text(",".join(cols) + "\n" + ",".join(str(i) for i in range(10)) + "\n" + ",".join(str(i) for i in range(10)) + "\n")
+    path.write_text(
+        ",".join(cols) + "\n" + ",".join(str(i) for i in range(10)) + "\n" + ",".join(str(i) for i in range(10)) + "\n"
+    )
     t = load_trajectory(path)
     assert t.X[0, 0] == CSV_COLUMNS[::-1].index("X1") and t.omega[1, 1] == CSV_COLUMNS[::-1].index("omega2")
 
@@ -140,10 +149,22 @@ def test_csv_columns_in_any_order(tmp_path):
         ("", r"empty file, expected a header line X1,Y1"),
         ("X1,Y1,phi1,v1,omega1,X2,Y2,phi2,v2\n", r"line 1: header has missing omega2"),
         ("X1,Y1,phi1,v1,omega1,X2,Y2,phi2,v2,omega2,t\n", r"line 1: header has unknown 't'"),
-        ("X1,Y1,phi1,v1,omega1,X2,Y2,phi2,v2,omega2\n" + "0,0,0,0,0,0,0,0,0,0\n" * 2 + "0,0,0,0,0,0,0,0,abc,0\n", r"line 4, column v2: got 'abc', expected a finite number"),
-        ("X1,Y1,phi1,v1,omega1,X2,Y2,phi2,v2,omega2\n0,0,0,0,0,0,0,nan,0,0\n0,0,0,0,0,0,0,0,0,0\n", r"line 2, column phi2: got 'nan'"),
-        ("X1,Y1,phi1,v1,omega1,X2,Y2,phi2,v2,omega2\n0,0,0,0,0,0,0,0,0,0\n0,0,0\n", r"line 3: got 3 values, expected 10"),
-        ("X1,Y1,phi1,v1,omega1,X2,Y2,phi2,v2,omega2\n0,0,0,0,0,0,0,0,0,0\n", r"got 1 row\(s\) of data, expected at least 2"),
+        (
+            "X1,Y1,phi1,v1,omega1,X2,Y2,phi2,v2,omega2\n" + "0,0,0,0,0,0,0,0,0,0\n" * 2 + "0,0,0,0,0,0,0,0,abc,0\n",
+            r"line 4, column v2: got 'abc', expected a finite number",
+        ),
+        (
+            "X1,Y1,phi1,v1,omega1,X2,Y2,phi2,v2,omega2\n0,0,0,0,0,0,0,nan,0,0\n0,0,0,0,0,0,0,0,0,0\n",
+            r"line 2, column phi2: got 'nan'",
+        ),
+        (
+            "X1,Y1,phi1,v1,omega1,X2,Y2,phi2,v2,omega2\n0,0,0,0,0,0,0,0,0,0\n0,0,0\n",
+            r"line 3: got 3 values, expected 10",
+        ),
+        (
+            "X1,Y1,phi1,v1,omega1,X2,Y2,phi2,v2,omega2\n0,0,0,0,0,0,0,0,0,0\n",
+            r"got 1 row\(s\) of data, expected at least 2",
+        ),
     ],
 )
 def test_csv_errors_name_file_line_and_column(tmp_path, text, message):
@@ -163,13 +184,28 @@ GOOD_ROBOT = {"X": [0, 1], "Y": [0, 0], "phi": [0, 0], "v": [0, 0], "omega": [0,
         ("[1, 2]", r"got a JSON list, expected an object with keys 'robots'"),
         ('{"robots": [], "dt": 1}', r"unknown key\(s\) 'dt'"),
         ('{"robots": [{}]}', r"robots: got .*, expected a list of 2 objects"),
-        (json.dumps({"robots": [GOOD_ROBOT, {**GOOD_ROBOT, "v": [0, "fast"]}]}), r"robots\[1\]\.v\[1\]: got 'fast', expected a finite number"),
+        (
+            json.dumps({"robots": [GOOD_ROBOT, {**GOOD_ROBOT, "v": [0, "fast"]}]}),
+            r"robots\[1\]\.v\[1\]: got 'fast', expected a finite number",
+        ),
         (json.dumps({"robots": [GOOD_ROBOT, {**GOOD_ROBOT, "v": [0, True]}]}), r"robots\[1\]\.v\[1\]: got True"),
-        (json.dumps({"robots": [GOOD_ROBOT, {**GOOD_ROBOT, "Y": [0, 0, 0]}]}), r"robots\[1\]\.Y: got 3 values, expected 2"),
-        (json.dumps({"robots": [GOOD_ROBOT, {k: v for k, v in GOOD_ROBOT.items() if k != "phi"}]}), r"robots\[1\]: missing phi"),
+        (
+            json.dumps({"robots": [GOOD_ROBOT, {**GOOD_ROBOT, "Y": [0, 0, 0]}]}),
+            r"robots\[1\]\.Y: got 3 values, expected 2",
+        ),
+        (
+            json.dumps({"robots": [GOOD_ROBOT, {k: v for k, v in GOOD_ROBOT.items() if k != "phi"}]}),
+            r"robots\[1\]: missing phi",
+        ),
         (json.dumps({"robots": [GOOD_ROBOT, {**GOOD_ROBOT, "w": [0, 0]}]}), r"robots\[1\]: unknown 'w'"),
-        (json.dumps({"ts": 0.1, "robots": [GOOD_ROBOT, GOOD_ROBOT]}), r"ts: got 0.1, expected the controller's sampling time 0.01"),
-        (json.dumps({"robots": [{f: [0] for f in GOOD_ROBOT}, {f: [0] for f in GOOD_ROBOT}]}), r"got 1 step\(s\), expected at least 2"),
+        (
+            json.dumps({"ts": 0.1, "robots": [GOOD_ROBOT, GOOD_ROBOT]}),
+            r"ts: got 0.1, expected the controller's sampling time 0.01",
+        ),
+        (
+            json.dumps({"robots": [{f: [0] for f in GOOD_ROBOT}, {f: [0] for f in GOOD_ROBOT}]}),
+            r"got 1 step\(s\), expected at least 2",
+        ),
         ('{"robots": [1,', r"line 1, column 15: invalid JSON"),
     ],
 )
@@ -228,4 +264,7 @@ def test_time_stats_and_status_counts():
     s = m.time_stats([1.0, 2.0, 3.0, 4.0, 100.0])
     assert s == {"mean": 22.0, "p50": 3.0, "p99": pytest.approx(96.16), "max": 100.0}
     c = m.status_counts(["Converged", "Converged", "NotConvergedIterations", "NotConvergedOutOfTime"])
-    assert c == {"exit_status": {"Converged": 2, "NotConvergedIterations": 1, "NotConvergedOutOfTime": 1}, "not_converged": 2}
+    assert c == {
+        "exit_status": {"Converged": 2, "NotConvergedIterations": 1, "NotConvergedOutOfTime": 1},
+        "not_converged": 2,
+    }

@@ -40,35 +40,83 @@ def _tcp_controller(ctx: click.Context, server: str | None, config_path: Path | 
     from atrgen.cli import build_command
 
     # Exactly what `atrgen build [--config]` does, so an up-to-date crate is not rebuilt.
-    ctx.invoke(build_command, problem=None, config_path=config_path, name=None, out_dir=None, debug=False,
-               no_build=False, vendor=False, target=None)
+    ctx.invoke(
+        build_command,
+        problem=None,
+        config_path=config_path,
+        name=None,
+        out_dir=None,
+        debug=False,
+        no_build=False,
+        vendor=False,
+        target=None,
+    )
     with SolverServer(DEFAULT_CRATE) as srv, SolverClient(srv.host, srv.port, timeout=10.0) as client:
         yield TcpController(client, cfg)
 
 
 @click.command("sim")
-@click.option("--case", "case", default="2", show_default=True, metavar="1|2|FILE",
-              help="Thesis case 1 (straight line, 1000 steps), 2 (S-curve, 3200 steps), or a trajectory "
-                   ".csv/.json file (columns X1,Y1,phi1,v1,omega1,X2,Y2,phi2,v2,omega2, one row per Ts).")
-@click.option("--controller", "controllers", type=click.Choice(["tcp", "ipopt"]), multiple=True,
-              help="tcp: the generated PANOC solver over TCP [default]; ipopt: CasADi/IPOPT with hard distance "
-                   "constraints. Repeat to compare both in one table (each then writes OUT/NAME/).")
-@click.option("--server", metavar="HOST:PORT", help="A running solver server; without it the default solver is "
-              "built (if out of date) and started.")
-@click.option("--config", "config_path", type=click.Path(exists=True, dir_okay=False, path_type=Path),
-              help="Formation TOML (N, Ts, weights, l, delta, ...), the same file given to `atrgen build`.")
+@click.option(
+    "--case",
+    "case",
+    default="2",
+    show_default=True,
+    metavar="1|2|FILE",
+    help="Thesis case 1 (straight line, 1000 steps), 2 (S-curve, 3200 steps), or a trajectory "
+    ".csv/.json file (columns X1,Y1,phi1,v1,omega1,X2,Y2,phi2,v2,omega2, one row per Ts).",
+)
+@click.option(
+    "--controller",
+    "controllers",
+    type=click.Choice(["tcp", "ipopt"]),
+    multiple=True,
+    help="tcp: the generated PANOC solver over TCP [default]; ipopt: CasADi/IPOPT with hard distance "
+    "constraints. Repeat to compare both in one table (each then writes OUT/NAME/).",
+)
+@click.option(
+    "--server",
+    metavar="HOST:PORT",
+    help="A running solver server; without it the default solver is built (if out of date) and started.",
+)
+@click.option(
+    "--config",
+    "config_path",
+    type=click.Path(exists=True, dir_okay=False, path_type=Path),
+    help="Formation TOML (N, Ts, weights, l, delta, ...), the same file given to `atrgen build`.",
+)
 @click.option("--seed", default=0, show_default=True, type=int, help="Noise seed; run i uses seed + i.")
 @click.option("--runs", default=1, show_default=True, type=click.IntRange(min=1), help="Number of runs.")
 @click.option("--no-noise", is_flag=True, help="No sensor noise: the controller sees the true state.")
-@click.option("--localise-steps", "localisation_steps", default=100, show_default=True, type=click.IntRange(min=0),
-              help="Camera frames the Kalman filter takes of the standing robots before they start; "
-                   "0 starts at once as in the thesis (the first solves are then often infeasible).")
-@click.option("--out", "out_dir", default=Path("out") / "sim", show_default=True,
-              type=click.Path(file_okay=False, path_type=Path), help="Directory for metrics.json and the PNGs.")
+@click.option(
+    "--localise-steps",
+    "localisation_steps",
+    default=100,
+    show_default=True,
+    type=click.IntRange(min=0),
+    help="Camera frames the Kalman filter takes of the standing robots before they start; "
+    "0 starts at once as in the thesis (the first solves are then often infeasible).",
+)
+@click.option(
+    "--out",
+    "out_dir",
+    default=Path("out") / "sim",
+    show_default=True,
+    type=click.Path(file_okay=False, path_type=Path),
+    help="Directory for metrics.json and the PNGs.",
+)
 @click.pass_context
-def sim_command(ctx: click.Context, case: str, controllers: tuple[str, ...], server: str | None,
-                config_path: Path | None, seed: int, runs: int, no_noise: bool, localisation_steps: int,
-                out_dir: Path) -> None:
+def sim_command(
+    ctx: click.Context,
+    case: str,
+    controllers: tuple[str, ...],
+    server: str | None,
+    config_path: Path | None,
+    seed: int,
+    runs: int,
+    no_noise: bool,
+    localisation_steps: int,
+    out_dir: Path,
+) -> None:
     """Simulate both robots in closed loop and compare with the thesis.
 
     Each step: Kalman estimate -> controller -> exact motion of the robots -> odometry and camera noise
@@ -107,8 +155,9 @@ def sim_command(ctx: click.Context, case: str, controllers: tuple[str, ...], ser
             else:
                 controller = IpoptController(cfg)
             label = f"case {case_number}" if case_number else traj.name
-            with click.progressbar(length=runs * traj.n_steps, label=f"{label}, {name}, {runs} run(s)",
-                                   file=sys.stderr, show_eta=True) as bar:
+            with click.progressbar(
+                length=runs * traj.n_steps, label=f"{label}, {name}, {runs} run(s)", file=sys.stderr, show_eta=True
+            ) as bar:
                 seen = {"in_run": 0}  # steps of the current run already on the bar
 
                 def on_step(k: int) -> None:
@@ -119,20 +168,35 @@ def sim_command(ctx: click.Context, case: str, controllers: tuple[str, ...], ser
                         bar.update(1)
                         seen["in_run"] += 1
 
-                results = simulate_runs(traj, controller, cfg, seed=seed, runs=runs, noise=noise, on_step=on_step,
-                                        localisation_steps=localisation_steps)
+                results = simulate_runs(
+                    traj,
+                    controller,
+                    cfg,
+                    seed=seed,
+                    runs=runs,
+                    noise=noise,
+                    on_step=on_step,
+                    localisation_steps=localisation_steps,
+                )
                 bar.update(traj.n_steps - seen["in_run"])
         target = out_dir if len(controllers) == 1 else out_dir / name
-        meta = {"case": case_number if case_number else str(case), "controller": name, "seed": seed, "noise": noise,
-                "localisation_steps": localisation_steps if noise else 0,
-                "formation": {k: v for k, v in cfg.to_dict().items() if k != "solver"}}
+        meta = {
+            "case": case_number if case_number else str(case),
+            "controller": name,
+            "seed": seed,
+            "noise": noise,
+            "localisation_steps": localisation_steps if noise else 0,
+            "formation": {k: v for k, v in cfg.to_dict().items() if k != "solver"},
+        }
         write_metrics(target / "metrics.json", metrics_document(results, meta))
         pngs = write_plots(results, target)
         columns.append((f"atrgen {name}", aggregate(results)))
         click.echo(f"{name}: wrote {target / 'metrics.json'} and {len(pngs)} plots in {target}", err=True)
     start = f"{localisation_steps} localisation frames" if noise else "true state to the controller"
-    click.echo(f"\n{traj.name}, {'with' if noise else 'without'} noise ({start}), seed {seed}, {runs} run(s)"
-               f"{' (worst over runs)' if runs > 1 else ''}:")
+    click.echo(
+        f"\n{traj.name}, {'with' if noise else 'without'} noise ({start}), seed {seed}, {runs} run(s)"
+        f"{' (worst over runs)' if runs > 1 else ''}:"
+    )
     click.echo(format_table(columns, case_number))
     failed = [label for label, agg in columns if not agg["reached_goal"]]
     if failed:

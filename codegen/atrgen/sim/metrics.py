@@ -28,7 +28,9 @@ __all__ = [
 _CHUNK = 128  # query points per block: bounds the (points x segments) work arrays to a few MB
 
 
-def nearest_on_path(points: ArrayLike, path: ArrayLike) -> tuple[NDArray[np.float64], NDArray[np.int64], NDArray[np.float64]]:
+def nearest_on_path(
+    points: ArrayLike, path: ArrayLike
+) -> tuple[NDArray[np.float64], NDArray[np.int64], NDArray[np.float64]]:
     """Nearest point of the polyline `path` ``(m, 2)`` to each of `points` ``(n, 2)``.
 
     Returns the distance ``(n,)``, the index i of the segment ``path[i] -> path[i+1]`` it lies on, and the
@@ -60,7 +62,9 @@ def nearest_on_path(points: ArrayLike, path: ArrayLike) -> tuple[NDArray[np.floa
     return dist, index, frac
 
 
-def path_errors(positions: ArrayLike, headings: ArrayLike, path: ArrayLike, path_heading: ArrayLike) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+def path_errors(
+    positions: ArrayLike, headings: ArrayLike, path: ArrayLike, path_heading: ArrayLike
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     """Position error from the path (P) and angle error to the path angle, for one robot.
 
     `positions` ``(n, 2)`` and `headings` ``(n,)`` are the robot's; `path` ``(m, 2)`` and `path_heading` ``(m,)``

@@ -57,7 +57,9 @@ def formation_step(x: ArrayLike, u: ArrayLike, ts: float, eps: float = OMEGA_EPS
     x = np.asarray(x, dtype=float)
     u = np.asarray(u, dtype=float)
     if x.shape != (6,) or u.shape != (4,):
-        raise ValueError(f"formation_step: expected a state of shape (6,) and an input of shape (4,), got {x.shape}, {u.shape}")
+        raise ValueError(
+            f"formation_step: expected a state of shape (6,) and an input of shape (4,), got {x.shape}, {u.shape}"
+        )
     return unicycle_step(x.reshape(2, 3), u.reshape(2, 2), ts, eps).reshape(6)
 
 

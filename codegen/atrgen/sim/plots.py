@@ -31,13 +31,24 @@ def plot_paths(result: RunResult, path: Path, n_snapshots: int = 7) -> Path:
     snaps = np.unique(np.linspace(0, x.shape[0] - 1, n_snapshots).astype(int))
     for n, k in enumerate(snaps):
         for radius in (result.distance - result.delta, result.distance + result.delta):
-            ax.plot(x[k, 0] + radius * np.cos(theta), x[k, 1] + radius * np.sin(theta), "k-", lw=0.6,
-                    label="allowed distance l ± δ" if n == 0 and radius > result.distance else None)
+            ax.plot(
+                x[k, 0] + radius * np.cos(theta),
+                x[k, 1] + radius * np.sin(theta),
+                "k-",
+                lw=0.6,
+                label="allowed distance l ± δ" if n == 0 and radius > result.distance else None,
+            )
         for j in (0, 1):
             ax.plot(*_triangle(x[k, 3 * j : 3 * j + 3], 0.06), color=_ROBOT_COLOURS[j], lw=1.0)
             r = min(k, traj.n_steps - 1)
-            ax.plot(traj.X[r, j], traj.Y[r, j], "o", color="tab:green", ms=3,
-                    label="trajectory point" if n == 0 and j == 0 else None)
+            ax.plot(
+                traj.X[r, j],
+                traj.Y[r, j],
+                "o",
+                color="tab:green",
+                ms=3,
+                label="trajectory point" if n == 0 and j == 0 else None,
+            )
     ax.set_aspect("equal", adjustable="datalim")
     ax.set_xlabel("X [m]")
     ax.set_ylabel("Y [m]")
@@ -69,7 +80,9 @@ def plot_errors(result: RunResult, out_dir: Path) -> list[Path]:
     for name, label, data, limit in specs:
         fig, ax = plt.subplots(figsize=(8, 3.5))
         for j in range(data.shape[1]):
-            ax.plot(t, data[:, j], lw=0.8, color=_ROBOT_COLOURS[j], label=f"ATR{j + 1}" if data.shape[1] > 1 else "|d - l|")
+            ax.plot(
+                t, data[:, j], lw=0.8, color=_ROBOT_COLOURS[j], label=f"ATR{j + 1}" if data.shape[1] > 1 else "|d - l|"
+            )
         if limit is not None:
             ax.axhline(limit, color="red", ls="--", lw=0.8, label=f"δ = {limit} m")
         ax.set_xlabel("time [s]")

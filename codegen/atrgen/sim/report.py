@@ -34,8 +34,18 @@ _ROWS: list[tuple[str, str, Any]] = [
     ("max angle error ATR2 [rad]", "", lambda a: a["max_angle_error_rad"][1]),
     ("total simulation time [s]", "total", lambda a: a["total_time_s"] / a["runs"]),
     ("average time per step [ms]", "step", lambda a: a["step_time_ms"]["mean"]),
-    ("solver time p50 / p99 / max [ms]", "", lambda a: "/".join(_fmt(a["solve_time_ms"][k]) for k in ("p50", "p99", "max"))),
-    ("steps (per run)", "", lambda a: a["steps"] // a["runs"] if a["runs"] == 1 else f"{a['steps_per_run']['min']}-{a['steps_per_run']['max']}"),
+    (
+        "solver time p50 / p99 / max [ms]",
+        "",
+        lambda a: "/".join(_fmt(a["solve_time_ms"][k]) for k in ("p50", "p99", "max")),
+    ),
+    (
+        "steps (per run)",
+        "",
+        lambda a: (
+            a["steps"] // a["runs"] if a["runs"] == 1 else f"{a['steps_per_run']['min']}-{a['steps_per_run']['max']}"
+        ),
+    ),
     ("steps not converged", "", lambda a: a["not_converged"]),
     ("reached the goal (1 cm)", "", lambda a: "yes" if a["reached_goal"] else "NO"),
 ]

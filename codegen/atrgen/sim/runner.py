@@ -142,7 +142,10 @@ def simulate(
     """Run the closed loop once along `trajectory` from its first point; see the module docstring."""
     cfg = config or FormationConfig()
     if controller.horizon != cfg.N:
-        raise ConfigError(f"controller {controller.name!r}: horizon {controller.horizon}, expected N = {cfg.N} of the formation config")
+        raise ConfigError(
+            f"controller {controller.name!r}: horizon {controller.horizon}, "
+            f"expected N = {cfg.N} of the formation config"
+        )
     check_formation(trajectory, cfg.l, cfg.delta, cfg.v_max, cfg.w_max)
     if not goal_tolerance > 0:
         raise ConfigError(f"goal_tolerance: got {goal_tolerance!r}, expected a number > 0 (metres)")
@@ -246,7 +249,8 @@ def simulate_runs(
     if isinstance(runs, bool) or not isinstance(runs, int) or runs < 1:
         raise ConfigError(f"runs: got {runs!r}, expected an integer >= 1")
     return [
-        simulate(trajectory, controller, config, seed=seed + i, noise=noise, on_step=on_step, **kwargs) for i in range(runs)
+        simulate(trajectory, controller, config, seed=seed + i, noise=noise, on_step=on_step, **kwargs)
+        for i in range(runs)
     ]
 
 
@@ -271,8 +275,10 @@ def aggregate(results: list[RunResult]) -> dict[str, Any]:
         "total_time_s": float(sum(p["total_time_s"] for p in per)),
         "solve_time_ms": m.time_stats(solve),
         "step_time_ms": m.time_stats(step),
-        "iterations": {"mean": float(np.mean(iters)) if iters.size else 0.0, "max": int(np.max(iters)) if iters.size else 0},
+        "iterations": {
+            "mean": float(np.mean(iters)) if iters.size else 0.0,
+            "max": int(np.max(iters)) if iters.size else 0,
+        },
         "exit_status": counts["exit_status"],
         "not_converged": counts["not_converged"],
     }
-

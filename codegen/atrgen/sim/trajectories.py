@@ -64,7 +64,9 @@ class Trajectory:
         for f in _FIELDS:
             a = np.asarray(getattr(self, f), dtype=float)
             if a.ndim != 2 or a.shape[1] != 2 or a.shape != shape:
-                raise ConfigError(f"Trajectory {self.name!r}: field {f} has shape {a.shape}, expected {shape} = (n_steps, 2)")
+                raise ConfigError(
+                    f"Trajectory {self.name!r}: field {f} has shape {a.shape}, expected {shape} = (n_steps, 2)"
+                )
             if not np.all(np.isfinite(a)):
                 raise ConfigError(f"Trajectory {self.name!r}: field {f} holds a non-finite value")
             a.setflags(write=False)
@@ -82,7 +84,9 @@ class Trajectory:
 
     def states(self) -> NDArray[np.float64]:
         """Reference formation states ``[X1 Y1 phi1 X2 Y2 phi2]``, shape ``(n_steps, 6)``."""
-        return np.stack([self.X[:, 0], self.Y[:, 0], self.phi[:, 0], self.X[:, 1], self.Y[:, 1], self.phi[:, 1]], axis=1)
+        return np.stack(
+            [self.X[:, 0], self.Y[:, 0], self.phi[:, 0], self.X[:, 1], self.Y[:, 1], self.phi[:, 1]], axis=1
+        )
 
     def inputs(self) -> NDArray[np.float64]:
         """Reference formation inputs ``[v1 w1 v2 w2]``, shape ``(n_steps, 4)``."""
@@ -126,7 +130,10 @@ def speed_profile(n_steps: int, v_cruise: float = 0.2, n_accel: int = 100, n_dec
 
 
 def leader_trajectory(
-    v: NDArray[np.float64], ts: float, heading: Callable[[NDArray[np.float64]], NDArray[np.float64]], start: tuple[float, float]
+    v: NDArray[np.float64],
+    ts: float,
+    heading: Callable[[NDArray[np.float64]], NDArray[np.float64]],
+    start: tuple[float, float],
 ) -> NDArray[np.float64]:
     """States ``(n, 3)`` and inputs ``(n, 2)`` of one robot driving `v` along a path of given heading(s).
 
@@ -218,7 +225,11 @@ def _load_csv(path: Path) -> Trajectory:
         text = path.read_text(encoding="utf-8")
     except (OSError, UnicodeDecodeError) as e:
         raise ConfigError(f"{path}: cannot read the trajectory file ({e})") from None
-    rows = [(n, line) for n, line in enumerate(text.splitlines(), start=1) if line.strip() and not line.lstrip().startswith("#")]
+    rows = [
+        (n, line)
+        for n, line in enumerate(text.splitlines(), start=1)
+        if line.strip() and not line.lstrip().startswith("#")
+    ]
     if not rows:
         raise ConfigError(f"{path}: empty file, expected a header line {','.join(CSV_COLUMNS)} and one row per step")
     header_line, header_text = rows[0]
@@ -235,13 +246,17 @@ def _load_csv(path: Path) -> Trajectory:
         if duplicate:
             problems.append(f"repeated {', '.join(duplicate)}")
         raise ConfigError(
-            f"{path}: line {header_line}: header has {'; '.join(problems)}; expected the columns {','.join(CSV_COLUMNS)}"
+            f"{path}: line {header_line}: header has {'; '.join(problems)}; "
+            f"expected the columns {','.join(CSV_COLUMNS)}"
         )
     data = np.empty((len(rows) - 1, len(CSV_COLUMNS)))
     for r, (line_no, line) in enumerate(rows[1:]):
         cells = next(csv.reader([line]))
         if len(cells) != len(header):
-            raise ConfigError(f"{path}: line {line_no}: got {len(cells)} values, expected {len(header)} (one per column of the header)")
+            raise ConfigError(
+                f"{path}: line {line_no}: got {len(cells)} values, "
+                f"expected {len(header)} (one per column of the header)"
+            )
         for name, cell in zip(header, cells):
             data[r, CSV_COLUMNS.index(name)] = _number(cell.strip(), f"{path}: line {line_no}, column {name}")
     if data.shape[0] < 2:
@@ -263,10 +278,14 @@ def _load_json(path: Path, ts: float | None) -> Trajectory:
     except json.JSONDecodeError as e:
         raise ConfigError(f"{path}: line {e.lineno}, column {e.colno}: invalid JSON ({e.msg})") from None
     if not isinstance(doc, dict):
-        raise ConfigError(f"{path}: got a JSON {type(doc).__name__}, expected an object with keys 'robots' and optionally 'ts'")
+        raise ConfigError(
+            f"{path}: got a JSON {type(doc).__name__}, expected an object with keys 'robots' and optionally 'ts'"
+        )
     unknown = sorted(set(doc) - {"robots", "ts"})
     if unknown:
-        raise ConfigError(f"{path}: unknown key(s) {', '.join(map(repr, unknown))}, expected 'robots' and optionally 'ts'")
+        raise ConfigError(
+            f"{path}: unknown key(s) {', '.join(map(repr, unknown))}, expected 'robots' and optionally 'ts'"
+        )
     if "ts" in doc and ts is not None:
         file_ts = _number(doc["ts"], f"{path}: ts")
         if not math.isclose(file_ts, ts, rel_tol=1e-9):
@@ -278,7 +297,9 @@ def _load_json(path: Path, ts: float | None) -> Trajectory:
     cols: dict[str, list[list[float]]] = {f: [] for f in _FIELDS}
     for j, robot in enumerate(robots):
         if not isinstance(robot, dict):
-            raise ConfigError(f"{path}: robots[{j}]: got {type(robot).__name__}, expected an object with keys {', '.join(_FIELDS)}")
+            raise ConfigError(
+                f"{path}: robots[{j}]: got {type(robot).__name__}, expected an object with keys {', '.join(_FIELDS)}"
+            )
         extra = sorted(set(robot) - set(_FIELDS))
         missing = [f for f in _FIELDS if f not in robot]
         if extra or missing:
@@ -332,4 +353,6 @@ def check_formation(traj: Trajectory, distance: float, delta: float, v_max: floa
         over = np.argwhere(np.abs(a) > bound)
         if over.size:
             k, j = (int(i) for i in over[0])
-            raise ConfigError(f"{traj.name}: step {k}, {f}{j + 1}: got {a[k, j]:.6g}, expected a value in [-{bound}, {bound}]")
+            raise ConfigError(
+                f"{traj.name}: step {k}, {f}{j + 1}: got {a[k, j]:.6g}, expected a value in [-{bound}, {bound}]"
+            )
