@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import re
 from dataclasses import dataclass
 from importlib import resources
 from importlib.resources.abc import Traversable
@@ -75,6 +76,21 @@ def runtime_files() -> list[tuple[str, bytes]]:
     if not any(rel == "Cargo.toml" for rel, _ in files):
         raise CodegenError("the runtime sources are missing from the atrgen package (atrgen.runtime/Cargo.toml)")
     return files
+
+
+def runtime_manifest(text: str, name: str) -> str:
+    """The runtime's Cargo.toml with the package renamed to `NAME_runtime` (library still `atrgen_runtime`).
+
+    Two generated crates carry two copies of the runtime; with one package name cargo refuses to
+    put both in one dependency graph ("package collision in the lockfile"). A per-solver package
+    name lets several solvers link into one binary, while the code still says `atrgen_runtime`.
+    """
+    pattern = re.compile(r'^name\s*=\s*"atrgen_runtime"\s*$', re.MULTILINE)
+    if not pattern.search(text) or re.search(r"^\[lib\]", text, re.MULTILINE):
+        raise CodegenError('runtime Cargo.toml: expected name = "atrgen_runtime" and no [lib] section')
+    renamed = pattern.sub(f'name = "{name}_runtime"', text, count=1)
+    header = f"{generated_banner('#')}: copy of atrgen_runtime with the package renamed for {name}\n"
+    return header + renamed.rstrip("\n") + '\n\n[lib]\nname = "atrgen_runtime"\npath = "src/lib.rs"\n'
 
 
 def _jinja_env(sources: dict[str, str]) -> jinja2.Environment:
@@ -154,6 +170,8 @@ def render_crate(
     files[f"c/{gen.c_filename}"] = gen.c_source.encode("utf-8")
     files[f"c/{gen.h_filename}"] = gen.header.encode("utf-8")
     for rel, data in runtime:
+        if rel == "Cargo.toml":
+            data = runtime_manifest(data.decode("utf-8"), build.name).encode("utf-8")
         files[f"runtime/{rel}"] = data
 
     # The hash covers everything the crate is made of: the C code, the settings, the rendered templates

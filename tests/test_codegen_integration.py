@@ -1,0 +1,348 @@
+"""Integration tests: real crates built with cargo, solvers compared with IPOPT through CasADi.
+
+Each crate is built once per session (shared CARGO_TARGET_DIR, distinct crate names so the
+binaries of different crates never overwrite each other in the target dir). Solvers are called
+through their server binaries with the Optimization Engine one-shot protocol over a raw socket,
+so these tests depend on nothing but the binary itself.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import socket
+import subprocess
+import textwrap
+from collections.abc import Iterator
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Any
+
+import casadi as ca
+import numpy as np
+import pytest
+from click.testing import CliRunner
+
+from atrgen import constraints as C
+from atrgen.build import build_crate, cargo_build
+from atrgen.cli import atrgen
+from atrgen.errors import BuildError
+from atrgen.formation import formation_problem, pack_parameters, rk4_step, unicycle_rhs
+from atrgen.problem import Problem
+from atrgen.render import render_crate, write_crate
+from atrgen.settings import BuildSettings, SolverSettings
+
+pytestmark = pytest.mark.cargo
+
+ROSEN_FILE = '''
+"""Rosenbrock with a box and the penalty constraint u0 + u1 <= 1 (as max(0, u0 + u1 - 1) = 0)."""
+import casadi as ca
+from atrgen import constraints as C
+from atrgen.problem import Problem
+from atrgen.settings import SolverSettings
+
+
+def problem():
+    u, p = ca.SX.sym("u", 2), ca.SX.sym("p", 2)
+    cost = (p[0] - u[0]) ** 2 + p[1] * (u[1] - u[0] ** 2) ** 2
+    return (
+        Problem(u, p, cost)
+        .with_constraints(C.Rectangle([-1.5, -0.5], [1.5, 1.5]))
+        .with_penalty_constraints(ca.fmax(0.0, u[0] + u[1] - 1.0))
+    )
+
+
+def solver_settings():
+    return SolverSettings(tolerance=1e-6, initial_tolerance=1e-4, delta_tolerance=1e-6, initial_penalty=10.0,
+                          penalty_update_factor=5.0, max_outer_iterations=30, max_inner_iterations=20000)
+'''
+
+ALM_SETTINGS = SolverSettings(tolerance=1e-8, initial_tolerance=1e-4, delta_tolerance=1e-8, initial_penalty=10.0,
+                              penalty_update_factor=5.0, max_outer_iterations=60, max_inner_iterations=20000)
+
+
+def alm_problem() -> Problem:
+    """min ‖u − p‖² + 0.1 u2⁴ s.t. u ∈ [−2, 2]³, u0² + u1² ≤ 1, u0 + u1 + u2 ≥ 0.5 (ALM)."""
+    u, p = ca.SX.sym("u", 3), ca.SX.sym("p", 3)
+    cost = ca.sumsqr(u - p) + 0.1 * u[2] ** 4
+    f1 = ca.vertcat(u[0] ** 2 + u[1] ** 2, u[0] + u[1] + u[2])
+    return (
+        Problem(u, p, cost)
+        .with_constraints(C.Rectangle([-2.0] * 3, [2.0] * 3))
+        .with_aug_lagrangian_constraints(f1, C.Rectangle([-np.inf, 0.5], [1.0, np.inf]))
+    )
+
+
+# -- helpers --------------------------------------------------------------------------------------
+
+
+@contextmanager
+def running(binary: Path) -> Iterator[int]:
+    """Start a server on a free port; yields the port."""
+    proc = subprocess.Popen([str(binary), "--port", "0", "--log-level", "error"], stdout=subprocess.PIPE, text=True)
+    try:
+        assert proc.stdout is not None
+        line = proc.stdout.readline().strip()
+        assert line.startswith("listening on "), line
+        yield int(line.rsplit(":", 1)[1])
+    finally:
+        proc.kill()
+        proc.wait(timeout=10)
+
+
+def one_shot(port: int, request: dict[str, Any]) -> dict[str, Any]:
+    """Optimization Engine's one-shot exchange: send, half-close, read until the server closes."""
+    with socket.create_connection(("127.0.0.1", port), timeout=30) as sock:
+        sock.sendall(json.dumps(request).encode())
+        sock.shutdown(socket.SHUT_WR)
+        data = b""
+        while chunk := sock.recv(65536):
+            data += chunk
+    return json.loads(data)
+
+
+def ipopt(problem: Problem, p: np.ndarray, g: Any = None, lbg: Any = None, ubg: Any = None,
+          x0: np.ndarray | None = None) -> tuple[np.ndarray, float, np.ndarray]:
+    """Solve with IPOPT (tight tolerance); returns (u, cost, lam_g)."""
+    nlp = {"x": problem.u, "p": problem.p, "f": problem.cost}
+    if g is not None:
+        nlp["g"] = g
+    solver = ca.nlpsol("ref", "ipopt", nlp, {"ipopt.print_level": 0, "print_time": 0, "ipopt.tol": 1e-12,
+                                             "ipopt.sb": "yes"})
+    u_set = problem.u_set
+    args: dict[str, Any] = {"x0": np.zeros(problem.n_u) if x0 is None else x0, "p": p,
+                            "lbx": u_set.xmin, "ubx": u_set.xmax}
+    if g is not None:
+        args.update(lbg=lbg, ubg=ubg)
+    r = solver(**args)
+    assert solver.stats()["success"], solver.stats()["return_status"]
+    return np.array(r["x"]).ravel(), float(r["f"]), np.array(r["lam_g"]).ravel()
+
+
+# -- session crates ----------------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="session")
+def rosen_crate(tmp_path_factory: pytest.TempPathFactory, require_cargo: str) -> Path:
+    """Built through the CLI from a problem file (exercises `atrgen build PROBLEM`)."""
+    root = tmp_path_factory.mktemp("rosen")
+    (root / "rosen_problem.py").write_text(ROSEN_FILE)
+    out = root / "crate"
+    result = CliRunner().invoke(atrgen, ["build", str(root / "rosen_problem.py"), "--name", "itest_rosen",
+                                         "--out", str(out)])
+    assert result.exit_code == 0, result.output
+    assert f"server: {out / 'bin' / 'itest_rosen-server'}" in result.output
+    assert "Compiling itest_rosen" in result.output or "Finished" in result.output  # progress was shown
+    return out
+
+
+@pytest.fixture(scope="session")
+def alm_crate(tmp_path_factory: pytest.TempPathFactory, require_cargo: str) -> Path:
+    out = tmp_path_factory.mktemp("alm") / "crate"
+    result = build_crate(alm_problem(), BuildSettings(name="itest_alm", out_dir=out), ALM_SETTINGS)
+    assert result.binary is not None
+    return out
+
+
+# -- solutions vs IPOPT -----------------------------------------------------------------------------------
+
+
+def _formation_cases() -> list[tuple[str, np.ndarray]]:
+    n = 10
+    uref = np.tile([0.2, 0.0, 0.2, 0.0], (n, 1))
+    straight = np.array([[0.002 * i, 0, 0, 0.002 * i, 0.5, 0] for i in range(n + 1)])
+    cases = [("on the reference", pack_parameters(straight[0], straight, uref))]
+    x0 = np.array([0.01, -0.002, 0.05, 0.0, 0.5, -0.03])
+    cases.append(("perturbed start", pack_parameters(x0, straight, uref)))
+    wide = straight.copy()
+    wide[:, 4] = 0.51  # the reference distance leaves the band: tracking and distance conflict
+    cases.append(("reference outside the band", pack_parameters(np.array([0, 0, 0, 0, 0.504, 0.0]), wide, uref)))
+    curve = np.array([[0.0019 * i, 0.0001 * i, 0.02 * i, 0.0021 * i, 0.5 - 0.0001 * i, 0.02 * i] for i in range(n + 1)])
+    cases.append(("turning", pack_parameters(curve[0], curve, np.tile([0.2, 0.2, 0.21, 0.2], (n, 1)))))
+    return cases
+
+
+@pytest.mark.parametrize("label, p", _formation_cases(), ids=[c[0] for c in _formation_cases()])
+def test_formation_solver_matches_ipopt(atr_formation_crate: Path, label: str, p: np.ndarray) -> None:
+    """Two-ATR problem: IPOPT solves the distance band as the inequality (l−δ)² ≤ d_i² ≤ (l+δ)².
+
+    Tolerances: PANOC stops at ‖residual‖∞ ≤ 1e-4 (default settings), the input Hessian's smallest
+    eigenvalue is about R = 0.1, so inputs agree to ~1e-3; the cost to 1e-4 relative (+1e-7).
+    """
+    prob = formation_problem()
+    x, gs = prob.p[:6], []
+    for i in range(10):
+        x = rk4_step(unicycle_rhs, x, prob.u[4 * i : 4 * i + 4], 0.01)
+        gs.append((x[0] - x[3]) ** 2 + (x[1] - x[4]) ** 2)
+    u_ref, cost_ref, _ = ipopt(prob, p, ca.vertcat(*gs), 0.495**2, 0.505**2)
+    with running(atr_formation_crate / "bin" / "atr_formation-server") as port:
+        reply = one_shot(port, {"Run": {"parameter": p.tolist()}})
+    assert reply["exit_status"] == "Converged", reply
+    u = np.array(reply["solution"])
+    np.testing.assert_allclose(u, u_ref, atol=2e-3, rtol=0)
+    assert reply["cost"] == pytest.approx(cost_ref, rel=1e-4, abs=1e-7)
+    assert reply["f2_norm"] <= 1e-4
+
+
+@pytest.mark.parametrize("p", [[1.0, 100.0], [1.0, 10.0], [0.2, 50.0], [-1.0, 100.0]])
+def test_rosenbrock_penalty_matches_ipopt(rosen_crate: Path, p: list[float]) -> None:
+    """Penalty method for u0 + u1 ≤ 1 vs IPOPT on the inequality itself; with ‖F2‖ ≤ 1e-6 the
+    solutions agree to 1e-4 (the constraint is active for p0 = 1, inactive for the others)."""
+    u, pp = ca.SX.sym("u", 2), ca.SX.sym("p", 2)
+    prob = Problem(u, pp, (pp[0] - u[0]) ** 2 + pp[1] * (u[1] - u[0] ** 2) ** 2).with_constraints(
+        C.Rectangle([-1.5, -0.5], [1.5, 1.5])
+    )
+    u_ref, cost_ref, _ = ipopt(prob, np.array(p), u[0] + u[1], -np.inf, 1.0, x0=np.array([0.5, 0.25]))
+    with running(rosen_crate / "bin" / "itest_rosen-server") as port:
+        reply = one_shot(port, {"Run": {"parameter": p, "initial_guess": [0.5, 0.25]}})
+    assert reply["exit_status"] == "Converged", reply
+    np.testing.assert_allclose(reply["solution"], u_ref, atol=1e-4, rtol=0)
+    assert reply["cost"] == pytest.approx(cost_ref, rel=1e-4, abs=1e-6)
+
+
+@pytest.mark.parametrize("p", [[1.5, 1.0, -0.5], [-1.0, -1.0, -1.0], [0.3, 0.2, 0.4]])
+def test_alm_matches_ipopt_including_multipliers(alm_crate: Path, p: list[float]) -> None:
+    """ALM vs IPOPT: solution to 1e-5, cost to 1e-6 relative, multipliers y ≈ IPOPT's lam_g to 1e-3."""
+    prob = alm_problem()
+    u_ref, cost_ref, lam = ipopt(prob, np.array(p), prob.f1, [-np.inf, 0.5], [1.0, np.inf])
+    with running(alm_crate / "bin" / "itest_alm-server") as port:
+        reply = one_shot(port, {"Run": {"parameter": p}})
+    assert reply["exit_status"] == "Converged", reply
+    np.testing.assert_allclose(reply["solution"], u_ref, atol=1e-5, rtol=0)
+    assert reply["cost"] == pytest.approx(cost_ref, rel=1e-6, abs=1e-8)
+    np.testing.assert_allclose(reply["lagrange_multipliers"], lam, atol=1e-3, rtol=1e-3)
+
+
+# -- build behaviour ----------------------------------------------------------------------------------------
+
+
+def test_unchanged_problem_is_not_rebuilt(rosen_crate: Path) -> None:
+    runner = CliRunner()
+    args = ["build", str(rosen_crate.parent / "rosen_problem.py"), "--name", "itest_rosen", "--out", str(rosen_crate)]
+    # the first call catches up with anything that changed since the fixture built the crate
+    assert runner.invoke(atrgen, args).exit_code == 0
+    result = runner.invoke(atrgen, args)
+    assert result.exit_code == 0, result.output
+    assert "up to date" in result.output and "cargo build" not in result.output
+
+
+def test_cargo_failure_shows_cargos_error_lines(tmp_path: Path, require_cargo: str) -> None:
+    build = BuildSettings(name="itest_broken", out_dir=tmp_path / "broken")
+    write_crate(render_crate(alm_problem(), build), build.out_dir)
+    lib = build.out_dir / "src" / "lib.rs"
+    lib.write_text(lib.read_text() + "\nfn broken() -> u32 { \"not a number\" }\n")
+    with pytest.raises(BuildError) as info:
+        cargo_build(build.out_dir, build)
+    text = str(info.value)
+    assert "cargo build of 'itest_broken' failed" in text
+    assert "error[E0308]: mismatched types" in text and "src/lib.rs" in text
+    # the CLI turns the same kind of failure into a non-zero exit with cargo's lines
+    result = CliRunner().invoke(atrgen, ["build", "--no-build", "--out", str(tmp_path / "x"), "--name", "Bad"])
+    assert result.exit_code == 2 and "BuildSettings.name: got 'Bad'" in result.output
+    result = CliRunner().invoke(atrgen, ["build", "--out", str(tmp_path / "t"), "--target", "nonexistent-unknown-none"])
+    assert result.exit_code == 1
+    assert "failed" in result.output and "error" in result.output.split("failed", 1)[1]
+
+
+def test_generated_c_has_no_mutable_state(alm_crate: Path) -> None:
+    """Reentrancy: the compiled C object has no writable data (no .data/.bss symbols)."""
+    obj = alm_crate.parent / "functions.o"
+    subprocess.run(["cc", "-O3", "-c", str(alm_crate / "c" / "itest_alm_functions.c"), "-o", str(obj)], check=True)
+    symbols = [ln.split() for ln in subprocess.run(["nm", str(obj)], check=True, capture_output=True,
+                                                    text=True).stdout.splitlines()]
+    kinds = {fields[-2] for fields in symbols if len(fields) >= 2}
+    assert not kinds & {"D", "d", "B", "b", "C"}, symbols
+    # every global symbol it defines carries the solver's prefix, so two solvers cannot clash
+    globals_ = [fields[2] for fields in symbols if len(fields) == 3 and fields[1] in "TR"]
+    assert globals_ and all(name.startswith("itest_alm_") for name in globals_), globals_
+
+
+def test_two_solvers_link_into_one_binary(rosen_crate: Path, alm_crate: Path, tmp_path: Path) -> None:
+    """A scratch crate depending on both by path: one binary, both solvers, no symbol clash."""
+    scratch = tmp_path / "both"
+    (scratch / "src").mkdir(parents=True)
+    (scratch / "Cargo.toml").write_text(textwrap.dedent(f"""\
+        [package]
+        name = "itest_both"
+        version = "0.1.0"
+        edition = "2021"
+
+        [dependencies]
+        itest_rosen = {{ path = "{rosen_crate}" }}
+        itest_alm = {{ path = "{alm_crate}" }}
+
+        [profile.release]
+        opt-level = 3
+        lto = true
+        codegen-units = 1
+
+        [workspace]
+        """))
+    (scratch / "src" / "main.rs").write_text(textwrap.dedent("""\
+        fn main() {
+            let mut a = itest_rosen::Solver::new().expect("rosenbrock solver");
+            let mut b = itest_alm::Solver::new().expect("alm solver");
+            let mut ua = vec![0.5, 0.25];
+            let sa = a.solve(&[1.0, 100.0], &mut ua, None, None).expect("rosenbrock solve");
+            let mut ub = vec![0.0; itest_alm::NUM_DECISION_VARIABLES];
+            let sb = b.solve(&[1.5, 1.0, -0.5], &mut ub, None, None).expect("alm solve");
+            let show = |v: &[f64]| v.iter().map(|x| format!("{x}")).collect::<Vec<_>>().join(" ");
+            println!("{} {} {}", sa.exit_status, sa.cost, show(&ua));
+            println!("{} {} {}", sb.exit_status, sb.cost, show(&ub));
+        }
+        """))
+    env = dict(os.environ)
+    out = subprocess.run(["cargo", "build", "--release", "--message-format=json-render-diagnostics"], cwd=scratch,
+                         env=env, capture_output=True, text=True)
+    assert out.returncode == 0, out.stderr[-3000:]
+    exe = [json.loads(ln).get("executable") for ln in out.stdout.splitlines() if '"executable"' in ln]
+    exe = [e for e in exe if e and e.endswith("itest_both")]
+    assert exe, out.stdout[-2000:]
+    lines = subprocess.run([exe[0]], check=True, capture_output=True, text=True).stdout.splitlines()
+    assert lines[0].startswith("Converged") and lines[1].startswith("Converged"), lines
+    # same numbers as the separate servers give
+    with running(rosen_crate / "bin" / "itest_rosen-server") as port:
+        ra = one_shot(port, {"Run": {"parameter": [1.0, 100.0], "initial_guess": [0.5, 0.25]}})
+    with running(alm_crate / "bin" / "itest_alm-server") as port:
+        rb = one_shot(port, {"Run": {"parameter": [1.5, 1.0, -0.5]}})
+    for line, reply in zip(lines, (ra, rb)):
+        got = [float(v) for v in line.split()[1:]]
+        np.testing.assert_allclose(got, [reply["cost"], *reply["solution"]], rtol=1e-12, atol=1e-15)
+    syms = subprocess.run(["nm", exe[0]], check=True, capture_output=True, text=True).stdout
+    for name in ("itest_rosen_cost_grad", "itest_alm_cost_grad", "itest_rosen_constraints", "itest_alm_constraints"):
+        assert f" T {name}\n" in syms, name
+
+
+def test_crate_copied_elsewhere_builds_offline_with_vendored_deps(rosen_crate: Path, tmp_path: Path) -> None:
+    """--vendor, then the folder alone (no atrgen tree, empty CARGO_HOME, --offline) still builds."""
+    problem_file = rosen_crate.parent / "rosen_problem.py"
+    src = tmp_path / "vendored"
+    result = CliRunner().invoke(atrgen, ["build", str(problem_file), "--name", "itest_rosen", "--out", str(src),
+                                         "--no-build", "--vendor"])
+    assert result.exit_code == 0, result.output
+    assert (src / ".cargo" / "config.toml").is_file()
+    assert any(d.name.startswith("serde_json-") for d in (src / "vendor").iterdir())
+    moved = tmp_path / "elsewhere" / "robot"
+    shutil.copytree(src, moved)
+    shutil.rmtree(src)
+    env = dict(os.environ)
+    env["CARGO_HOME"] = str(tmp_path / "empty_cargo_home")  # no registry cache: only vendor/ can serve
+    env["CARGO_TARGET_DIR"] = str(tmp_path / "target")  # a robot has its own target dir too
+    rustup_home = Path(os.environ.get("RUSTUP_HOME", Path.home() / ".rustup"))
+    env["RUSTUP_HOME"] = str(rustup_home)
+    cargo = shutil.which("cargo")
+    assert cargo is not None
+    out = subprocess.run([cargo, "build", "--offline", "--bins"], cwd=moved, env=env, capture_output=True, text=True)
+    assert out.returncode == 0, out.stderr[-3000:]
+    binary = tmp_path / "target" / "debug" / "itest_rosen-server"
+    help_text = subprocess.run([str(binary), "--help"], capture_output=True, text=True)
+    assert help_text.returncode == 0 and "--port" in help_text.stdout
+
+
+def test_generated_crate_is_clippy_clean(alm_crate: Path) -> None:
+    out = subprocess.run(["cargo", "clippy", "--release", "--all-targets", "--", "-D", "warnings"], cwd=alm_crate,
+                         capture_output=True, text=True)
+    assert out.returncode == 0, out.stderr[-4000:]
+    fmt = subprocess.run(["cargo", "fmt", "--check"], cwd=alm_crate, capture_output=True, text=True)
+    assert fmt.returncode == 0, fmt.stdout[-4000:]
