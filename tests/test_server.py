@@ -420,7 +420,8 @@ def test_timeouts_and_the_connection_limit(crate: Path, params: np.ndarray, cold
         partial = Line(srv.port)
         partial.send(b'{"Ping":')
         _check_error(json.loads(partial.line()), 1000,
-                     "request timed out: 8 bytes received without a newline or end of stream within 0.3 s")
+                     "request timed out: 8 bytes received without a newline or end of stream within 0.3 s; "
+                     "end a request with a newline (line mode) or half-close after it (one-shot)")
         assert partial.closed()
         partial.close()
 
