@@ -521,3 +521,25 @@ def test_atrgen_serve_runs_the_built_server_in_the_foreground(crate: Path) -> No
             process.wait()
     done = subprocess.run([atrgen, "serve", str(crate / "missing")], capture_output=True, text=True, timeout=30)
     assert done.returncode == 2 and "expected a built crate directory or a server binary" in done.stderr
+
+
+def test_optimization_engine_python_client_works_unchanged(
+    crate: Path, server: SolverServer, dims: dict, params: np.ndarray, cold: tuple
+) -> None:
+    """opengen's own TCP client (one-shot form) against an atrgen server."""
+    tcp = pytest.importorskip("opengen.tcp.optimizer_tcp_manager")
+    manager = tcp.OptimizerTcpManager(ip="127.0.0.1", port=server.port)
+    assert manager.ping() == {"Pong": 1}
+    response = manager.call(params[0].tolist())
+    assert response.is_ok()
+    status = response.get()
+    assert (status.num_inner_iterations, status.exit_status, _bits(status.solution)) == cold
+    assert status.lagrange_multipliers == [] and status.cost >= 0.0
+    bad = manager.call([0.0] * 3)
+    assert not bad.is_ok()
+    assert (bad.get().code, bad.get().message) == (3003, f"wrong length of parameter: provided 3, expected {dims['n_p']}")
+    guess = manager.call(params[0].tolist(), initial_guess=[0.0] * 2)
+    assert not guess.is_ok() and guess.get().code == 1600
+    with SolverServer(crate) as own:  # Kill through opengen stops the server with exit code 0
+        tcp.OptimizerTcpManager(ip="127.0.0.1", port=own.port).kill()
+        assert own.process is not None and own.process.wait(timeout=10) == 0
