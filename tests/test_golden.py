@@ -22,7 +22,7 @@ from atrgen.settings import BuildSettings, SolverSettings
 
 GOLDEN = Path(__file__).parent / "golden" / "tiny"
 UPDATE = os.environ.get("ATRGEN_UPDATE_GOLDEN") == "1"
-PINNED = ["Cargo.toml", "build.rs", "src/lib.rs", "src/bin/server.rs"]
+PINNED = ["Cargo.toml", "build.rs", "README.md", "src/lib.rs", "src/bin/server.rs"]
 PINNED_C = ["c/tiny_functions.c", "c/tiny_functions.h"]  # depend on the CasADi version as well
 
 

@@ -73,12 +73,13 @@ def build_crate(
     no_build: bool = False,
     description: str = "",
     extra_manifest: dict[str, Any] | None = None,
+    notes: str = "",
     echo: Echo | None = None,
 ) -> BuildResult:
     """Render the crate for `problem` into `build.out_dir` and (unless `no_build`) build its server."""
     say = echo or (lambda _line: None)
     prob = as_problem(problem)
-    rendered = render_crate(prob, build, solver, description=description, extra_manifest=extra_manifest)
+    rendered = render_crate(prob, build, solver, description=description, extra_manifest=extra_manifest, notes=notes)
     crate_dir = Path(build.out_dir)
     binary = server_binary_path(crate_dir, build.name)
     old = read_manifest(crate_dir)

@@ -112,7 +112,7 @@ def build_command(problem: Path | None, config_path: Path | None, name: str | No
 
     extra: dict[str, Any] = {}
     if problem is None:
-        from atrgen.formation import FormationConfig, formation_problem
+        from atrgen.formation import FormationConfig, formation_notes, formation_problem
 
         cfg = FormationConfig.from_toml(config_path) if config_path else FormationConfig()
         prob: Any = formation_problem(cfg)
@@ -120,6 +120,7 @@ def build_command(problem: Path | None, config_path: Path | None, name: str | No
         name = name or "atr_formation"
         description = "Two-ATR constant-distance NMPC (thesis approach C)"
         extra = {"formation": {k: v for k, v in cfg.to_dict().items() if k != "solver"}}
+        notes = formation_notes(cfg)
     else:
         prob, solver = _load_problem_file(problem)
         if config_path:
@@ -137,10 +138,11 @@ def build_command(problem: Path | None, config_path: Path | None, name: str | No
             raise ConfigError(f"solver_settings(): got {type(solver).__name__}, expected SolverSettings")
         name = name or _default_name(problem)
         description = f"atrgen solver for {problem.name}"
+        notes = ""
     settings = BuildSettings(name=name, out_dir=out_dir or Path("generated") / name, debug=debug, target=target,
                              vendor=vendor)
     result = build_crate(prob, settings, solver, no_build=no_build, description=description, extra_manifest=extra,
-                         echo=click.echo)
+                         notes=notes, echo=click.echo)
     if result.binary is not None:
         click.echo(f"server: {result.binary}")
     else:

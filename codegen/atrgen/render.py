@@ -115,7 +115,7 @@ class RenderedCrate:
 
 
 def _context(problem: Problem, gen: GeneratedC, solver: SolverSettings, build: BuildSettings, bins: list[str],
-             description: str) -> dict[str, Any]:
+             description: str, notes: str) -> dict[str, Any]:
     alm = None
     if problem.f1 is not None:
         assert problem.c_set is not None and problem.y_set is not None  # set together by with_aug_lagrangian
@@ -124,6 +124,7 @@ def _context(problem: Problem, gen: GeneratedC, solver: SolverSettings, build: B
         "name": build.name,
         "version": __version__,
         "description": description,
+        "notes": notes,
         "banner": generated_banner,
         "n_u": problem.n_u,
         "n_p": problem.n_p,
@@ -148,6 +149,7 @@ def render_crate(
     solver: SolverSettings | None = None,
     description: str = "",
     extra_manifest: dict[str, Any] | None = None,
+    notes: str = "",
 ) -> RenderedCrate:
     """Produce every file of the crate for `problem`, named `build.name`, in memory."""
     if not isinstance(problem, Problem):
@@ -157,7 +159,7 @@ def render_crate(
     templates = template_files()
     runtime = runtime_files()
     bins = sorted(rel[len("src/bin/") : -len(".rs.jinja")] for rel, _ in templates if rel.startswith("src/bin/"))
-    ctx = _context(problem, gen, solver, build, bins, description or f"atrgen solver {build.name}")
+    ctx = _context(problem, gen, solver, build, bins, description or f"atrgen solver {build.name}", notes)
 
     files: dict[str, bytes] = {}
     env = _jinja_env(dict(templates))

@@ -1,0 +1,105 @@
+"""`atrgen build` without cargo (--no-build): problem files, --config, names, errors and exit codes."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from click.testing import CliRunner
+
+from atrgen.cli import atrgen
+
+GOOD_FILE = """
+import casadi as ca
+from atrgen import constraints as C
+from atrgen.ocp import OptimalControlProblem
+from atrgen.settings import SolverSettings
+
+
+def problem():
+    ocp = OptimalControlProblem(1, 1, 3, 0.1, lambda x, u: -x + u, "euler")
+    return ocp.with_stage_cost(lambda x, u, p, i: x[0] ** 2 + u[0] ** 2).with_input_bounds([-1], [1])
+
+
+def solver_settings():
+    return SolverSettings(lbfgs_memory=3)
+"""
+
+
+def _run(*args: str) -> tuple[int, str]:
+    result = CliRunner().invoke(atrgen, list(args))
+    return result.exit_code, result.output
+
+
+def test_default_build_generates_the_formation_crate(tmp_path: Path) -> None:
+    code, out = _run("build", "--no-build", "--out", str(tmp_path / "atr"))
+    assert code == 0, out
+    assert "not built" in out
+    manifest = json.loads((tmp_path / "atr" / "atrgen.json").read_text())
+    assert manifest["name"] == "atr_formation" and manifest["dimensions"]["n_p"] == 112
+    assert manifest["problem"]["formation"]["N"] == 10
+    # unchanged -> up to date, nothing written
+    code, out = _run("build", "--no-build", "--out", str(tmp_path / "atr"))
+    assert code == 0 and "up to date" in out
+
+
+def test_config_file_overrides_the_formation(tmp_path: Path) -> None:
+    cfg = tmp_path / "atr.toml"
+    cfg.write_text('N = 4\ndiscretisation = "exact"\n[solver]\nmax_outer_iterations = 20\n')
+    code, out = _run("build", "--no-build", "--config", str(cfg), "--out", str(tmp_path / "c"))
+    assert code == 0, out
+    manifest = json.loads((tmp_path / "c" / "atrgen.json").read_text())
+    assert manifest["dimensions"] == {"n_u": 16, "n_p": 6 + 30 + 16, "n_f1": 0, "n_f2": 8}
+    assert manifest["solver_settings"]["max_outer_iterations"] == 20
+    cfg.write_text("N = 4\nhorizon = 3\n")
+    code, out = _run("build", "--no-build", "--config", str(cfg), "--out", str(tmp_path / "c"))
+    assert code == 2 and "formation config: unknown key(s) 'horizon'" in out
+
+
+def test_problem_file_with_ocp_and_settings(tmp_path: Path) -> None:
+    path = tmp_path / "My-Problem.py"
+    path.write_text(GOOD_FILE)
+    code, out = _run("build", str(path), "--no-build", "--out", str(tmp_path / "c"))
+    assert code == 0, out
+    manifest = json.loads((tmp_path / "c" / "atrgen.json").read_text())
+    assert manifest["name"] == "my_problem"  # derived from the file name
+    assert manifest["dimensions"] == {"n_u": 3, "n_p": 1, "n_f1": 0, "n_f2": 0}
+    assert manifest["solver_settings"]["lbfgs_memory"] == 3
+    assert (tmp_path / "c" / "c" / "my_problem_functions.c").is_file()
+
+
+def test_problem_file_errors_exit_2_naming_the_problem(tmp_path: Path) -> None:
+    cases = {
+        "no_fn.py": ("x = 1\n", "has no function problem()"),
+        "raises.py": ("def problem():\n    raise RuntimeError('boom')\n", "problem() in"),
+        "wrong.py": ("def problem():\n    return 42\n", "problem: got int, expected an atrgen Problem"),
+        "syntax.py": ("def problem(:\n", "importing"),
+    }
+    for name, (text, expected) in cases.items():
+        path = tmp_path / name
+        path.write_text(text)
+        code, out = _run("build", str(path), "--no-build", "--out", str(tmp_path / "o"))
+        assert code == 2, (name, out)
+        assert expected in out, (name, out)
+    good = tmp_path / "good.py"
+    good.write_text(GOOD_FILE)
+    cfg = tmp_path / "c.toml"
+    cfg.write_text("N = 3\n")
+    code, out = _run("build", str(good), "--config", str(cfg), "--no-build", "--out", str(tmp_path / "o"))
+    assert code == 2 and "unknown key(s) ['N'] for a PROBLEM file" in out
+
+
+def test_bad_options_exit_2(tmp_path: Path) -> None:
+    code, out = _run("build", "--no-build", "--name", "fn", "--out", str(tmp_path / "o"))
+    assert code == 2 and "BuildSettings.name: got 'fn'" in out
+    code, out = _run("build", "--no-build", "--target", "not a triple")
+    assert code == 2 and "BuildSettings.target: got 'not a triple'" in out
+    code, out = _run("build", str(tmp_path / "missing.py"))
+    assert code == 2 and "does not exist" in out
+
+
+def test_help_has_examples() -> None:
+    code, out = _run("--help")
+    assert code == 0 and "Examples:" in out and "atrgen build --config atr.toml" in out
+    code, out = _run("build", "--help")
+    assert code == 0 and "Examples:" in out and "--vendor" in out and "--target" in out
