@@ -46,6 +46,9 @@ COST_TOLERANCE = 1e-3
 #: i.e. d up to ~1e-4 m beyond the band: that is the solver's stated constraint tolerance.
 DISTANCE_TOLERANCE = 1e-4
 CRATE_NAME = "atr_formation"
+#: The default inner tolerance (1e-4) leaves cost gaps of up to a few 1e-2 on the smallest costs; this one
+#: brings every atrgen solve within COST_TOLERANCE, and both atrgen and OpEn are also timed with it.
+TIGHT_TOLERANCE = 1e-5
 
 
 @dataclass
@@ -118,10 +121,12 @@ def _bench_binary(crate_dir: Path) -> Path:
     raise BuildError(f"cargo built no {CRATE_NAME}-bench executable", cmd, proc.stderr[-3000:])
 
 
-def replay_binary(binary: Path, workload: Path, mode: str, work_dir: Path) -> tuple[Results, dict[str, Any]]:
+def replay_binary(
+    binary: Path, workload: Path, mode: str, work_dir: Path, extra: tuple[str, ...] = ()
+) -> tuple[Results, dict[str, Any]]:
     """Run a Rust bench program (atrgen's or OpEn's) over the workload file; returns its records and summary."""
-    out = work_dir / f"{binary.name}-{mode}.res"
-    args = [str(binary), str(workload), str(out), "--mode", mode]
+    out = work_dir / f"{binary.name}-{mode}{'-'.join(('',) + extra)}.res"
+    args = [str(binary), str(workload), str(out), "--mode", mode, *extra]
     proc = subprocess.run(args, capture_output=True, text=True)
     if proc.returncode != 0:
         raise BuildError(f"{binary.name} failed (exit code {proc.returncode})", args, proc.stderr[-3000:])
@@ -278,7 +283,10 @@ def plot(summary_runs: list[Run], path: Path) -> None:
 
     fig, ax = plt.subplots(figsize=(9, 0.45 * len(summary_runs) + 1.5))
     data = [np.maximum(r.results.wall_s * 1e6, 1e-3) for r in summary_runs]
-    ax.boxplot(data, vert=False, whis=(1, 99), showfliers=True, flierprops={"markersize": 2})
+    # `orientation` replaced `vert` in Matplotlib 3.10.
+    major, minor = (int(x) for x in matplotlib.__version__.split(".")[:2])
+    horizontal = {"orientation": "horizontal"} if (major, minor) >= (3, 10) else {"vert": False}
+    ax.boxplot(data, whis=(1, 99), showfliers=True, flierprops={"markersize": 2}, **horizontal)
     ax.set_yticks(range(1, len(summary_runs) + 1), [r.name for r in summary_runs])
     ax.set_xscale("log")
     ax.set_xlabel("wall time per solve [µs] (box: quartiles, whiskers: p1-p99)")
@@ -322,11 +330,13 @@ def run_bench(
     limit: int | None = None,
     include_open: bool = True,
     measure_builds: bool = True,
+    params: np.ndarray | None = None,
     log: Log = print,
 ) -> dict[str, Any]:
     """Run every solver over the workload; writes DIR/bench.json, DIR/bench.md and DIR/bench_times.png.
 
-    `limit` keeps only the first `limit` problems (for tests); `quick` every 10th.
+    The workload is the recorded case-2 closed loop (recorded into `out_dir` on first use) unless
+    `params` (n_problems, 112) is given; `quick` keeps every 10th problem, `limit` the first `limit`.
     """
     t_start = time.perf_counter()
     out_dir = Path(out_dir)
@@ -334,7 +344,11 @@ def run_bench(
     work = out_dir / "work"
     work.mkdir(exist_ok=True)
 
-    params_all, wl_meta = load_or_record(out_dir, log=log)
+    if params is None:
+        params_all, wl_meta = load_or_record(out_dir, log=log)
+    else:
+        params_all = np.asarray(params, dtype=float)
+        wl_meta = {"source": "given by the caller", "steps": int(params_all.shape[0])}
     params = subset(params_all, QUICK_EVERY) if quick else params_all
     if limit is not None:
         if limit < 1:
@@ -346,6 +360,8 @@ def run_bench(
     log(f"workload: {n} problems ({'every %dth of ' % QUICK_EVERY if quick else ''}{params_all.shape[0]} recorded)")
 
     problem = bench_problem()
+    if params.ndim != 2 or params.shape[1] != problem.n_p:
+        raise ConfigError(f"workload: got shape {params.shape}, expected (n_problems, {problem.n_p}) parameters")
     runs: list[Run] = []
     skipped: dict[str, str] = {}
     extra: dict[str, Any] = {}
@@ -358,6 +374,10 @@ def run_bench(
         runs.append(Run(f"atrgen in-process {mode}", "atrgen", "in-process", mode, res, f"atrgen in-process {mode}"))
         extra.setdefault("cache_size_bytes", summ.get("cache_size_bytes"))
         extra.setdefault("cache_size_floats", summ.get("cache_size_floats"))
+    tight = f"tol {TIGHT_TOLERANCE:g}"
+    res, _ = replay_binary(built["bench_binary"], wl_path, "warm", work, ("--tolerance", repr(TIGHT_TOLERANCE)))
+    runs.append(Run(f"atrgen in-process warm {tight}", "atrgen", "in-process", "warm", res,
+                    f"atrgen in-process warm {tight}", f"inner tolerance {TIGHT_TOLERANCE:g} instead of 1e-4"))
     log("atrgen over TCP ...")
     res, memory = replay_tcp_persistent(built["server_binary"], params, problem.n_u)
     runs.append(Run("atrgen TCP persistent", "atrgen", "tcp-persistent", "warm", res, "atrgen TCP persistent",
@@ -385,8 +405,14 @@ def run_bench(
         log("building the Optimization Engine solver (opengen; skipped when up to date) ...")
         from atrgen.formation import FormationConfig
 
-        ob = opengen_peer.build(problem, FormationConfig().solver.to_dict(), Path(open_dir), log)
+        settings = FormationConfig().solver.to_dict()
+        ob = opengen_peer.build(problem, settings, Path(open_dir), log=log)
         extra["open_build"] = {"build_s": ob["build_s"], "cached": ob["cached"]}
+        settings_tight = {**settings, "tolerance": TIGHT_TOLERANCE, "initial_tolerance": max(TIGHT_TOLERANCE, settings["initial_tolerance"])}
+        ob_tight = opengen_peer.build(problem, settings_tight, Path(open_dir), name=opengen_peer.OPEN_NAME + "_tight", log=log)
+        res, _ = replay_binary(ob_tight["bench_binary"], wl_path, "warm", work)
+        runs.append(Run(f"OpEn in-process warm {tight}", "OpEn", "in-process", "warm", res,
+                        f"atrgen in-process warm {tight}", f"generated with tolerance {TIGHT_TOLERANCE:g}"))
         for mode in ("warm", "cold"):
             res, _ = replay_binary(ob["bench_binary"], wl_path, mode, work)
             runs.append(Run(f"OpEn in-process {mode}", "OpEn", "in-process", mode, res, f"atrgen in-process {mode}",

@@ -115,7 +115,7 @@ fn main() {
 """
 
 _BENCH_CARGO = """[package]
-name = "open_bench"
+name = "BENCH_PACKAGE"
 version = "0.0.0"
 edition = "2021"
 publish = false
@@ -125,7 +125,7 @@ NAME = { path = "../NAME" }
 optimization_engine = "OPEN_VERSION"
 
 [[bin]]
-name = "open-bench"
+name = "BENCH_BIN"
 path = "main.rs"
 
 [profile.release]
@@ -156,20 +156,21 @@ def _fingerprint(problem: BenchProblem, settings: dict) -> str:
     return h.hexdigest()
 
 
-def build(problem: BenchProblem, settings: dict, build_dir: Path, log=print) -> dict:
+def build(problem: BenchProblem, settings: dict, build_dir: Path, name: str = OPEN_NAME, log=print) -> dict:
     """Generate and build the OpEn solver, its TCP server and the in-process replay program.
 
     `settings` uses atrgen's `SolverSettings` field names. Skipped when the inputs' hash has not
-    changed and the binaries exist. Returns the paths of the two binaries and the build time.
+    changed and the binaries exist. Returns the paths of the two binaries and the build time. `name`
+    (the OpEn optimizer's name) keeps differently-configured builds apart in the shared target dir.
     """
     import opengen as og
 
     build_dir = build_dir.resolve()
     target = _target_dir()
-    bench_bin = target / "release" / "open-bench"
-    tcp_bin = target / "release" / f"tcp_iface_{OPEN_NAME}"
-    stamp = build_dir / "atrgen-bench.hash"
-    digest = _fingerprint(problem, settings)
+    bench_bin = target / "release" / f"{name}-bench"
+    tcp_bin = target / "release" / f"tcp_iface_{name}"
+    stamp = build_dir / f"{name}.atrgen-bench.hash"
+    digest = _fingerprint(problem, settings) + name
     if stamp.exists() and stamp.read_text() == digest and bench_bin.exists() and tcp_bin.exists():
         return {"bench_binary": bench_bin, "tcp_binary": tcp_bin, "build_s": 0.0, "cached": True}
 
@@ -182,7 +183,7 @@ def build(problem: BenchProblem, settings: dict, build_dir: Path, log=print) -> 
             .with_penalty_constraints(problem.f2)
             .with_constraints(og.constraints.Rectangle(problem.umin.tolist(), problem.umax.tolist()))
         )
-        meta = og.config.OptimizerMeta().with_optimizer_name(OPEN_NAME)
+        meta = og.config.OptimizerMeta().with_optimizer_name(name)
         tcp = og.config.TcpServerConfiguration(bind_port=8334)
         build_config = (
             og.config.BuildConfiguration()
@@ -211,12 +212,17 @@ def build(problem: BenchProblem, settings: dict, build_dir: Path, log=print) -> 
         except Exception as exc:  # opengen raises bare Exception on cargo failure
             raise BuildError(f"opengen could not build the OpEn solver: {exc}") from exc
 
-        open_version = _open_version(build_dir / OPEN_NAME)
-        bench_src = build_dir / "open_bench"
+        open_version = _open_version(build_dir / name)
+        bench_src = build_dir / f"{name}_bench"
         bench_src.mkdir(parents=True, exist_ok=True)
-        main_rs = _BENCH_MAIN.replace("NAME_UPPER", OPEN_NAME.upper()).replace("NAME", OPEN_NAME)
+        main_rs = _BENCH_MAIN.replace("NAME_UPPER", name.upper()).replace("NAME", name)
         (bench_src / "main.rs").write_text(main_rs)
-        cargo = _BENCH_CARGO.replace("NAME", OPEN_NAME).replace("OPEN_VERSION", open_version)
+        cargo = (
+            _BENCH_CARGO.replace("BENCH_PACKAGE", f"{name}_bench")
+            .replace("BENCH_BIN", f"{name}-bench")
+            .replace("NAME", name)
+            .replace("OPEN_VERSION", open_version)
+        )
         (bench_src / "Cargo.toml").write_text(cargo)
         cmd = ["cargo", "build", "--release", "--quiet"]
         proc = subprocess.run(cmd, cwd=bench_src, capture_output=True, text=True)
