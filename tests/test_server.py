@@ -435,10 +435,12 @@ def test_timeouts_and_the_connection_limit(crate: Path, params: np.ndarray, cold
         _check_error(json.loads(third.line()), 1000, "server busy: 2 connections open, the limit is 2")
         third.close()
         first.close()
+        reply: dict[str, Any] = {}
         for _ in range(250):  # the slot frees once the server has seen the close
             reply = json.loads(_one_shot_raw(srv.port, _run_line(params[0]).rstrip()))
             if reply.get("type") != "Error":
                 break
+            assert reply["message"] == "server busy: 2 connections open, the limit is 2"
             time.sleep(0.02)
         assert (reply["num_inner_iterations"], _bits(reply["solution"])) == (cold[0], cold[2])
         second.close()
