@@ -545,3 +545,32 @@ def test_optimization_engine_python_client_works_unchanged(
     with SolverServer(crate) as own:  # Kill through opengen stops the server with exit code 0
         tcp.OptimizerTcpManager(ip="127.0.0.1", port=own.port).kill()
         assert own.process is not None and own.process.wait(timeout=10) == 0
+
+
+def test_mutated_requests_always_get_a_json_reply(server: SolverServer, params: np.ndarray, cold: tuple) -> None:
+    """Random byte mutations of a valid Run (seeded): every one is answered, with a known code or a solution."""
+    rng = np.random.default_rng(2024)
+    valid = _run_line(params[0]).rstrip(b"\n")
+    conn = Line(server.port)
+    try:
+        for i in range(300):
+            data = bytearray(valid)
+            for _ in range(int(rng.integers(1, 6))):
+                at = int(rng.integers(0, len(data)))
+                choice = int(rng.integers(0, 3))
+                if choice == 0:
+                    data[at] = int(rng.integers(0, 256))
+                elif choice == 1:
+                    del data[at]
+                else:
+                    data.insert(at, int(rng.choice(list(b'{}[],:"0-.eE\\ \xff\xc3'))))
+            data = data.replace(b"\n", b" ")
+            reply = conn.ask(bytes(data) + b"\n")
+            if reply.get("type") == "Error":
+                assert reply["code"] in (1000, 1600, 1700, 2000, 3003) and reply["message"], (i, bytes(data))
+            else:
+                assert len(reply["solution"]) == len(_bits(cold[2])), (i, bytes(data))
+        assert conn.ask(b'{"Ping":1}\n') == {"Pong": 1}
+    finally:
+        conn.close()
+    assert _same(solve_one_shot("127.0.0.1", server.port, params[0]), cold)
