@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import shutil
 import socket
 import subprocess
@@ -63,8 +64,12 @@ ALM_SETTINGS = SolverSettings(tolerance=1e-8, initial_tolerance=1e-4, delta_tole
 
 
 def alm_problem() -> Problem:
-    """min ‖u − p‖² + 0.1 u2⁴ s.t. u ∈ [−2, 2]³, u0² + u1² ≤ 1, u0 + u1 + u2 ≥ 0.5 (ALM)."""
-    u, p = ca.SX.sym("u", 3), ca.SX.sym("p", 3)
+    """min ‖u − p‖² + 0.1 u2⁴ s.t. u ∈ [−2, 2]³, u0² + u1² ≤ 1, u0 + u1 + u2 ≥ 0.5 (ALM).
+
+    Written with MX symbols: unlike SX code, MX code needs the `w` work buffer, so this crate
+    exercises the buffers each Solver owns.
+    """
+    u, p = ca.MX.sym("u", 3), ca.MX.sym("p", 3)
     cost = ca.sumsqr(u - p) + 0.1 * u[2] ** 4
     f1 = ca.vertcat(u[0] ** 2 + u[1] ** 2, u[0] + u[1] + u[2])
     return (
@@ -344,5 +349,9 @@ def test_generated_crate_is_clippy_clean(alm_crate: Path) -> None:
     out = subprocess.run(["cargo", "clippy", "--release", "--all-targets", "--", "-D", "warnings"], cwd=alm_crate,
                          capture_output=True, text=True)
     assert out.returncode == 0, out.stderr[-4000:]
+    # rustfmt-clean as generated: the files this generator writes (server.rs/bench.rs are tested by their owners)
     fmt = subprocess.run(["cargo", "fmt", "--check"], cwd=alm_crate, capture_output=True, text=True)
-    assert fmt.returncode == 0, fmt.stdout[-4000:]
+    ours = ("/src/lib.rs", "/build.rs", "/src/bin/server.rs")
+    files = [m.group(1) for m in re.finditer(r"^Diff in (.+?):\d+:", fmt.stdout, re.MULTILINE)]
+    diffs = [f for f in files if f.endswith(ours)]
+    assert not diffs, fmt.stdout[-4000:]
