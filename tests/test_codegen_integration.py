@@ -264,7 +264,8 @@ def test_generated_c_has_no_mutable_state(alm_crate: Path) -> None:
 
 
 def test_two_solvers_link_into_one_binary(rosen_crate: Path, alm_crate: Path, tmp_path: Path) -> None:
-    """A scratch crate depending on both by path: one binary, both solvers, no symbol clash."""
+    """A scratch crate depending on both by path: one binary, both solvers, no symbol clash, and
+    solvers running in four threads at once agree bit for bit with one thread (reentrant C)."""
     scratch = tmp_path / "both"
     (scratch / "src").mkdir(parents=True)
     (scratch / "Cargo.toml").write_text(textwrap.dedent(f"""\
@@ -295,6 +296,27 @@ def test_two_solvers_link_into_one_binary(rosen_crate: Path, alm_crate: Path, tm
             let show = |v: &[f64]| v.iter().map(|x| format!("{x}")).collect::<Vec<_>>().join(" ");
             println!("{} {} {}", sa.exit_status, sa.cost, show(&ua));
             println!("{} {} {}", sb.exit_status, sb.cost, show(&ub));
+            // Reentrancy: solvers in four threads at once give bit-identical results to one thread.
+            let run = || {
+                let mut s = itest_alm::Solver::new().expect("alm solver");
+                let mut r = itest_rosen::Solver::new().expect("rosenbrock solver");
+                let mut out = Vec::new();
+                for i in 0..200 {
+                    let mut u = vec![0.0; 3];
+                    let p = [1.5 - 0.01 * i as f64, 1.0, -0.5];
+                    s.solve(&p, &mut u, None, None).expect("alm solve");
+                    let mut v = vec![0.5, 0.25];
+                    r.solve(&[1.0, 1.0 + i as f64], &mut v, None, None).expect("rosenbrock solve");
+                    out.push((u, v));
+                }
+                out
+            };
+            let reference = run();
+            let threads: Vec<_> = (0..4).map(|_| std::thread::spawn(run)).collect();
+            let same = threads
+                .into_iter()
+                .all(|t| t.join().expect("thread") == reference);
+            println!("threads agree: {same}");
         }
         """))
     env = dict(os.environ)
@@ -306,12 +328,13 @@ def test_two_solvers_link_into_one_binary(rosen_crate: Path, alm_crate: Path, tm
     assert exe, out.stdout[-2000:]
     lines = subprocess.run([exe[0]], check=True, capture_output=True, text=True).stdout.splitlines()
     assert lines[0].startswith("Converged") and lines[1].startswith("Converged"), lines
+    assert lines[2] == "threads agree: true"
     # same numbers as the separate servers give
     with running(rosen_crate / "bin" / "itest_rosen-server") as port:
         ra = one_shot(port, {"Run": {"parameter": [1.0, 100.0], "initial_guess": [0.5, 0.25]}})
     with running(alm_crate / "bin" / "itest_alm-server") as port:
         rb = one_shot(port, {"Run": {"parameter": [1.5, 1.0, -0.5]}})
-    for line, reply in zip(lines, (ra, rb)):
+    for line, reply in zip(lines[:2], (ra, rb)):
         got = [float(v) for v in line.split()[1:]]
         np.testing.assert_allclose(got, [reply["cost"], *reply["solution"]], rtol=1e-12, atol=1e-15)
     syms = subprocess.run(["nm", exe[0]], check=True, capture_output=True, text=True).stdout
