@@ -29,7 +29,7 @@ from atrgen import constraints as C
 from atrgen.build import build_crate, cargo_build
 from atrgen.cli import atrgen
 from atrgen.errors import BuildError
-from atrgen.formation import formation_problem, pack_parameters, rk4_step, unicycle_rhs
+from atrgen.formation import FormationConfig, formation_problem, pack_parameters, rk4_step, unicycle_rhs
 from atrgen.problem import Problem
 from atrgen.render import render_crate, write_crate
 from atrgen.settings import BuildSettings, SolverSettings
@@ -176,11 +176,7 @@ def test_formation_solver_matches_ipopt(atr_formation_crate: Path, label: str, p
     eigenvalue is about R = 0.1, so inputs agree to ~1e-3; the cost to 1e-4 relative (+1e-7).
     """
     prob = formation_problem()
-    x, gs = prob.p[:6], []
-    for i in range(10):
-        x = rk4_step(unicycle_rhs, x, prob.u[4 * i : 4 * i + 4], 0.01)
-        gs.append((x[0] - x[3]) ** 2 + (x[1] - x[4]) ** 2)
-    u_ref, cost_ref, _ = ipopt(prob, p, ca.vertcat(*gs), 0.495**2, 0.505**2)
+    u_ref, cost_ref, _ = ipopt(prob, p, ca.vertcat(*_distances_sq(prob.u, prob.p)), 0.495**2, 0.505**2)
     with running(atr_formation_crate / "bin" / "atr_formation-server") as port:
         reply = one_shot(port, {"Run": {"parameter": p.tolist()}})
     assert reply["exit_status"] == "Converged", reply
@@ -188,6 +184,56 @@ def test_formation_solver_matches_ipopt(atr_formation_crate: Path, label: str, p
     np.testing.assert_allclose(u, u_ref, atol=2e-3, rtol=0)
     assert reply["cost"] == pytest.approx(cost_ref, rel=1e-4, abs=1e-7)
     assert reply["f2_norm"] <= 1e-4
+
+
+@pytest.fixture(scope="session")
+def strong_formation_crate(tmp_path_factory: pytest.TempPathFactory, require_cargo: str) -> Path:
+    """The two-ATR solver with a steeper penalty schedule, for cases where the distance band binds."""
+    cfg = FormationConfig(solver=SolverSettings(initial_penalty=100.0, penalty_update_factor=5.0,
+                                                max_outer_iterations=20, max_inner_iterations=2000))
+    out = tmp_path_factory.mktemp("strong") / "crate"
+    build_crate(formation_problem(cfg), BuildSettings(name="itest_atr_strong", out_dir=out), cfg.solver)
+    return out
+
+
+def _binding_cases() -> list[tuple[str, np.ndarray]]:
+    n = 10
+    # robot 2 is asked to drive away sideways at 1 m/s while robot 1 creeps: the band must hold it back
+    x0 = np.array([0, 0, 0, 0, 0.504, np.pi / 2])
+    xref = np.array([[0.002 * i, 0, 0, 0, 0.504 + 0.01 * i, np.pi / 2] for i in range(n + 1)])
+    cases = [("pulled apart", pack_parameters(x0, xref, np.tile([0.2, 0, 1.0, 0], (n, 1))))]
+    x0 = np.array([0, 0, 0.3, 0.1, 0.49, -0.2])
+    xref = np.array([[0.01 * i, 0.003 * i, 0.3, 0.1 + 0.01 * i, 0.49, -0.2] for i in range(n + 1)])
+    cases.append(("diverging headings", pack_parameters(x0, xref, np.tile([1.0, 0, 1.0, 0], (n, 1)))))
+    return cases
+
+
+@pytest.mark.parametrize("label, p", _binding_cases(), ids=[c[0] for c in _binding_cases()])
+def test_formation_with_binding_distance_matches_ipopt(strong_formation_crate: Path, label: str,
+                                                       p: np.ndarray) -> None:
+    """The distance band is active: the penalty solution may violate it by ‖F2‖ ≤ delta_tolerance = 1e-4
+    (in d², i.e. ~1e-4 m in d), so the cost may sit up to 0.2 % below IPOPT's and inputs differ by < 1e-2."""
+    prob = formation_problem()
+    gs = _distances_sq(prob.u, prob.p)
+    u_ref, cost_ref, _ = ipopt(prob, p, ca.vertcat(*gs), 0.495**2, 0.505**2)
+    with running(strong_formation_crate / "bin" / "itest_atr_strong-server") as port:
+        reply = one_shot(port, {"Run": {"parameter": p.tolist()}})
+    assert reply["exit_status"] == "Converged", reply
+    assert reply["f2_norm"] <= 1e-4
+    u = np.array(reply["solution"])
+    np.testing.assert_allclose(u, u_ref, atol=1e-2, rtol=0)
+    assert reply["cost"] == pytest.approx(cost_ref, rel=2e-3)
+    d = np.sqrt(np.array(ca.Function("d", [prob.u, prob.p], [ca.vertcat(*gs)])(u, p)).ravel())
+    assert np.all(d <= 0.505 + 2e-4) and np.all(d >= 0.495 - 2e-4), d
+    assert np.max(d) > 0.5049 or np.min(d) < 0.4951  # the band really binds in these cases
+
+
+def _distances_sq(u: ca.SX, p: ca.SX) -> list[ca.SX]:
+    x, gs = p[:6], []
+    for i in range(10):
+        x = rk4_step(unicycle_rhs, x, u[4 * i : 4 * i + 4], 0.01)
+        gs.append((x[0] - x[3]) ** 2 + (x[1] - x[4]) ** 2)
+    return gs
 
 
 @pytest.mark.parametrize("p", [[1.0, 100.0], [1.0, 10.0], [0.2, 50.0], [-1.0, 100.0]])
