@@ -95,7 +95,7 @@ def test_table_shows_ratios_and_skipped_solvers() -> None:
         return {
             "wall": t, "baseline": baseline, "ratio_to_baseline_median": median / 20.0,
             "iterations": {"median": 4, "max": 7}, "exit_status": {"Converged": 9, "NotConvergedIterations": 1},
-            "accuracy": {"max_abs_rel_cost_gap": 1e-4, "max_distance_violation_m": -1e-3,
+            "accuracy": {"max_abs_rel_cost_gap": 1e-4, "p99_abs_rel_cost_gap": 5e-5, "max_distance_violation_m": -1e-3,
                          "solves_within_tolerance": 10, "solves": 10},
         }
 
@@ -103,7 +103,8 @@ def test_table_shows_ratios_and_skipped_solvers() -> None:
                                  {"OpEn": "opengen not installed"})
     lines = table.strip().splitlines()
     assert lines[2].startswith("| atrgen | 20.0 |") and "| — |" in lines[2]
-    assert "| 250.0 (vs atrgen) |" in lines[3]
+    assert "| 250.0 (vs atrgen) | 4 / 7 | 5.0e-05 / 1.0e-04 | -1.0000 |" in lines[3]
+    assert "\\|rel. cost gap\\|" in lines[0]
     assert lines[3].endswith("| 10/10 | 1 |")
     assert lines[4].startswith("| OpEn | skipped: opengen not installed")
 
@@ -205,7 +206,9 @@ def test_cli_bench_help_lists_its_options() -> None:
 
 
 @pytest.mark.cargo
-def test_bench_json_has_every_solver(tmp_path: Path, atr_formation_crate: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+def test_bench_json_has_every_solver(
+    tmp_path: Path, atr_formation_crate: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
     # Optimization Engine's build is too slow for the test suite: the harness must skip it, saying why.
     monkeypatch.setattr(opengen_peer, "available", lambda: False)
     doc = harness.run_bench(tmp_path / "out", crate_dir=atr_formation_crate, params=tiny_workload(6),

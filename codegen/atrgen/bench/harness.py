@@ -255,7 +255,7 @@ def format_table(summary: dict[str, Any], skipped: dict[str, str]) -> str:
     """The Markdown table of the runs (times in µs, ratio = run median / its atrgen baseline's median)."""
     head = (
         "| run | median µs | p90 µs | p99 µs | max µs | × atrgen (median) | iterations (median / max) "
-        "| max rel. cost gap | max dist. violation [mm] | within tol. | not converged |\n"
+        "| \\|rel. cost gap\\| p99 / max | max dist. violation [mm] | within tol. | not converged |\n"
         "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|\n"
     )
     rows = []
@@ -266,8 +266,10 @@ def format_table(summary: dict[str, Any], skipped: dict[str, str]) -> str:
         not_conv = sum(v for k, v in s["exit_status"].items() if k != "Converged")
         rows.append(
             f"| {name} | {w['median_us']:.1f} | {w['p90_us']:.1f} | {w['p99_us']:.1f} | {w['max_us']:.1f} "
-            f"| {ratio_txt} | {it['median']:.0f} / {it['max']:.0f} | {a['max_abs_rel_cost_gap']:.1e} "
-            f"| {1e3 * a['max_distance_violation_m']:+.4f} | {a['solves_within_tolerance']}/{a['solves']} | {not_conv} |"
+            f"| {ratio_txt} | {it['median']:.0f} / {it['max']:.0f} "
+            f"| {a['p99_abs_rel_cost_gap']:.1e} / {a['max_abs_rel_cost_gap']:.1e} "
+            f"| {1e3 * a['max_distance_violation_m']:+.4f} | {a['solves_within_tolerance']}/{a['solves']} "
+            f"| {not_conv} |"
         )
     for name, why in skipped.items():
         rows.append(f"| {name} | skipped: {why} | | | | | | | | | |")
@@ -302,7 +304,11 @@ def machine() -> dict[str, Any]:
     """nproc, the CPU model and the versions that produced the figures."""
     import casadi
 
-    info: dict[str, Any] = {"nproc": os.cpu_count(), "platform": platform.platform(), "python": platform.python_version()}
+    info: dict[str, Any] = {
+        "nproc": os.cpu_count(),
+        "platform": platform.platform(),
+        "python": platform.python_version(),
+    }
     try:
         info["lscpu"] = subprocess.run(["lscpu"], capture_output=True, text=True).stdout.splitlines()[:10]
     except OSError:
@@ -408,11 +414,6 @@ def run_bench(
         settings = FormationConfig().solver.to_dict()
         ob = opengen_peer.build(problem, settings, Path(open_dir), log=log)
         extra["open_build"] = {"build_s": ob["build_s"], "cached": ob["cached"]}
-        settings_tight = {**settings, "tolerance": TIGHT_TOLERANCE, "initial_tolerance": max(TIGHT_TOLERANCE, settings["initial_tolerance"])}
-        ob_tight = opengen_peer.build(problem, settings_tight, Path(open_dir), name=opengen_peer.OPEN_NAME + "_tight", log=log)
-        res, _ = replay_binary(ob_tight["bench_binary"], wl_path, "warm", work)
-        runs.append(Run(f"OpEn in-process warm {tight}", "OpEn", "in-process", "warm", res,
-                        f"atrgen in-process warm {tight}", f"generated with tolerance {TIGHT_TOLERANCE:g}"))
         for mode in ("warm", "cold"):
             res, _ = replay_binary(ob["bench_binary"], wl_path, mode, work)
             runs.append(Run(f"OpEn in-process {mode}", "OpEn", "in-process", mode, res, f"atrgen in-process {mode}",
@@ -422,6 +423,17 @@ def run_bench(
             extra["open_server_memory_bytes"] = vm_status(pid)
         runs.append(Run("OpEn TCP one-shot", "OpEn", "tcp-one-shot", "warm", res, "atrgen TCP one-shot",
                         "its only form; previous solution as initial_guess"))
+        settings_tight = {
+            **settings,
+            "tolerance": TIGHT_TOLERANCE,
+            "initial_tolerance": max(TIGHT_TOLERANCE, settings["initial_tolerance"]),
+        }
+        ob_tight = opengen_peer.build(
+            problem, settings_tight, Path(open_dir), name=opengen_peer.OPEN_NAME + "_tight", log=log
+        )
+        res, _ = replay_binary(ob_tight["bench_binary"], wl_path, "warm", work)
+        runs.append(Run(f"OpEn in-process warm {tight}", "OpEn", "in-process", "warm", res,
+                        f"atrgen in-process warm {tight}", f"generated with tolerance {TIGHT_TOLERANCE:g}"))
 
     if measure_builds:
         extra["build_times"] = measure_build_times(work, cold=not quick, log=log)
@@ -457,12 +469,12 @@ def _extras_text(doc: dict[str, Any]) -> str:
     lines = []
     if doc.get("cache_size_bytes") is not None:
         lines.append(f"solver cache: {doc['cache_size_bytes']} bytes ({doc['cache_size_floats']} f64)")
-    mem = doc.get("server_memory_bytes") or {}
-    if mem:
-        lines.append(f"atrgen server memory: VmRSS {mem.get('VmRSS', 0) / 2**20:.1f} MiB, peak {mem.get('VmHWM', 0) / 2**20:.1f} MiB")
-    mem = doc.get("open_server_memory_bytes") or {}
-    if mem:
-        lines.append(f"OpEn server memory: VmRSS {mem.get('VmRSS', 0) / 2**20:.1f} MiB, peak {mem.get('VmHWM', 0) / 2**20:.1f} MiB")
+    for who, key in (("atrgen", "server_memory_bytes"), ("OpEn", "open_server_memory_bytes")):
+        mem = doc.get(key) or {}
+        if mem:
+            mib = {k: v / 2**20 for k, v in mem.items()}
+            rss, peak = mib.get("VmRSS", 0.0), mib.get("VmHWM", 0.0)
+            lines.append(f"{who} server memory: VmRSS {rss:.1f} MiB, peak {peak:.1f} MiB")
     bt = doc.get("build_times") or {}
     if "warm_s" in bt:
         lines.append(f"atrgen build, warm cargo cache: {bt['warm_s']:.1f} s")

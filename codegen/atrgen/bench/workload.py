@@ -71,7 +71,9 @@ def record(case: int = 2, seed: int = 0, noise: bool = True) -> tuple[np.ndarray
     return params, meta
 
 
-def load_or_record(out_dir: Path, case: int = 2, seed: int = 0, noise: bool = True, log=print) -> tuple[np.ndarray, dict]:
+def load_or_record(
+    out_dir: Path, case: int = 2, seed: int = 0, noise: bool = True, log=print
+) -> tuple[np.ndarray, dict]:
     """The workload of `out_dir` (recorded there first if missing or recorded with other settings)."""
     path = out_dir / WORKLOAD_FILE
     meta_path = out_dir / META_FILE
