@@ -489,3 +489,22 @@ def test_generated_c_is_deterministic_and_prefixed() -> None:
     for line in a.c_source.splitlines():
         if line.startswith("static "):
             assert line.startswith(("static const ", "static int ", "static void ", "static casadi_real ")), line
+
+
+def test_ocp_exact_unicycle_discretisation() -> None:
+    """The OCP layer's built-in exact unicycle step equals a numpy rollout of (3.7) for one robot."""
+    ocp = OptimalControlProblem(3, 2, 4, 0.2, None, "exact_unicycle").with_terminal_cost(lambda x, p: ca.sumsqr(x))
+    prob = ocp.to_problem()
+    u = np.array([0.5, 1.0, 0.4, -2.0, 0.3, 0.0, 0.2, 0.5])
+    x = np.array([0.1, 0.2, 0.3])
+    for i in range(4):
+        v, w = u[2 * i], u[2 * i + 1]
+        if w == 0.0:
+            x = x + 0.2 * np.array([v * np.cos(x[2]), v * np.sin(x[2]), 0.0])
+        else:
+            x = x + np.array([v / w * (np.sin(x[2] + w * 0.2) - np.sin(x[2])),
+                              v / w * (np.cos(x[2]) - np.cos(x[2] + w * 0.2)), w * 0.2])
+    got = float(ca.Function("f", [prob.u, prob.p], [prob.cost])(u, [0.1, 0.2, 0.3]))
+    assert got == pytest.approx(float(x @ x), rel=1e-12)
+    with pytest.raises(ConfigError, match=r"'exact_unicycle' needs k stacked unicycles \(nx = 3k, nu = 2k\)"):
+        OptimalControlProblem(4, 2, 3, 0.1, None, "exact_unicycle")

@@ -21,7 +21,7 @@ import numpy as np
 
 from atrgen.constraints import Rectangle
 from atrgen.errors import ConfigError
-from atrgen.ocp import OptimalControlProblem, euler_step, rk4_step
+from atrgen.ocp import OptimalControlProblem, _symbolic, euler_step, exact_unicycle_step, rk4_step, unicycle_rhs
 from atrgen.problem import Problem
 from atrgen.settings import SolverSettings, check_unknown_keys
 
@@ -44,71 +44,6 @@ __all__ = [
 NX = 6  # [X1 Y1 phi1 X2 Y2 phi2]
 NU = 4  # [v1 w1 v2 w2]
 DISCRETISATIONS = ("rk4", "euler", "exact")
-# Below this |omega * Ts / 2| the exact step uses the Taylor series of sin(h)/h (error < 1e-21).
-_SINC_SWITCH = 1e-3
-
-
-def _symbolic(*xs: Any) -> bool:
-    return any(isinstance(x, (ca.SX, ca.MX)) for x in xs)
-
-
-def unicycle_rhs(x: Any, u: Any) -> Any:
-    """Continuous dynamics of k stacked unicycles (thesis 3.4): x = [X Y phi]*k, u = [v omega]*k."""
-    if _symbolic(x, u):
-        k = x.numel() // 3
-        rows = []
-        for j in range(k):
-            phi, v, w = x[3 * j + 2], u[2 * j], u[2 * j + 1]
-            rows += [v * ca.cos(phi), v * ca.sin(phi), w]
-        return ca.vertcat(*rows)
-    x = np.asarray(x, dtype=float).reshape(-1)
-    u = np.asarray(u, dtype=float).reshape(-1)
-    out = np.empty_like(x)
-    out[0::3] = u[0::2] * np.cos(x[2::3])
-    out[1::3] = u[0::2] * np.sin(x[2::3])
-    out[2::3] = u[1::2]
-    return out
-
-
-def _sinc_sym(h: Any) -> Any:
-    small = ca.fabs(h) < _SINC_SWITCH
-    # The guarded denominator keeps sin(h)/h (and its derivative) finite on the branch not taken.
-    safe = ca.if_else(small, 1.0, h)
-    return ca.if_else(small, 1 - h**2 / 6 + h**4 / 120, ca.sin(safe) / safe)
-
-
-def _sinc_num(h: np.ndarray) -> np.ndarray:
-    small = np.abs(h) < _SINC_SWITCH
-    safe = np.where(small, 1.0, h)
-    return np.where(small, 1 - h**2 / 6 + h**4 / 120, np.sin(safe) / safe)
-
-
-def exact_unicycle_step(x: Any, u: Any, ts: float) -> Any:
-    """Exact motion along a circular arc over `ts` (thesis 3.7), k stacked unicycles.
-
-    Written as X+ = X + v ts sinc(w ts/2) cos(phi + w ts/2) (same for Y with sin), which equals (3.7)
-    for w != 0 and tends smoothly to the straight-line step as w -> 0, so it is safe to differentiate.
-    """
-    if _symbolic(x, u):
-        k = x.numel() // 3
-        rows = []
-        for j in range(k):
-            X, Y, phi = x[3 * j], x[3 * j + 1], x[3 * j + 2]
-            v, w = u[2 * j], u[2 * j + 1]
-            h = w * ts / 2
-            s = v * ts * _sinc_sym(h)
-            rows += [X + s * ca.cos(phi + h), Y + s * ca.sin(phi + h), phi + w * ts]
-        return ca.vertcat(*rows)
-    x = np.asarray(x, dtype=float).reshape(-1)
-    u = np.asarray(u, dtype=float).reshape(-1)
-    v, w = u[0::2], u[1::2]
-    h = w * ts / 2
-    s = v * ts * _sinc_num(h)
-    out = np.empty_like(x)
-    out[0::3] = x[0::3] + s * np.cos(x[2::3] + h)
-    out[1::3] = x[1::3] + s * np.sin(x[2::3] + h)
-    out[2::3] = x[2::3] + w * ts
-    return out
 
 
 def _diag(name: str, value: Any, n: int) -> tuple[float, ...]:
@@ -300,10 +235,8 @@ def formation_ocp(config: FormationConfig | None = None, **overrides: Any) -> Op
         xt = x - params[NX * n : NX * (n + 1)]
         return 0.5 * ca.bilin(qf, xt, xt)
 
-    if cfg.discretisation == "exact":
-        ocp = OptimalControlProblem(NX, NU, n, cfg.Ts, None, exact_unicycle_step, n_params=parameter_length(n) - NX)
-    else:
-        ocp = OptimalControlProblem(NX, NU, n, cfg.Ts, unicycle_rhs, cfg.discretisation, parameter_length(n) - NX)
+    discretisation = "exact_unicycle" if cfg.discretisation == "exact" else cfg.discretisation
+    ocp = OptimalControlProblem(NX, NU, n, cfg.Ts, unicycle_rhs, discretisation, parameter_length(n) - NX)
     bound = [cfg.v_max, cfg.w_max, cfg.v_max, cfg.w_max]
     return (
         ocp.with_stage_cost(stage_cost)

@@ -22,7 +22,7 @@ from atrgen.constraints import CartesianProduct, Constraint, NoConstraints, Rect
 from atrgen.errors import ConfigError
 from atrgen.problem import Problem
 
-__all__ = ["OptimalControlProblem", "rk4_step", "euler_step", "DISCRETISATIONS"]
+__all__ = ["OptimalControlProblem", "rk4_step", "euler_step", "unicycle_rhs", "exact_unicycle_step", "DISCRETISATIONS"]
 
 Vector = Any  # a CasADi SX/MX/DM column or a numpy array
 Dynamics = Callable[[Vector, Vector], Vector]
@@ -43,7 +43,74 @@ def euler_step(f: Dynamics, x: Vector, u: Vector, ts: float) -> Vector:
     return x + ts * f(x, u)
 
 
-DISCRETISATIONS = ("rk4", "euler")
+# Below this |omega * Ts / 2| the exact step uses the Taylor series of sin(h)/h (error < 1e-21).
+_SINC_SWITCH = 1e-3
+
+
+def _symbolic(*xs: Any) -> bool:
+    return any(isinstance(x, (ca.SX, ca.MX)) for x in xs)
+
+
+def unicycle_rhs(x: Any, u: Any) -> Any:
+    """Continuous dynamics of k stacked unicycles (thesis 3.4): x = [X Y phi]*k, u = [v omega]*k."""
+    if _symbolic(x, u):
+        k = x.numel() // 3
+        rows = []
+        for j in range(k):
+            phi, v, w = x[3 * j + 2], u[2 * j], u[2 * j + 1]
+            rows += [v * ca.cos(phi), v * ca.sin(phi), w]
+        return ca.vertcat(*rows)
+    x = np.asarray(x, dtype=float).reshape(-1)
+    u = np.asarray(u, dtype=float).reshape(-1)
+    out = np.empty_like(x)
+    out[0::3] = u[0::2] * np.cos(x[2::3])
+    out[1::3] = u[0::2] * np.sin(x[2::3])
+    out[2::3] = u[1::2]
+    return out
+
+
+def _sinc_sym(h: Any) -> Any:
+    small = ca.fabs(h) < _SINC_SWITCH
+    # The guarded denominator keeps sin(h)/h (and its derivative) finite on the branch not taken.
+    safe = ca.if_else(small, 1.0, h)
+    return ca.if_else(small, 1 - h**2 / 6 + h**4 / 120, ca.sin(safe) / safe)
+
+
+def _sinc_num(h: np.ndarray) -> np.ndarray:
+    small = np.abs(h) < _SINC_SWITCH
+    safe = np.where(small, 1.0, h)
+    return np.where(small, 1 - h**2 / 6 + h**4 / 120, np.sin(safe) / safe)
+
+
+def exact_unicycle_step(x: Any, u: Any, ts: float) -> Any:
+    """Exact motion along a circular arc over `ts` (thesis 3.7), k stacked unicycles.
+
+    Written as X+ = X + v ts sinc(w ts/2) cos(phi + w ts/2) (same for Y with sin), which equals (3.7)
+    for w != 0 and tends smoothly to the straight-line step as w -> 0, so it is safe to differentiate.
+    """
+    if _symbolic(x, u):
+        k = x.numel() // 3
+        rows = []
+        for j in range(k):
+            X, Y, phi = x[3 * j], x[3 * j + 1], x[3 * j + 2]
+            v, w = u[2 * j], u[2 * j + 1]
+            h = w * ts / 2
+            s = v * ts * _sinc_sym(h)
+            rows += [X + s * ca.cos(phi + h), Y + s * ca.sin(phi + h), phi + w * ts]
+        return ca.vertcat(*rows)
+    x = np.asarray(x, dtype=float).reshape(-1)
+    u = np.asarray(u, dtype=float).reshape(-1)
+    v, w = u[0::2], u[1::2]
+    h = w * ts / 2
+    s = v * ts * _sinc_num(h)
+    out = np.empty_like(x)
+    out[0::3] = x[0::3] + s * np.cos(x[2::3] + h)
+    out[1::3] = x[1::3] + s * np.sin(x[2::3] + h)
+    out[2::3] = x[2::3] + w * ts
+    return out
+
+
+DISCRETISATIONS = ("rk4", "euler", "exact_unicycle")
 
 
 @dataclass(frozen=True)
@@ -57,8 +124,8 @@ class _PathConstraint:
 class OptimalControlProblem:
     """A discrete-time optimal control problem over `horizon` steps of length `ts`.
 
-    dynamics: continuous `xdot = f(x, u)` (used with "rk4" or "euler"), or None when
-      `discretisation` is a callable `step(x, u, ts) -> x_next`.
+    dynamics: continuous `xdot = f(x, u)` (used with "rk4" or "euler"); may be None with
+      "exact_unicycle" (k stacked unicycles, thesis 3.7) or a callable `step(x, u, ts) -> x_next`.
     n_params: length of the user parameter block after `x_0` in `p`.
     Cost callables: `stage_cost(x_i, u_i, params, i)` for i = 0..N-1, `terminal_cost(x_N, params)`.
     Path constraints: `fn(x_i, u_i, params, i)` at the given stages (default 1..N, the predicted
@@ -96,7 +163,13 @@ class OptimalControlProblem:
                     f"OptimalControlProblem.discretisation: got {d!r}, expected one of {list(DISCRETISATIONS)} "
                     "or a callable step(x, u, ts)"
                 )
-            if not callable(self.dynamics):
+            if d == "exact_unicycle":
+                if self.nx % 3 or self.nu != 2 * (self.nx // 3):
+                    raise ConfigError(
+                        f"OptimalControlProblem.discretisation: 'exact_unicycle' needs k stacked unicycles "
+                        f"(nx = 3k, nu = 2k), got nx = {self.nx}, nu = {self.nu}"
+                    )
+            elif not callable(self.dynamics):
                 raise ConfigError(
                     f"OptimalControlProblem.dynamics: got {self.dynamics!r}, expected a callable f(x, u) -> xdot "
                     f"(needed by discretisation {d!r})"
@@ -188,6 +261,8 @@ class OptimalControlProblem:
             return lambda x, u, ts: rk4_step(self.dynamics, x, u, ts)  # type: ignore[arg-type]
         if d == "euler":
             return lambda x, u, ts: euler_step(self.dynamics, x, u, ts)  # type: ignore[arg-type]
+        if d == "exact_unicycle":
+            return exact_unicycle_step
         return d  # type: ignore[return-value]
 
     def to_problem(self) -> Problem:
