@@ -103,3 +103,34 @@ def test_help_has_examples() -> None:
     assert code == 0 and "Examples:" in out and "atrgen build --config atr.toml" in out
     code, out = _run("build", "--help")
     assert code == 0 and "Examples:" in out and "--vendor" in out and "--target" in out
+
+
+def test_a_non_editable_install_renders_the_same_crate(tmp_path: Path, repo_root: Path) -> None:
+    """`pip install .` (a real copy, not the editable finder) ships templates and runtime: the
+    installed `atrgen build`, run from an unrelated directory, writes the same files."""
+    import os
+    import subprocess
+    import sys
+
+    site = tmp_path / "site"
+    subprocess.run([sys.executable, "-m", "pip", "install", "-q", "--no-deps", "--no-build-isolation",
+                    "--target", str(site), str(repo_root)], check=True, capture_output=True)
+    assert (site / "atrgen" / "templates" / "crate" / "src" / "lib.rs.jinja").is_file()
+    assert (site / "atrgen" / "runtime" / "Cargo.toml").is_file()
+    cwd = tmp_path / "elsewhere"
+    cwd.mkdir()
+    env = dict(os.environ, PYTHONPATH=str(site))
+    probe = subprocess.run([sys.executable, "-c", "import atrgen; print(atrgen.__file__)"], cwd=cwd, env=env,
+                           check=True, capture_output=True, text=True)
+    assert probe.stdout.strip().startswith(str(site))  # the installed copy, not the checkout
+    subprocess.run([sys.executable, "-m", "atrgen.cli", "build", "--no-build"], cwd=cwd, env=env, check=True,
+                   capture_output=True)
+    installed = cwd / "generated" / "atr_formation"
+    code, out = _run("build", "--no-build", "--out", str(tmp_path / "editable"))
+    assert code == 0, out
+    names = sorted(p.relative_to(installed).as_posix() for p in installed.rglob("*") if p.is_file())
+    assert names == sorted(
+        p.relative_to(tmp_path / "editable").as_posix() for p in (tmp_path / "editable").rglob("*") if p.is_file()
+    )
+    for rel in names:
+        assert (installed / rel).read_bytes() == (tmp_path / "editable" / rel).read_bytes(), rel
