@@ -39,6 +39,8 @@ __all__ = [
     "pack_parameters",
     "unpack_parameters",
     "distance_penalty",
+    "formation_notes",
+    "input_bounds",
 ]
 
 NX = 6  # [X1 Y1 phi1 X2 Y2 phi2]

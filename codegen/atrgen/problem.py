@@ -117,7 +117,7 @@ class Problem:
         return replace(self, u_set=u_set)
 
     def with_penalty_constraints(self, f2: object) -> Problem:
-        """Add F2(u, p) = 0, handled by the quadratic penalty method."""
+        """Set F2(u, p) = 0 (replacing any earlier F2), handled by the quadratic penalty method."""
         expr = _as_expr("F2", f2, self.u)
         if expr.numel() == 0:
             raise ConfigError("F2: got an empty expression, expected at least one row")
@@ -125,7 +125,7 @@ class Problem:
         return replace(self, f2=expr)
 
     def with_aug_lagrangian_constraints(self, f1: object, c_set: Constraint, y_set: Constraint | None = None) -> Problem:
-        """Add F1(u, p) in C, handled by the augmented Lagrangian method.
+        """Set F1(u, p) in C (replacing any earlier F1), handled by the augmented Lagrangian method.
 
         `c_set` must be convex. `y_set` bounds the multipliers; by default a large box, as in
         Optimization Engine, so that the multiplier update stays finite.
