@@ -424,3 +424,18 @@ def test_generated_crate_is_clippy_clean(alm_crate: Path) -> None:
     files = [m.group(1) for m in re.finditer(r"^Diff in (.+?):\d+:", fmt.stdout, re.MULTILINE)]
     diffs = [f for f in files if f.endswith(ours)]
     assert not diffs, fmt.stdout[-4000:]
+
+
+def test_no_build_in_between_does_not_leave_a_stale_binary(rosen_crate: Path, tmp_path: Path) -> None:
+    """Generate a changed crate with --no-build, then build: cargo must run (the binary is stale)."""
+    src = (rosen_crate.parent / "rosen_problem.py").read_text()
+    changed = tmp_path / "rosen_problem.py"
+    changed.write_text(src.replace("max_outer_iterations=30", "max_outer_iterations=31"))
+    out = tmp_path / "crate"
+    shutil.copytree(rosen_crate, out, ignore=shutil.ignore_patterns("target"))
+    args = ["build", str(changed), "--name", "itest_rosen", "--out", str(out)]
+    assert CliRunner().invoke(atrgen, [*args, "--no-build"]).exit_code == 0
+    result = CliRunner().invoke(atrgen, args)
+    assert result.exit_code == 0, result.output
+    assert "cargo build" in result.output and "up to date" not in result.output
+    assert json.loads((out / "atrgen.json").read_text())["solver_settings"]["max_outer_iterations"] == 31

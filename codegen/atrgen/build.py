@@ -84,7 +84,11 @@ def build_crate(
     binary = server_binary_path(crate_dir, build.name)
     old = read_manifest(crate_dir)
     unchanged = old is not None and old.get("input_hash") == rendered.input_hash
-    if unchanged and (no_build or binary.is_file()) and (not build.vendor or (crate_dir / "vendor").is_dir()):
+    # The binary is current only if it was built from exactly these inputs (a --no-build run in between
+    # updates the manifest but not the binary), which the stamp next to it records.
+    stamp = binary.with_name(binary.name + ".input-hash")
+    binary_current = binary.is_file() and stamp.is_file() and stamp.read_text().strip() == rendered.input_hash
+    if unchanged and (no_build or binary_current) and (not build.vendor or (crate_dir / "vendor").is_dir()):
         say(f"{crate_dir}: up to date (input hash {rendered.input_hash[:12]})")
         return BuildResult(crate_dir, None if no_build else binary, True, [], rendered.input_hash)
 
@@ -100,6 +104,7 @@ def build_crate(
     shutil.copy2(built, tmp)
     # rename over the old file: a server still running from it keeps its inode ("text file busy" otherwise)
     os.replace(tmp, binary)
+    stamp.write_text(rendered.input_hash + "\n")
     return BuildResult(crate_dir, binary, False, changed, rendered.input_hash)
 
 
