@@ -163,6 +163,35 @@ def test_recording_controller_keeps_every_parameter_vector() -> None:
     np.testing.assert_array_equal(np.array(rec.params), p)
 
 
+def test_interleaved_replays_keep_each_solves_median(tmp_path: Path) -> None:
+    """A stand-in bench program whose k-th invocation reports k µs for solve 0 and 10 k µs for solve 1."""
+    import stat
+    import sys
+
+    counter = tmp_path / "count"
+    prog = tmp_path / "fake-bench"
+    prog.write_text(
+        f"#!{sys.executable}\n"
+        "import sys, numpy as np\n"
+        "from pathlib import Path\n"
+        "from atrgen.bench.records import Results, write_results\n"
+        f"c = Path({str(counter)!r}); k = int(c.read_text()) + 1 if c.exists() else 1; c.write_text(str(k))\n"
+        "wall = np.array([k, 10 * k]) * 1e-6\n"
+        "write_results(Path(sys.argv[2]), Results(wall, wall, ['Converged'] * 2, np.ones(2, int),\n"
+        "              np.array([3, 4]), np.zeros(2), np.zeros((2, 40))))\n"
+        "print('{\"cache_size_floats\": 7}')\n"
+    )
+    prog.chmod(prog.stat().st_mode | stat.S_IEXEC)
+    write_workload(tmp_path / "w.f64", np.zeros((2, 112)))
+    run = harness.Run("fake", "fake", "in-process", "warm", None, "fake")
+    summaries = harness.replay_interleaved([(run, prog, "warm", ())], tmp_path / "w.f64", tmp_path, repeats=5)
+    assert summaries == {"fake": {"cache_size_floats": 7}}
+    np.testing.assert_allclose(run.results.wall_s, [3e-6, 30e-6])  # medians of 1..5 and 10..50
+    np.testing.assert_array_equal(run.results.inner_iterations, [3, 4])
+    with pytest.raises(ConfigError, match="repeats: got 0"):
+        harness.replay_interleaved([(run, prog, "warm", ())], tmp_path / "w.f64", tmp_path, repeats=0)
+
+
 # -- the formulation and the CasADi peers -------------------------------------------------------------
 
 

@@ -10,8 +10,10 @@ Runs (each a sequence of solves of the same problems, in the closed loop's order
 * Optimization Engine: in-process (a Rust program linking its generated crate), warm and cold, and its TCP
   server in the one-shot form (the only one it speaks), when `opengen` is installed.
 
-The accuracy reference is IPOPT warm-started on the same instance (hard distance band); every solution
-is judged by the same CasADi function: its cost and its predicted distances d_1..d_N.
+The in-process programs run IN_PROCESS_REPEATS times each, interleaved, and every solve's time is its
+median over the passes (the machine is shared; see `replay_interleaved`). The accuracy reference is IPOPT
+warm-started on the same instance (hard distance band); every solution is judged by the same CasADi
+function: its cost and its predicted distances d_1..d_N.
 """
 
 from __future__ import annotations
@@ -49,6 +51,8 @@ CRATE_NAME = "atr_formation"
 #: The default inner tolerance (1e-4) leaves cost gaps of up to a few 1e-2 on the smallest costs; this one
 #: brings every atrgen solve within COST_TOLERANCE, and both atrgen and OpEn are also timed with it.
 TIGHT_TOLERANCE = 1e-5
+#: In-process replays are cheap (a few ms per pass): each runs this many times, interleaved.
+IN_PROCESS_REPEATS = 5
 
 
 @dataclass
@@ -59,7 +63,7 @@ class Run:
     solver: str
     channel: str  # in-process | tcp-persistent | tcp-one-shot | casadi-nlpsol
     start: str  # warm | cold
-    results: Results
+    results: Results | None  # None until replayed
     baseline: str  # the atrgen run this one is compared with
     note: str = ""
 
@@ -135,6 +139,36 @@ def replay_binary(
         if line.startswith("{"):
             summary = json.loads(line)
     return read_results(out), summary
+
+
+def replay_interleaved(
+    jobs: list[tuple[Run, Path, str, tuple[str, ...]]], workload: Path, work_dir: Path,
+    repeats: int | None = None,
+) -> dict[str, dict[str, Any]]:
+    """Replay every in-process job `repeats` times, round-robin, and keep each solve's median time.
+
+    On a shared machine a preemption lands on one pass, not on all: the per-solve median over passes run
+    side by side removes it, and no solver gets the quieter minute. The solutions and iteration counts
+    are the same in every pass (the programs are deterministic); the first pass's are kept. Fills
+    `run.results` of every job and returns each program's JSON summary.
+    """
+    repeats = IN_PROCESS_REPEATS if repeats is None else repeats
+    if repeats < 1:
+        raise ConfigError(f"repeats: got {repeats!r}, expected an integer >= 1")
+    passes: dict[str, list[Results]] = {run.name: [] for run, *_ in jobs}
+    summaries: dict[str, dict[str, Any]] = {}
+    for _ in range(repeats):
+        for run, binary, mode, args in jobs:
+            res, summary = replay_binary(binary, workload, mode, work_dir, args)
+            passes[run.name].append(res)
+            summaries.setdefault(run.name, summary)
+    for run, *_ in jobs:
+        first = passes[run.name][0]
+        wall = np.median(np.array([r.wall_s for r in passes[run.name]]), axis=0)
+        own = np.median(np.array([r.solver_s for r in passes[run.name]]), axis=0)
+        run.results = Results(wall, own, first.exit_status, first.outer_iterations, first.inner_iterations,
+                              first.cost, first.solutions)
+    return summaries
 
 
 def _results_from_replies(replies: list[Any], wall: list[float], n_u: int) -> Results:
@@ -375,15 +409,52 @@ def run_bench(
     log("building the atrgen solver (`atrgen build`, skipped when up to date) ...")
     built = build_atrgen(Path(crate_dir), log)
     extra["atrgen_build"] = {"build_s": built["build_s"], "skipped": built["skipped"]}
-    for mode in ("warm", "cold"):
-        res, summ = replay_binary(built["bench_binary"], wl_path, mode, work)
-        runs.append(Run(f"atrgen in-process {mode}", "atrgen", "in-process", mode, res, f"atrgen in-process {mode}"))
-        extra.setdefault("cache_size_bytes", summ.get("cache_size_bytes"))
-        extra.setdefault("cache_size_floats", summ.get("cache_size_floats"))
     tight = f"tol {TIGHT_TOLERANCE:g}"
-    res, _ = replay_binary(built["bench_binary"], wl_path, "warm", work, ("--tolerance", repr(TIGHT_TOLERANCE)))
-    runs.append(Run(f"atrgen in-process warm {tight}", "atrgen", "in-process", "warm", res,
-                    f"atrgen in-process warm {tight}", f"inner tolerance {TIGHT_TOLERANCE:g} instead of 1e-4"))
+    tight_args = ("--tolerance", repr(TIGHT_TOLERANCE))
+    # (run, binary, mode, extra args); replayed together, round-robin, see `replay_interleaved`.
+    in_process: list[tuple[Run, Path, str, tuple[str, ...]]] = []
+    for mode in ("warm", "cold"):
+        run = Run(f"atrgen in-process {mode}", "atrgen", "in-process", mode, None, f"atrgen in-process {mode}")
+        in_process.append((run, built["bench_binary"], mode, ()))
+    run = Run(f"atrgen in-process warm {tight}", "atrgen", "in-process", "warm", None,
+              f"atrgen in-process warm {tight}", f"inner tolerance {TIGHT_TOLERANCE:g} instead of 1e-4")
+    in_process.append((run, built["bench_binary"], "warm", tight_args))
+
+    ob = None
+    if not include_open:
+        skipped["OpEn"] = "disabled (--no-open)"
+    elif not opengen_peer.available():
+        skipped["OpEn"] = "opengen not installed (pip install 'atrgen[bench]')"
+    else:
+        log("building the Optimization Engine solver (opengen; skipped when up to date) ...")
+        from atrgen.formation import FormationConfig
+
+        settings = FormationConfig().solver.to_dict()
+        ob = opengen_peer.build(problem, settings, Path(open_dir), log=log)
+        settings_tight = {
+            **settings,
+            "tolerance": TIGHT_TOLERANCE,
+            "initial_tolerance": max(TIGHT_TOLERANCE, settings["initial_tolerance"]),
+        }
+        ob_tight = opengen_peer.build(
+            problem, settings_tight, Path(open_dir), name=opengen_peer.OPEN_NAME + "_tight", log=log
+        )
+        extra["open_build"] = {"build_s": ob["build_s"] + ob_tight["build_s"], "cached": ob["cached"]}
+        for mode in ("warm", "cold"):
+            run = Run(f"OpEn in-process {mode}", "OpEn", "in-process", mode, None, f"atrgen in-process {mode}",
+                      "warm: previous solution only (OpEn's server policy)")
+            in_process.append((run, ob["bench_binary"], mode, ()))
+        run = Run(f"OpEn in-process warm {tight}", "OpEn", "in-process", "warm", None,
+                  f"atrgen in-process warm {tight}", f"generated with tolerance {TIGHT_TOLERANCE:g}")
+        in_process.append((run, ob_tight["bench_binary"], "warm", ()))
+
+    log(f"in-process replays ({IN_PROCESS_REPEATS} interleaved passes each) ...")
+    summaries = replay_interleaved(in_process, wl_path, work)
+    runs.extend(run for run, *_ in in_process)
+    first = summaries.get(in_process[0][0].name, {})
+    extra["cache_size_bytes"] = first.get("cache_size_bytes")
+    extra["cache_size_floats"] = first.get("cache_size_floats")
+
     log("atrgen over TCP ...")
     res, memory = replay_tcp_persistent(built["server_binary"], params, problem.n_u)
     runs.append(Run("atrgen TCP persistent", "atrgen", "tcp-persistent", "warm", res, "atrgen TCP persistent",
@@ -395,6 +466,12 @@ def run_bench(
         res = replay_tcp_one_shot(server.port, params, problem.n_u)
     runs.append(Run("atrgen TCP one-shot", "atrgen", "tcp-one-shot", "warm", res, "atrgen TCP one-shot",
                     "new connection per solve, previous solution as initial_guess"))
+    if ob is not None:
+        with opengen_peer.tcp_server(ob["tcp_binary"]) as (port, pid):
+            res = replay_tcp_one_shot(port, params, problem.n_u)
+            extra["open_server_memory_bytes"] = vm_status(pid)
+        runs.append(Run("OpEn TCP one-shot", "OpEn", "tcp-one-shot", "warm", res, "atrgen TCP one-shot",
+                        "its only form; previous solution as initial_guess"))
 
     for peer in casadi_peers.PEERS:
         for mode in ("warm", "cold"):
@@ -402,38 +479,6 @@ def run_bench(
             res = casadi_peers.replay(problem, peer, params, warm=(mode == "warm"))
             runs.append(Run(f"casadi {peer.name} {mode}", peer.name, "casadi-nlpsol", mode, res,
                             f"atrgen in-process {mode}"))
-
-    if not include_open:
-        skipped["OpEn"] = "disabled (--no-open)"
-    elif not opengen_peer.available():
-        skipped["OpEn"] = "opengen not installed (pip install 'atrgen[bench]')"
-    else:
-        log("building the Optimization Engine solver (opengen; skipped when up to date) ...")
-        from atrgen.formation import FormationConfig
-
-        settings = FormationConfig().solver.to_dict()
-        ob = opengen_peer.build(problem, settings, Path(open_dir), log=log)
-        extra["open_build"] = {"build_s": ob["build_s"], "cached": ob["cached"]}
-        for mode in ("warm", "cold"):
-            res, _ = replay_binary(ob["bench_binary"], wl_path, mode, work)
-            runs.append(Run(f"OpEn in-process {mode}", "OpEn", "in-process", mode, res, f"atrgen in-process {mode}",
-                            "warm: previous solution only (OpEn's server policy)"))
-        with opengen_peer.tcp_server(ob["tcp_binary"]) as (port, pid):
-            res = replay_tcp_one_shot(port, params, problem.n_u)
-            extra["open_server_memory_bytes"] = vm_status(pid)
-        runs.append(Run("OpEn TCP one-shot", "OpEn", "tcp-one-shot", "warm", res, "atrgen TCP one-shot",
-                        "its only form; previous solution as initial_guess"))
-        settings_tight = {
-            **settings,
-            "tolerance": TIGHT_TOLERANCE,
-            "initial_tolerance": max(TIGHT_TOLERANCE, settings["initial_tolerance"]),
-        }
-        ob_tight = opengen_peer.build(
-            problem, settings_tight, Path(open_dir), name=opengen_peer.OPEN_NAME + "_tight", log=log
-        )
-        res, _ = replay_binary(ob_tight["bench_binary"], wl_path, "warm", work)
-        runs.append(Run(f"OpEn in-process warm {tight}", "OpEn", "in-process", "warm", res,
-                        f"atrgen in-process warm {tight}", f"generated with tolerance {TIGHT_TOLERANCE:g}"))
 
     if measure_builds:
         extra["build_times"] = measure_build_times(work, cold=not quick, log=log)
