@@ -75,16 +75,28 @@ def _target_dir() -> Path:
     return Path(os.environ.get("CARGO_TARGET_DIR") or Path.cwd() / "target").resolve()
 
 
+def bench_target_dir() -> Path:
+    """The benchmark's own cargo target dir, `$CARGO_TARGET_DIR/atrgen-bench`.
+
+    cargo gives two crates with the same name and version the same artifact and fingerprint names in
+    one target dir whatever their directory, so a second `atr_formation` (a test's, with another N)
+    makes the first's build "fresh" and hands it the other's binary. Nobody else builds here.
+    """
+    return _target_dir() / "atrgen-bench"
+
+
 def build_atrgen(crate_dir: Path, log: Log, target_dir: Path | None = None) -> dict[str, Any]:
-    """`atrgen build` of the two-ATR crate into `crate_dir` (hash-skipped when unchanged) + its bench binary."""
+    """`atrgen build` of the two-ATR crate into `crate_dir` (hash-skipped when unchanged) + its bench binary.
+
+    Built in `target_dir` (default `bench_target_dir()`).
+    """
     from atrgen.build import build_crate
     from atrgen.formation import FormationConfig, formation_problem
     from atrgen.settings import BuildSettings
 
     cfg = FormationConfig()
     env_before = os.environ.get("CARGO_TARGET_DIR")
-    if target_dir is not None:
-        os.environ["CARGO_TARGET_DIR"] = str(target_dir)
+    os.environ["CARGO_TARGET_DIR"] = str(target_dir or bench_target_dir())
     try:
         t0 = time.perf_counter()
         result = build_crate(
@@ -98,11 +110,10 @@ def build_atrgen(crate_dir: Path, log: Log, target_dir: Path | None = None) -> d
         build_s = time.perf_counter() - t0
         bench_bin = _bench_binary(crate_dir)
     finally:
-        if target_dir is not None:
-            if env_before is None:
-                os.environ.pop("CARGO_TARGET_DIR", None)
-            else:
-                os.environ["CARGO_TARGET_DIR"] = env_before
+        if env_before is None:
+            os.environ.pop("CARGO_TARGET_DIR", None)
+        else:
+            os.environ["CARGO_TARGET_DIR"] = env_before
     return {"server_binary": result.binary, "bench_binary": bench_bin, "build_s": build_s, "skipped": result.skipped}
 
 
@@ -230,7 +241,7 @@ def replay_tcp_one_shot(port: int, params: np.ndarray, n_u: int) -> Results:
 
 
 def measure_build_times(work: Path, cold: bool, log: Log) -> dict[str, Any]:
-    """`atrgen build` into a fresh crate dir: with the shared (warm) target dir, and (cold) with an empty one."""
+    """`atrgen build` into a fresh crate dir: with the benchmark's (warm) target dir, and (cold) an empty one."""
     out: dict[str, Any] = {}
     with tempfile.TemporaryDirectory(prefix="atrgen-bench-build-", dir=work) as tmp:
         tmp_path = Path(tmp)
@@ -365,7 +376,7 @@ def machine() -> dict[str, Any]:
 def run_bench(
     out_dir: Path,
     quick: bool = False,
-    crate_dir: Path = Path("generated") / CRATE_NAME,
+    crate_dir: Path = Path("generated") / "bench" / CRATE_NAME,
     open_dir: Path = Path("generated") / "bench_open",
     limit: int | None = None,
     include_open: bool = True,
