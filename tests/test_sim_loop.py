@@ -112,6 +112,9 @@ def test_simulate_rejects_a_mismatched_controller_and_trajectory():
         simulate(traj, ReferenceFollower(), FormationConfig(l=0.6))
     with pytest.raises(ConfigError, match=r"runs: got 0"):
         simulate_runs(traj, ReferenceFollower(), runs=0)
+    # numpy's generator takes only non-negative seeds; say so instead of its ValueError.
+    with pytest.raises(ConfigError, match=r"seed: got -1, expected an integer >= 0"):
+        simulate(traj, ReferenceFollower(), seed=-1)
 
 
 @pytest.mark.parametrize(
@@ -162,7 +165,9 @@ def test_cli_sim_with_ipopt_on_a_trajectory_file(tmp_path):
 @pytest.mark.parametrize(
     "args, message",
     [
-        (["--case", "3"], "does not exist"),
+        (["--case", "3"], "--case: got '3', expected 1, 2 or a .csv/.json trajectory file"),
+        (["--case", "missing.csv"], "does not exist"),
+        (["--case", "1", "--seed", "-1"], "x>=0"),
         (["--case", "1", "--server", "nohost"], "--server: got 'nohost'"),
         (["--case", "1", "--controller", "ipopt", "--server", "127.0.0.1:1"], "no --controller tcp would use it"),
         (["--case", "1", "--controller", "ipopt", "--controller", "ipopt"], "at most once"),
@@ -173,3 +178,15 @@ def test_cli_sim_rejects_bad_options(tmp_path, args, message):
     res = CliRunner().invoke(atrgen, ["sim", *args, "--out", str(tmp_path)])
     assert res.exit_code == 2
     assert message in res.output
+
+
+@pytest.mark.parametrize("sub", ["", "sub"])
+def test_cli_sim_rejects_an_unusable_out_before_simulating(tmp_path, sub):
+    """--out at a file, or below one, is a usage error up front, not a traceback after the runs."""
+    blocker = tmp_path / "afile"
+    blocker.write_text("")
+    out = blocker / sub if sub else blocker
+    res = CliRunner().invoke(atrgen, ["sim", "--case", "1", "--controller", "ipopt", "--out", str(out)])
+    assert res.exit_code == 2, res.output
+    assert "--out" in res.output and str(out) in res.output
+    assert res.exception is None or isinstance(res.exception, SystemExit)

@@ -5,6 +5,7 @@ from __future__ import annotations
 import contextlib
 import re
 import sys
+import tempfile
 from pathlib import Path
 from typing import Any, Iterator
 
@@ -55,6 +56,17 @@ def _tcp_controller(ctx: click.Context, server: str | None, config_path: Path | 
         yield TcpController(client, cfg)
 
 
+def _check_out_dir(path: Path) -> None:
+    """Create `path` and make sure a file can be written in it (ConfigError naming --out otherwise)."""
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+        with tempfile.TemporaryFile(dir=path):
+            pass
+    except OSError as err:
+        reason = err.strerror or str(err)
+        raise ConfigError(f"--out: cannot write in {str(path)!r} ({reason}), expected a writable directory") from None
+
+
 @click.command("sim")
 @click.option(
     "--case",
@@ -84,7 +96,9 @@ def _tcp_controller(ctx: click.Context, server: str | None, config_path: Path | 
     type=click.Path(exists=True, dir_okay=False, path_type=Path),
     help="Formation TOML (N, Ts, weights, l, delta, ...), the same file given to `atrgen build`.",
 )
-@click.option("--seed", default=0, show_default=True, type=int, help="Noise seed; run i uses seed + i.")
+@click.option(
+    "--seed", default=0, show_default=True, type=click.IntRange(min=0), help="Noise seed; run i uses seed + i."
+)
 @click.option("--runs", default=1, show_default=True, type=click.IntRange(min=1), help="Number of runs.")
 @click.option("--no-noise", is_flag=True, help="No sensor noise: the controller sees the true state.")
 @click.option(
@@ -143,9 +157,14 @@ def sim_command(
     if server is not None and "tcp" not in controllers:
         raise ConfigError("--server: given, but no --controller tcp would use it")
     case_number = int(case) if case.strip() in ("1", "2") else None
+    if case_number is None and case.strip().isdigit() and not Path(case).exists():
+        raise ConfigError(f"--case: got {case!r}, expected 1, 2 or a .csv/.json trajectory file")
     traj = thesis_case(case_number, cfg.Ts, cfg.l) if case_number else load_trajectory(Path(case), ts=cfg.Ts)
     check_formation(traj, cfg.l, cfg.delta, cfg.v_max, cfg.w_max)
     noise = not no_noise
+    # Before the runs, so a bad --out costs no simulation time.
+    for name in controllers:
+        _check_out_dir(out_dir if len(controllers) == 1 else out_dir / name)
 
     columns = []
     for name in controllers:

@@ -154,6 +154,9 @@ def simulate(
         raise ConfigError(f"max_steps: got {max_steps!r}, expected an integer >= 1")
     if isinstance(localisation_steps, bool) or not isinstance(localisation_steps, int) or localisation_steps < 0:
         raise ConfigError(f"localisation_steps: got {localisation_steps!r}, expected an integer >= 0")
+    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
+        # numpy's SeedSequence takes only non-negative integers.
+        raise ConfigError(f"seed: got {seed!r}, expected an integer >= 0")
 
     rng = np.random.default_rng(seed)
     odometry = Odometry(rng, noise=noise)
