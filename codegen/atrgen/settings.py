@@ -83,7 +83,8 @@ class SolverSettings:
         )
         _int_in("max_outer_iterations", self.max_outer_iterations, 1, 1_000_000)
         _int_in("max_inner_iterations", self.max_inner_iterations, 1, 100_000_000)
-        _float_in("max_duration", self.max_duration, 0.0, 1e9, lo_open=True, hi_open=False)
+        # Rust holds it as a Duration (whole nanoseconds); a shorter one rounds to zero, which it rejects.
+        _float_in("max_duration", self.max_duration, 1e-9, 1e9, lo_open=False, hi_open=False)
         _int_in("lbfgs_memory", self.lbfgs_memory, 1, 1000)
         for f in fields(self):
             v = getattr(self, f.name)
