@@ -74,6 +74,8 @@ def test_problem_file_errors_exit_2_naming_the_problem(tmp_path: Path) -> None:
         "raises.py": ("def problem():\n    raise RuntimeError('boom')\n", "problem() in"),
         "wrong.py": ("def problem():\n    return 42\n", "problem: got int, expected an atrgen Problem"),
         "syntax.py": ("def problem(:\n", "importing"),
+        "settings_raise.py": (GOOD_FILE.replace("return SolverSettings(lbfgs_memory=3)", "raise ValueError('nope')"),
+                              "solver_settings() in"),
     }
     for name, (text, expected) in cases.items():
         path = tmp_path / name
@@ -96,6 +98,12 @@ def test_bad_options_exit_2(tmp_path: Path) -> None:
     assert code == 2 and "BuildSettings.target: got 'not a triple'" in out
     code, out = _run("build", str(tmp_path / "missing.py"))
     assert code == 2 and "does not exist" in out
+    code, out = _run("build", "--no-build", "--name", "", "--out", str(tmp_path / "o"))
+    assert code == 2 and "BuildSettings.name: got ''" in out
+    # a crate named like one of its dependencies: rustc finds two `serde` crates in the bins
+    for name in ("serde", "serde_json", "cc"):
+        code, out = _run("build", "--no-build", "--name", name, "--out", str(tmp_path / "o"))
+        assert code == 2 and f"BuildSettings.name: got '{name}', expected a name that does not clash" in out
 
 
 def test_help_has_examples() -> None:

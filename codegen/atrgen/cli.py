@@ -71,7 +71,14 @@ def _load_problem_file(path: Path) -> tuple[Any, Any]:
     except Exception as err:  # same: user code
         raise ConfigError(f"PROBLEM: problem() in {str(path)!r} failed: {type(err).__name__}: {err}") from None
     settings_fn = getattr(module, "solver_settings", None)
-    return prob, (settings_fn() if callable(settings_fn) else None)
+    if not callable(settings_fn):
+        return prob, None
+    try:
+        return prob, settings_fn()
+    except AtrgenError:
+        raise
+    except Exception as err:  # user code, as above
+        raise ConfigError(f"PROBLEM: solver_settings() in {str(path)!r} failed: {type(err).__name__}: {err}") from None
 
 
 def _default_name(path: Path) -> str:
@@ -117,7 +124,7 @@ def build_command(problem: Path | None, config_path: Path | None, name: str | No
         cfg = FormationConfig.from_toml(config_path) if config_path else FormationConfig()
         prob: Any = formation_problem(cfg)
         solver = cfg.solver
-        name = name or "atr_formation"
+        name = "atr_formation" if name is None else name
         description = "Two-ATR constant-distance NMPC (thesis approach C)"
         extra = {"formation": {k: v for k, v in cfg.to_dict().items() if k != "solver"}}
         notes = formation_notes(cfg)
@@ -136,7 +143,7 @@ def build_command(problem: Path | None, config_path: Path | None, name: str | No
             solver = SolverSettings.from_dict(data.get("solver", {}))
         if solver is not None and not isinstance(solver, SolverSettings):
             raise ConfigError(f"solver_settings(): got {type(solver).__name__}, expected SolverSettings")
-        name = name or _default_name(problem)
+        name = _default_name(problem) if name is None else name
         description = f"atrgen solver for {problem.name}"
         notes = ""
     settings = BuildSettings(name=name, out_dir=out_dir or Path("generated") / name, debug=debug, target=target,

@@ -150,7 +150,9 @@ class BuildSettings:
             raise ConfigError(f"BuildSettings.name: got {name!r}, expected a name that is not a Rust/Python keyword")
         if len(name) > 64:
             raise ConfigError(f"BuildSettings.name: got {len(name)} characters, expected at most 64")
-        if name in {"atrgen_runtime", "runtime", "server", "std", "core", "alloc"}:
+        # the crate's own dependencies (and std's crates): a crate named like one has two of them in scope
+        if name in {"atrgen_runtime", "runtime", "server", "std", "core", "alloc", "proc_macro", "test", "serde",
+                    "serde_json", "serde_derive", "serde_core", "cc"}:
             raise ConfigError(f"BuildSettings.name: got {name!r}, expected a name that does not clash with a crate")
         if not isinstance(self.out_dir, (str, Path)):
             raise ConfigError(f"BuildSettings.out_dir: got {self.out_dir!r}, expected a path")
