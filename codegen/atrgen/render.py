@@ -26,7 +26,8 @@ from atrgen.errors import CodegenError, ConfigError
 from atrgen.problem import Problem
 from atrgen.settings import BuildSettings, SolverSettings
 
-__all__ = ["RenderedCrate", "render_crate", "write_crate", "MANIFEST", "read_manifest", "template_files", "runtime_files"]
+__all__ = ["RenderedCrate", "render_crate", "write_crate", "MANIFEST", "read_manifest", "template_files", "runtime_files",
+           "runtime_copy"]
 
 MANIFEST = "atrgen.json"
 _TEMPLATE_ROOT = "crate"
@@ -94,6 +95,20 @@ def runtime_manifest(text: str, name: str) -> str:
     renamed = pattern.sub(f'name = "{name}_runtime"', text, count=1)
     header = f"{generated_banner('#')}: copy of atrgen_runtime with the package renamed for {name}\n"
     return header + renamed.rstrip("\n") + '\n\n[lib]\nname = "atrgen_runtime"\npath = "src/lib.rs"\n'
+
+
+def runtime_copy(rel: str, data: bytes, name: str) -> bytes:
+    """One runtime source as it goes into the crate: with the generated-file banner (and, for
+    Cargo.toml, the package renamed), so no file of the crate looks like one to edit by hand."""
+    text = data.decode("utf-8")
+    if rel == "Cargo.toml":
+        return runtime_manifest(text, name).encode("utf-8")
+    note = f"copy of atrgen_runtime's {rel}"
+    if rel.endswith(".rs"):
+        return f"{generated_banner('//')}: {note}\n{text}".encode("utf-8")
+    if rel.endswith(".md"):
+        return f"<!-- {generated_banner('').strip()}: {note} -->\n{text}".encode("utf-8")
+    raise CodegenError(f"runtime file {rel}: no comment syntax known for its generated-file banner")
 
 
 def _jinja_env(sources: dict[str, str]) -> jinja2.Environment:
@@ -175,9 +190,7 @@ def render_crate(
     files[f"c/{gen.c_filename}"] = gen.c_source.encode("utf-8")
     files[f"c/{gen.h_filename}"] = gen.header.encode("utf-8")
     for rel, data in runtime:
-        if rel == "Cargo.toml":
-            data = runtime_manifest(data.decode("utf-8"), build.name).encode("utf-8")
-        files[f"runtime/{rel}"] = data
+        files[f"runtime/{rel}"] = runtime_copy(rel, data, build.name)
 
     # The hash covers everything the crate is made of: the C code, the settings, the rendered templates
     # and the runtime sources -- i.e. every generated file, so any change to the generator shows too.
