@@ -360,6 +360,29 @@ def test_oversized_request_gets_1000_and_the_connection_closes(
     assert _same(solve_one_shot("127.0.0.1", server.port, params[0]), cold)
 
 
+def test_hostile_framing_and_nesting_then_a_valid_run(server: SolverServer, params: np.ndarray, cold: tuple) -> None:
+    """A byte-order mark, 100 000 nested brackets, binary garbage, CRLF, and a request in 7-byte packets."""
+    bom = b"\xef\xbb\xbf"
+    assert _one_shot_raw(server.port, bom + b'{"Ping":1}') == b'{"Pong":1}'
+    deep = json.loads(_one_shot_raw(server.port, b"[" * 100_000))
+    assert deep["code"] == 1000 and deep["message"].endswith("arrays and objects may be nested at most 128 deep")
+    garbage = np.random.default_rng(7).integers(0, 256, 4096, dtype=np.uint8).tobytes().replace(b"\n", b" ")
+    assert json.loads(_one_shot_raw(server.port, garbage))["code"] == 1000
+    conn = Line(server.port)
+    try:
+        assert conn.ask(bom + b'{"Ping":1}\r\n') == {"Pong": 1}
+        conn.send(b'{"Ping":1}\r\n{"Ping":1}\r\n')  # two requests in one packet
+        assert [conn.line(), conn.line()] == [b'{"Pong":1}', b'{"Pong":1}']
+        data = _run_line(params[0])
+        for i in range(0, len(data), 7):
+            conn.send(data[i : i + 7])
+        reply = json.loads(conn.line())
+        assert (reply["num_inner_iterations"], reply["exit_status"], _bits(reply["solution"])) == cold
+    finally:
+        conn.close()
+    assert _same(solve_one_shot("127.0.0.1", server.port, params[0]), cold)
+
+
 def test_pipelined_requests_are_answered_in_order(server: SolverServer, params: np.ndarray, cold: tuple) -> None:
     conn = Line(server.port)
     try:
@@ -476,6 +499,7 @@ def test_command_line_errors_exit_2_with_a_message(crate: Path) -> None:
         (["--idle-timeout-s", "-1"], "invalid value '-1' for --idle-timeout-s"),
         (["--bogus"], "unknown argument '--bogus'"),
         (["--port"], "missing value for --port"),
+        (["--host", "no-such-host.invalid"], "invalid value 'no-such-host.invalid' for --host: cannot resolve it"),
     ]:
         done = subprocess.run([str(binary), *args], capture_output=True, text=True, timeout=10)
         assert done.returncode == 2, (args, done.stderr)
