@@ -41,6 +41,14 @@ def test_default_build_generates_the_formation_crate(tmp_path: Path) -> None:
     # unchanged -> up to date, nothing written
     code, out = _run("build", "--no-build", "--out", str(tmp_path / "atr"))
     assert code == 0 and "up to date" in out
+    # a generated file edited (or deleted) by hand is not "up to date": it is written again
+    lib = tmp_path / "atr" / "src" / "lib.rs"
+    original = lib.read_bytes()
+    lib.write_bytes(original + b"fn edited() {}\n")
+    (tmp_path / "atr" / "build.rs").unlink()
+    code, out = _run("build", "--no-build", "--out", str(tmp_path / "atr"))
+    assert code == 0 and "up to date" not in out and "(2 file(s) written)" in out, out
+    assert lib.read_bytes() == original and (tmp_path / "atr" / "build.rs").is_file()
 
 
 def test_config_file_overrides_the_formation(tmp_path: Path) -> None:

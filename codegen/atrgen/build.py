@@ -1,7 +1,7 @@
 """Problem -> crate on disk -> `cargo build` -> `DIR/bin/NAME-server`.
 
-The build is skipped when the crate's manifest hash equals the hash of the new inputs and the
-binary exists. cargo's progress is streamed compactly; a failed build raises `BuildError` with
+The build is skipped when the crate's manifest hash equals the hash of the new inputs, the files
+on disk are the generated ones, and the binary was built from them. cargo's progress is streamed compactly; a failed build raises `BuildError` with
 cargo's own error lines.
 """
 
@@ -83,7 +83,8 @@ def build_crate(
     crate_dir = Path(build.out_dir)
     binary = server_binary_path(crate_dir, build.name)
     old = read_manifest(crate_dir)
-    unchanged = old is not None and old.get("input_hash") == rendered.input_hash
+    # ... and the files on disk are still the generated ones (not edited or deleted by hand)
+    unchanged = old is not None and old.get("input_hash") == rendered.input_hash and _on_disk(rendered, crate_dir)
     # The binary is current only if it was built from exactly these inputs (a --no-build run in between
     # updates the manifest but not the binary), which the stamp next to it records.
     stamp = binary.with_name(binary.name + ".input-hash")
@@ -106,6 +107,18 @@ def build_crate(
     os.replace(tmp, binary)
     stamp.write_text(rendered.input_hash + "\n")
     return BuildResult(crate_dir, binary, False, changed, rendered.input_hash)
+
+
+def _on_disk(rendered: RenderedCrate, crate_dir: Path) -> bool:
+    """Every file of `rendered` exists below `crate_dir` with exactly these bytes."""
+    for rel, data in rendered.files.items():
+        path = crate_dir / rel
+        try:
+            if path.stat().st_size != len(data) or path.read_bytes() != data:
+                return False
+        except OSError:
+            return False
+    return True
 
 
 def _write(rendered: RenderedCrate, crate_dir: Path) -> list[str]:
