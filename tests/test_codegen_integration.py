@@ -291,9 +291,20 @@ def test_cargo_failure_shows_cargos_error_lines(tmp_path: Path, require_cargo: s
     # the CLI turns the same kind of failure into a non-zero exit with cargo's lines
     result = CliRunner().invoke(atrgen, ["build", "--no-build", "--out", str(tmp_path / "x"), "--name", "Bad"])
     assert result.exit_code == 2 and "BuildSettings.name: got 'Bad'" in result.output
+    # a target whose standard library is missing is named before cargo compiles anything
     result = CliRunner().invoke(atrgen, ["build", "--out", str(tmp_path / "t"), "--target", "nonexistent-unknown-none"])
-    assert result.exit_code == 1
-    assert "failed" in result.output and "error" in result.output.split("failed", 1)[1]
+    assert result.exit_code == 2
+    assert "--target: got 'nonexistent-unknown-none', expected a Rust target triple" in result.output
+    installed = subprocess.run(["rustc", "--print", "sysroot"], capture_output=True, text=True, check=True).stdout
+    missing = next(t for t in ("riscv32imc-unknown-none-elf", "mips64-openwrt-linux-musl", "aarch64-unknown-linux-gnu")
+                   if not (Path(installed.strip()) / "lib" / "rustlib" / t).is_dir())
+    result = CliRunner().invoke(atrgen, ["build", "--out", str(tmp_path / "t"), "--target", missing])
+    assert result.exit_code == 2, result.output
+    assert f"--target: got '{missing}', expected an installed target" in result.output
+    assert f"rustup target add {missing}" in result.output and "cargo build" not in result.output
+    # with --no-build the crate is generated all the same (it may be built where the target is installed)
+    result = CliRunner().invoke(atrgen, ["build", "--no-build", "--out", str(tmp_path / "t"), "--target", missing])
+    assert result.exit_code == 0, result.output
 
 
 def test_generated_c_has_no_mutable_state(alm_crate: Path) -> None:

@@ -25,7 +25,8 @@ from atrgen.problem import Problem
 from atrgen.render import RenderedCrate, read_manifest, render_crate, write_crate
 from atrgen.settings import BuildSettings, SolverSettings
 
-__all__ = ["BuildResult", "build_crate", "cargo_build", "cargo_vendor", "server_binary_path", "as_problem"]
+__all__ = ["BuildResult", "build_crate", "cargo_build", "cargo_vendor", "server_binary_path", "as_problem",
+           "check_target_installed"]
 
 Echo = Callable[[str], None]
 # cargo status lines worth showing while it runs (the rest is noise or goes into the error report).
@@ -79,6 +80,8 @@ def build_crate(
     """Render the crate for `problem` into `build.out_dir` and (unless `no_build`) build its server."""
     say = echo or (lambda _line: None)
     prob = as_problem(problem)
+    if build.target and not no_build:
+        check_target_installed(build.target)
     rendered = render_crate(prob, build, solver, description=description, extra_manifest=extra_manifest, notes=notes)
     crate_dir = Path(build.out_dir)
     binary = server_binary_path(crate_dir, build.name)
@@ -126,6 +129,30 @@ def _write(rendered: RenderedCrate, crate_dir: Path) -> list[str]:
         return write_crate(rendered, crate_dir)
     except OSError as err:
         raise ConfigError(f"--out: cannot write the crate to {str(crate_dir)!r} ({err.strerror})") from None
+
+
+def check_target_installed(target: str) -> None:
+    """Fail early, naming the fix, when the Rust standard library for `target` is not installed.
+
+    (cargo would otherwise compile the dependencies before rustc says "can't find crate for `std`".)
+    Without a usable rustc the check is left to cargo.
+    """
+    rustc = os.environ.get("RUSTC") or shutil.which("rustc")
+    if not rustc:
+        return
+    try:
+        sysroot = subprocess.run([rustc, "--print", "sysroot"], capture_output=True, text=True, check=True).stdout
+        known = subprocess.run([rustc, "--print", "target-list"], capture_output=True, text=True,
+                               check=True).stdout.split()
+    except (OSError, subprocess.CalledProcessError):
+        return
+    if target not in known:
+        raise ConfigError(f"--target: got {target!r}, expected a Rust target triple (`rustc --print target-list`)")
+    rustlib = Path(sysroot.strip()) / "lib" / "rustlib"
+    if not (rustlib / target / "lib").is_dir():
+        installed = sorted(d.name for d in rustlib.iterdir() if (d / "lib").is_dir()) if rustlib.is_dir() else []
+        raise ConfigError(f"--target: got {target!r}, expected an installed target (installed: "
+                          f"{', '.join(installed) or 'none'}); run `rustup target add {target}`")
 
 
 def _cargo() -> str:
