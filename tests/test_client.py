@@ -104,6 +104,46 @@ def test_parse_listening_line() -> None:
             parse_listening_line(bad)
 
 
+def test_run_request_checks_lengths_against_known_dimensions() -> None:
+    dims = {"n_p": 3, "n_u": 2, "n_f1": 0}
+    assert run_request([1, 2, 3], initial_guess=[0, 0], initial_y=[], dimensions=dims)["Run"]["parameter"] == [1, 2, 3]
+    for kwargs, message in [
+        ({"parameter": [1.0]}, "parameter has length 1: expected 3 (n_p of the solver)"),
+        ({"parameter": [1, 2, 3], "initial_guess": [0.0]}, "initial_guess has length 1: expected 2 (n_u"),
+        ({"parameter": [1, 2, 3], "initial_y": [1.0]}, "initial_y has length 1: expected 0 (n_f1"),
+    ]:
+        with pytest.raises(ConfigError) as err:
+            run_request(**kwargs, dimensions=dims)
+        assert message in str(err.value)
+    with pytest.raises(ConfigError, match=r"dimensions\['n_u'\] = None: expected an integer >= 0"):
+        run_request([1.0], dimensions={"n_p": 1})
+
+
+def test_a_client_with_dimensions_rejects_a_wrong_length_before_sending(fake_server) -> None:
+    seen: list[bytes] = []
+
+    def script(conn: socket.socket) -> None:
+        seen.append(_read_line(conn))
+        conn.sendall(b'{"Pong":1}\n')
+
+    port = fake_server(script)
+    with SolverClient("127.0.0.1", port, timeout=5.0, dimensions={"n_p": 3, "n_u": 2, "n_f1": 0}) as client:
+        with pytest.raises(ConfigError, match="parameter has length 4: expected 3"):
+            client.solve([0.0] * 4)
+        assert client.ping()  # nothing was sent for the bad solve: the next line is the Ping
+    assert seen == [b'{"Ping":1}\n']
+
+
+def test_launcher_reads_the_dimensions_of_its_crate(tmp_path: Path) -> None:
+    (tmp_path / "bin").mkdir()
+    binary = _script(tmp_path / "bin" / "demo-server", "")
+    assert SolverServer(tmp_path).dimensions is None  # no manifest: the server alone checks lengths
+    dims = {"n_u": 40, "n_p": 112, "n_f1": 0, "n_f2": 20}
+    (tmp_path / "atrgen.json").write_text(json.dumps({"name": "demo", "dimensions": dims}))
+    assert SolverServer(tmp_path).dimensions == {"n_p": 112, "n_u": 40, "n_f1": 0}
+    assert SolverServer(binary).dimensions == {"n_p": 112, "n_u": 40, "n_f1": 0}
+
+
 # -- framing against a scripted fake server ----------------------------------------------------------
 @pytest.fixture
 def fake_server() -> Iterator[Callable[[Callable[[socket.socket], None]], int]]:

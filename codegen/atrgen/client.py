@@ -21,7 +21,7 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 from types import TracebackType
-from typing import Any, Sequence
+from typing import Any, Mapping, Sequence
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -124,18 +124,49 @@ def _vector(name: str, value: ArrayLike) -> list[float]:
     return array.tolist()
 
 
+#: The keys of a crate's `atrgen.json` "dimensions" that the lengths of a `Run` are checked against.
+_LENGTHS = (("parameter", "n_p"), ("initial_guess", "n_u"), ("initial_y", "n_f1"))
+
+
+def _check_dimensions(dimensions: Mapping[str, int] | None) -> dict[str, int] | None:
+    if dimensions is None:
+        return None
+    dims = {}
+    for _, key in _LENGTHS:
+        value = dimensions.get(key) if isinstance(dimensions, Mapping) else None
+        if isinstance(value, bool) or not isinstance(value, int) or value < 0:
+            raise ConfigError(
+                f"dimensions[{key!r}] = {value!r}: expected an integer >= 0 (as in the crate's atrgen.json)"
+            )
+        dims[key] = value
+    return dims
+
+
 def run_request(
     parameter: ArrayLike,
     initial_guess: ArrayLike | None = None,
     initial_y: ArrayLike | None = None,
     initial_penalty: float | None = None,
+    dimensions: Mapping[str, int] | None = None,
 ) -> dict[str, Any]:
-    """The `{"Run": {...}}` request, with the inputs validated (ConfigError on a bad one)."""
+    """The `{"Run": {...}}` request, with the inputs validated (ConfigError on a bad one).
+
+    With `dimensions` (`n_p`, `n_u`, `n_f1`, as in a crate's `atrgen.json`) the lengths are checked here too,
+    so a wrong one is reported before anything is sent.
+    """
     body: dict[str, Any] = {"parameter": _vector("parameter", parameter)}
     if initial_guess is not None:
         body["initial_guess"] = _vector("initial_guess", initial_guess)
     if initial_y is not None:
         body["initial_lagrange_multipliers"] = _vector("initial_y", initial_y)
+    dims = _check_dimensions(dimensions)
+    if dims is not None:
+        given = {"parameter": body["parameter"], "initial_guess": body.get("initial_guess"),
+                 "initial_y": body.get("initial_lagrange_multipliers")}
+        for name, key in _LENGTHS:
+            values = given[name]
+            if values is not None and len(values) != dims[key]:
+                raise ConfigError(f"{name} has length {len(values)}: expected {dims[key]} ({key} of the solver)")
     if initial_penalty is not None:
         try:
             c = float(initial_penalty)
@@ -234,11 +265,20 @@ class SolverClient:
     of the next `solve`; `reconnect()` starts afresh. Use as a context manager, or call `close()`.
     """
 
-    def __init__(self, host: str = "127.0.0.1", port: int = 8333, timeout: float = 5.0) -> None:
+    def __init__(
+        self,
+        host: str = "127.0.0.1",
+        port: int = 8333,
+        timeout: float = 5.0,
+        *,
+        dimensions: Mapping[str, int] | None = None,
+    ) -> None:
         _check_endpoint(host, port, timeout)
         self.host = host
         self.port = port
         self.timeout = float(timeout)
+        #: `n_p`, `n_u`, `n_f1` when known (`SolverServer.client()` sets them): lengths are then checked before sending.
+        self.dimensions = _check_dimensions(dimensions)
         self._sock: socket.socket | None = None
         self._buffer = bytearray()
         self._connect()
@@ -322,7 +362,7 @@ class SolverClient:
         initial_penalty: float | None = None,
     ) -> SolveResult:
         """Solves for `parameter`; omitted initial values default to this connection's previous solve."""
-        request = run_request(parameter, initial_guess, initial_y, initial_penalty)
+        request = run_request(parameter, initial_guess, initial_y, initial_penalty, self.dimensions)
         start = time.perf_counter()
         reply = self.request(request)
         round_trip_ms = (time.perf_counter() - start) * 1000.0
@@ -386,6 +426,17 @@ def find_server_binary(crate_dir_or_binary: str | os.PathLike[str]) -> Path:
     raise ConfigError(f"{path}: expected a built crate directory or a server binary; it does not exist")
 
 
+def _manifest_dimensions(crate_dir_or_binary: str | os.PathLike[str]) -> dict[str, int] | None:
+    """`dimensions` of the crate's atrgen.json (for a binary, of the crate around `bin/`), or None."""
+    path = Path(crate_dir_or_binary)
+    crate = path if path.is_dir() else path.parent.parent
+    try:
+        dims = json.loads((crate / "atrgen.json").read_text(encoding="utf-8")).get("dimensions")
+        return _check_dimensions(dims)
+    except (OSError, ValueError, AttributeError):
+        return None  # no manifest or an odd one: the server still checks every length
+
+
 class SolverServer:
     """Runs a built server binary for the duration of a `with` block.
 
@@ -414,6 +465,8 @@ class SolverServer:
         if not (math.isfinite(startup_timeout) and startup_timeout > 0):
             raise ConfigError(f"startup_timeout = {startup_timeout!r}: expected a positive number of seconds")
         self.binary = find_server_binary(crate_dir_or_binary)
+        #: The crate's `dimensions` from its atrgen.json (None for a bare binary): `client()` checks lengths with them.
+        self.dimensions = _manifest_dimensions(crate_dir_or_binary)
         self.host = host
         self.port = port
         self.startup_timeout = float(startup_timeout)
@@ -554,5 +607,5 @@ class SolverServer:
         return "\n".join(list(self._stderr)[-lines:])
 
     def client(self, timeout: float = 5.0) -> SolverClient:
-        """A new persistent connection to this server."""
-        return SolverClient(self.host, self.port, timeout)
+        """A new persistent connection to this server (input lengths checked against the crate's dimensions)."""
+        return SolverClient(self.host, self.port, timeout, dimensions=self.dimensions)

@@ -52,7 +52,7 @@ def _tcp_controller(ctx: click.Context, server: str | None, config_path: Path | 
         vendor=False,
         target=None,
     )
-    with SolverServer(DEFAULT_CRATE) as srv, SolverClient(srv.host, srv.port, timeout=10.0) as client:
+    with SolverServer(DEFAULT_CRATE) as srv, srv.client(timeout=10.0) as client:
         yield TcpController(client, cfg)
 
 
