@@ -7,6 +7,7 @@ The reference for every solution is the same crate's `Solver` called in process 
 from __future__ import annotations
 
 import json
+import re
 import signal
 import socket
 import struct
@@ -381,6 +382,19 @@ def test_hostile_framing_and_nesting_then_a_valid_run(server: SolverServer, para
     finally:
         conn.close()
     assert _same(solve_one_shot("127.0.0.1", server.port, params[0]), cold)
+
+
+def test_latency_program_prints_median_and_p99_of_both_forms(
+    server: SolverServer, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from atrgen.latency import main as latency_main
+
+    assert latency_main(["--port", str(server.port), "--requests", "20", "--warmup", "2"]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    for form in ("persistent line mode", "one-shot (OpEn form)"):
+        line = next(line for line in lines if line.startswith(form))
+        assert re.search(r"20 requests +median +\d+\.\d+ ms +p99 +\d+\.\d+ ms", line), line
+    assert latency_main(["--port", "70000"]) == 1 and "port = 70000" in capsys.readouterr().err
 
 
 def test_pipelined_requests_are_answered_in_order(server: SolverServer, params: np.ndarray, cold: tuple) -> None:
