@@ -320,29 +320,28 @@ def test_generated_c_has_no_mutable_state(alm_crate: Path) -> None:
     assert globals_ and all(name.startswith("itest_alm_") for name in globals_), globals_
 
 
+def _scratch_binary(root: Path, name: str, deps: dict[str, Path], main_rs: str) -> Path:
+    """A release binary crate at `root` depending on the given crates by path; returns the executable."""
+    (root / "src").mkdir(parents=True)
+    dep_lines = "\n".join(f'{dep} = {{ path = "{path}" }}' for dep, path in deps.items())
+    (root / "Cargo.toml").write_text(
+        f'[package]\nname = "{name}"\nversion = "0.1.0"\nedition = "2021"\n\n[dependencies]\n{dep_lines}\n\n'
+        "[profile.release]\nopt-level = 3\nlto = true\ncodegen-units = 1\n\n[workspace]\n"
+    )
+    (root / "src" / "main.rs").write_text(main_rs)
+    out = subprocess.run(["cargo", "build", "--release", "--message-format=json-render-diagnostics"], cwd=root,
+                         capture_output=True, text=True)
+    assert out.returncode == 0, out.stderr[-3000:]
+    exe = [json.loads(ln).get("executable") for ln in out.stdout.splitlines() if '"executable"' in ln]
+    exe = [e for e in exe if e and e.endswith(name)]
+    assert exe, out.stdout[-2000:]
+    return Path(exe[0])
+
+
 def test_two_solvers_link_into_one_binary(rosen_crate: Path, alm_crate: Path, tmp_path: Path) -> None:
     """A scratch crate depending on both by path: one binary, both solvers, no symbol clash, and
     solvers running in four threads at once agree bit for bit with one thread (reentrant C)."""
-    scratch = tmp_path / "both"
-    (scratch / "src").mkdir(parents=True)
-    (scratch / "Cargo.toml").write_text(textwrap.dedent(f"""\
-        [package]
-        name = "itest_both"
-        version = "0.1.0"
-        edition = "2021"
-
-        [dependencies]
-        itest_rosen = {{ path = "{rosen_crate}" }}
-        itest_alm = {{ path = "{alm_crate}" }}
-
-        [profile.release]
-        opt-level = 3
-        lto = true
-        codegen-units = 1
-
-        [workspace]
-        """))
-    (scratch / "src" / "main.rs").write_text(textwrap.dedent("""\
+    main_rs = textwrap.dedent("""\
         fn main() {
             let mut a = itest_rosen::Solver::new().expect("rosenbrock solver");
             let mut b = itest_alm::Solver::new().expect("alm solver");
@@ -375,15 +374,10 @@ def test_two_solvers_link_into_one_binary(rosen_crate: Path, alm_crate: Path, tm
                 .all(|t| t.join().expect("thread") == reference);
             println!("threads agree: {same}");
         }
-        """))
-    env = dict(os.environ)
-    out = subprocess.run(["cargo", "build", "--release", "--message-format=json-render-diagnostics"], cwd=scratch,
-                         env=env, capture_output=True, text=True)
-    assert out.returncode == 0, out.stderr[-3000:]
-    exe = [json.loads(ln).get("executable") for ln in out.stdout.splitlines() if '"executable"' in ln]
-    exe = [e for e in exe if e and e.endswith("itest_both")]
-    assert exe, out.stdout[-2000:]
-    lines = subprocess.run([exe[0]], check=True, capture_output=True, text=True).stdout.splitlines()
+        """)
+    exe = str(_scratch_binary(tmp_path / "both", "itest_both", {"itest_rosen": rosen_crate, "itest_alm": alm_crate},
+                              main_rs))
+    lines = subprocess.run([exe], check=True, capture_output=True, text=True).stdout.splitlines()
     assert lines[0].startswith("Converged") and lines[1].startswith("Converged"), lines
     assert lines[2] == "threads agree: true"
     # same numbers as the separate servers give
@@ -394,7 +388,7 @@ def test_two_solvers_link_into_one_binary(rosen_crate: Path, alm_crate: Path, tm
     for line, reply in zip(lines[:2], (ra, rb)):
         got = [float(v) for v in line.split()[1:]]
         np.testing.assert_allclose(got, [reply["cost"], *reply["solution"]], rtol=1e-12, atol=1e-15)
-    syms = subprocess.run(["nm", exe[0]], check=True, capture_output=True, text=True).stdout
+    syms = subprocess.run(["nm", exe], check=True, capture_output=True, text=True).stdout
     for name in ("itest_rosen_cost_grad", "itest_alm_cost_grad", "itest_rosen_constraints", "itest_alm_constraints"):
         assert f" T {name}\n" in syms, name
 
@@ -423,6 +417,78 @@ def test_crate_copied_elsewhere_builds_offline_with_vendored_deps(rosen_crate: P
     binary = tmp_path / "target" / "debug" / "itest_rosen-server"
     help_text = subprocess.run([str(binary), "--help"], capture_output=True, text=True)
     assert help_text.returncode == 0 and "--port" in help_text.stdout
+
+
+HOSTILE_MAIN = """\
+// Hostile inputs into the generated Solver::solve: every line is the case and Ok/Err, never a panic.
+fn show(r: Result<itest_alm::runtime::SolverStatus, itest_alm::runtime::SolverError>) -> String {
+    match r {
+        Ok(s) => format!("ok {} {}", s.exit_status, s.cost.is_finite()),
+        Err(e) => format!("err {e}"),
+    }
+}
+
+fn main() {
+    let mut s = itest_alm::Solver::new().expect("alm solver");
+    let n = itest_alm::NUM_DECISION_VARIABLES;
+    let good = [1.5, 1.0, -0.5];
+    let cases: Vec<(&str, Vec<f64>, Vec<f64>, Option<Vec<f64>>, Option<f64>)> = vec![
+        ("nan p", vec![f64::NAN, 1.0, 0.0], vec![0.0; n], None, None),
+        ("inf p", vec![f64::INFINITY, 1.0, 0.0], vec![0.0; n], None, None),
+        ("-inf p", vec![0.0, f64::NEG_INFINITY, 0.0], vec![0.0; n], None, None),
+        ("huge p", vec![1e300, -1e300, 1e300], vec![0.0; n], None, None),
+        ("max p", vec![f64::MAX; 3], vec![0.0; n], None, None),
+        ("tiny p", vec![5e-324, -5e-324, 0.0], vec![0.0; n], None, None),
+        ("nan u", good.to_vec(), vec![f64::NAN; n], None, None),
+        ("huge u", good.to_vec(), vec![1e300; n], None, None),
+        ("short p", vec![1.0], vec![0.0; n], None, None),
+        ("long u", good.to_vec(), vec![0.0; n + 1], None, None),
+        ("empty u", good.to_vec(), vec![], None, None),
+        ("nan y0", good.to_vec(), vec![0.0; n], Some(vec![f64::NAN, 0.0]), None),
+        ("huge y0", good.to_vec(), vec![0.0; n], Some(vec![1e300, -1e300]), None),
+        ("short y0", good.to_vec(), vec![0.0; n], Some(vec![0.0]), None),
+        ("nan c0", good.to_vec(), vec![0.0; n], None, Some(f64::NAN)),
+        ("zero c0", good.to_vec(), vec![0.0; n], None, Some(0.0)),
+        ("negative c0", good.to_vec(), vec![0.0; n], None, Some(-1.0)),
+        ("inf c0", good.to_vec(), vec![0.0; n], None, Some(f64::INFINITY)),
+        ("huge c0", good.to_vec(), vec![0.0; n], None, Some(1e300)),
+        ("good again", good.to_vec(), vec![0.0; n], None, None),
+    ];
+    for (label, p, mut u, y0, c0) in cases {
+        println!("{label}: {}", show(s.solve(&p, &mut u, y0.as_deref(), c0)));
+    }
+}
+"""
+
+
+def test_hostile_numbers_into_the_generated_solver_are_errors_not_panics(alm_crate: Path, tmp_path: Path) -> None:
+    """NaN/inf/huge parameters, guesses, multipliers and penalties, wrong lengths: each solve returns
+    (an error for the non-finite and mis-sized ones), the process never panics, and the solver still
+    solves the good problem afterwards."""
+    exe = _scratch_binary(tmp_path / "hostile", "itest_hostile", {"itest_alm": alm_crate}, HOSTILE_MAIN)
+    run = subprocess.run([str(exe)], capture_output=True, text=True, timeout=120)
+    assert run.returncode == 0 and "panicked" not in run.stderr, run.stderr
+    got = dict(line.split(": ", 1) for line in run.stdout.splitlines())
+    expected_errors = {
+        "nan p": "err non-finite value (NaN or infinity) in the parameter",
+        "inf p": "err non-finite value (NaN or infinity) in the parameter",
+        "-inf p": "err non-finite value (NaN or infinity) in the parameter",
+        "nan u": "err non-finite value (NaN or infinity) in the initial guess",
+        "short p": "err parameter: got length 1, expected 3",
+        "long u": "err initial guess: got length 4, expected 3",
+        "empty u": "err initial guess: got length 0, expected 3",
+        "nan y0": "err non-finite value (NaN or infinity) in the initial multipliers",
+        "short y0": "err initial multipliers: got length 1, expected 2",
+    }
+    for label, text in expected_errors.items():
+        assert got[label] == text, (label, got[label])
+    for label in ("nan c0", "zero c0", "negative c0", "inf c0"):
+        assert got[label].startswith("err ") and "penalty" in got[label], (label, got[label])
+    # finite but absurd inputs: an outcome or a non-finite error, whichever the arithmetic gives
+    for label in ("huge p", "max p", "huge u", "huge y0", "huge c0"):
+        assert got[label].startswith(("ok ", "err non-finite", "err projection")), (label, got[label])
+    assert got["tiny p"].startswith("ok Converged true")
+    assert got["good again"] == "ok Converged true"
 
 
 def test_generated_crate_is_clippy_clean(alm_crate: Path) -> None:
