@@ -31,7 +31,9 @@ demo: setup
 	$(ATRGEN) build
 	$(ATRGEN) sim --case 2 --out out/demo
 
+# Optimization Engine (opengen) is a benchmark-only dependency.
 bench: setup
+	$(PY) -m pip install --quiet -e '.[test,bench]'
 	$(ATRGEN) bench --out out/bench
 
 clean:
