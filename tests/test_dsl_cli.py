@@ -82,6 +82,9 @@ def test_problem_file_errors_exit_2_naming_the_problem(tmp_path: Path) -> None:
         "raises.py": ("def problem():\n    raise RuntimeError('boom')\n", "problem() in"),
         "wrong.py": ("def problem():\n    return 42\n", "problem: got int, expected an atrgen Problem"),
         "syntax.py": ("def problem(:\n", "importing"),
+        "ocp_raise.py": (GOOD_FILE.replace("x[0] ** 2 + u[0] ** 2", "1 / 0"),
+                         "lowering the optimal-control problem failed in a user function (dynamics, cost or "
+                         "constraint): ZeroDivisionError"),
         "settings_raise.py": (GOOD_FILE.replace("return SolverSettings(lbfgs_memory=3)", "raise ValueError('nope')"),
                               "solver_settings() in"),
     }

@@ -19,7 +19,7 @@ from pathlib import Path
 from typing import Any
 
 from atrgen.casadi_codegen import generated_banner
-from atrgen.errors import BuildError, ConfigError
+from atrgen.errors import AtrgenError, BuildError, ConfigError
 from atrgen.ocp import OptimalControlProblem
 from atrgen.problem import Problem
 from atrgen.render import RenderedCrate, read_manifest, render_crate, write_crate
@@ -55,7 +55,13 @@ class BuildResult:
 def as_problem(obj: Any, where: str = "problem") -> Problem:
     """Accept a Problem or an OptimalControlProblem (lowered here)."""
     if isinstance(obj, OptimalControlProblem):
-        return obj.to_problem()
+        try:
+            return obj.to_problem()
+        except AtrgenError:
+            raise
+        except Exception as err:  # the dynamics and costs are user callbacks; they may raise anything
+            raise ConfigError(f"{where}: lowering the optimal-control problem failed in a user function "
+                              f"(dynamics, cost or constraint): {type(err).__name__}: {err}") from None
     if isinstance(obj, Problem):
         return obj
     raise ConfigError(f"{where}: got {type(obj).__name__}, expected an atrgen Problem or OptimalControlProblem")
