@@ -190,3 +190,17 @@ def test_cli_sim_rejects_an_unusable_out_before_simulating(tmp_path, sub):
     assert res.exit_code == 2, res.output
     assert "--out" in res.output and str(out) in res.output
     assert res.exception is None or isinstance(res.exception, SystemExit)
+
+
+def test_solve_time_histogram_bins_are_log_spaced_over_every_sample():
+    """Solver times (~0.03 ms) and round trips (~0.2 ms, outliers at 5 ms) need log bins to both show."""
+    from atrgen.sim.plots import _time_bins
+
+    solve = np.array([0.01, 0.03, np.nan])
+    step = np.array([0.0, 0.2, 5.0])
+    bins = _time_bins(solve, step)
+    assert bins[0] < 0.01 and bins[-1] > 5.0
+    ratios = bins[1:] / bins[:-1]
+    np.testing.assert_allclose(ratios, ratios[0], rtol=1e-12)
+    assert 20 <= np.count_nonzero(bins < 0.2) <= 40  # the decades around the two clusters get their share
+    assert np.all(np.diff(_time_bins(np.array([np.nan]), np.array([0.0]))) > 0)  # no data: still valid bins

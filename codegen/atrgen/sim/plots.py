@@ -99,17 +99,26 @@ def plot_solve_times(results: list[RunResult], path: Path) -> Path:
     step = np.concatenate([r.step_time_ms for r in results])
     fig, ax = plt.subplots(figsize=(7, 4))
     finite = solve[np.isfinite(solve)]
-    hi = max(np.percentile(step, 99.5), np.percentile(finite, 99.5) if finite.size else 0.0)
-    bins = np.linspace(0.0, hi * 1.05 if hi > 0 else 1.0, 60)
-    if finite.size:
-        ax.hist(finite, bins=bins, alpha=0.7, label="solver time")
-    ax.hist(step, bins=bins, alpha=0.5, label="controller call (round trip)")
-    ax.set_xlabel("time per step [ms]")
+    ax.hist(finite, bins=_time_bins(finite, step), alpha=0.7, label="solver time")
+    ax.hist(step, bins=_time_bins(finite, step), alpha=0.5, label="controller call (round trip)")
+    # The solver takes tens of microseconds and a round trip a fraction of a millisecond, with rare
+    # millisecond outliers: only a log axis shows all three.
+    ax.set_xscale("log")
+    ax.set_xlabel("time per step [ms] (log scale)")
     ax.set_ylabel("steps")
     ax.set_title(f"{results[0].controller}: {step.size} steps, max round trip {step.max():.3g} ms")
     ax.grid(True, lw=0.3)
     ax.legend(fontsize=8)
     return _save(fig, path)
+
+
+def _time_bins(*samples: np.ndarray) -> np.ndarray:
+    """60 log-spaced bins covering every positive finite time in `samples` (1 us .. 1 ms without data)."""
+    values = np.concatenate([x[np.isfinite(x) & (x > 0)] for x in samples])
+    lo, hi = (values.min(), values.max()) if values.size else (1e-3, 1.0)
+    if hi <= lo:
+        lo, hi = lo / 2, hi * 2
+    return np.geomspace(lo / 1.05, hi * 1.05, 61)
 
 
 def write_plots(results: list[RunResult], out_dir: Path) -> list[Path]:
