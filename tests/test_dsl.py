@@ -133,7 +133,15 @@ def test_problem_accepts_lists_and_mx() -> None:
         (lambda: C.FiniteSet([]), r"^FiniteSet.points: got no points"),
         (lambda: C.FiniteSet([[0, 1], [1]]), r"^FiniteSet.points\[1\]: got 1 values, expected 2"),
         (lambda: C.SecondOrderCone(-2), r"^SecondOrderCone.alpha: got -2.0, expected a number > 0"),
-        (lambda: C.AffineSpace([[1, 0], [2, 0]], [1, 2]), r"^AffineSpace.rows: got a rank-deficient matrix"),
+        (lambda: C.AffineSpace([[1, 0], [2, 0]], [1, 2]),
+         r"^AffineSpace.rows\[1\]: got a row that is \(nearly\) zero or a combination of the rows before it, "
+         r"expected linearly independent"),
+        # the runtime's own Gram-Schmidt test (relative 1e-10), not a looser one: Rust would reject these
+        (lambda: C.AffineSpace([[1, 0], [1, 1e-11]], [0, 0]), r"^AffineSpace.rows\[1\]: got a row that is"),
+        (lambda: C.AffineSpace([[1e-300, 0]], [0]), r"^AffineSpace.rows\[0\]: got a row that is"),
+        (lambda: C.Halfspace([1e-300, 0], 1.0), r"^Halfspace.normal: got \[1e-300, 0.0\], expected a vector whose "
+                                                 r"squared norm is a finite nonzero double \(got 0.0\)"),
+        (lambda: C.Halfspace([1e200], 1.0), r"^Halfspace.normal: got \[1e\+200\], .*\(got inf\)"),
         (lambda: C.AffineSpace([[1, 0]], [1, 2]), r"^AffineSpace.b: got 2 values, expected 1"),
         (lambda: C.AffineSpace([[1], [2], [3]], [1, 2, 3]), r"^AffineSpace.rows: got 3 rows of length 1"),
         (lambda: C.CartesianProduct((2, 1), (C.Zero(), C.Zero())), r"^CartesianProduct.segments\[1\]: got 1"),

@@ -283,6 +283,11 @@ class Halfspace(Constraint):
         normal = _floats("Halfspace.normal", self.normal)
         if all(v == 0.0 for v in normal):
             raise ConfigError(f"Halfspace.normal: got {list(normal)}, expected a nonzero vector")
+        # the runtime divides by |normal|^2, computed as below; it rejects one that under- or overflows
+        normal_sq = _seq_sum(v * v for v in normal)
+        if normal_sq == 0.0 or not math.isfinite(normal_sq):
+            raise ConfigError(f"Halfspace.normal: got {list(normal)}, expected a vector whose squared norm is a "
+                              f"finite nonzero double (got {normal_sq}); rescale the normal and the offset")
         object.__setattr__(self, "normal", normal)
         object.__setattr__(self, "offset", _scalar("Halfspace.offset", self.offset))
 
@@ -383,8 +388,10 @@ class AffineSpace(Constraint):
         if len(rows) > n:
             raise ConfigError(f"AffineSpace.rows: got {len(rows)} rows of length {n}, expected at most {n} rows")
         b = _floats("AffineSpace.b", self.b, length=len(rows))
-        if _rank(rows) < len(rows):
-            raise ConfigError("AffineSpace.rows: got a rank-deficient matrix, expected full row rank")
+        dependent = _first_dependent_row(rows)
+        if dependent is not None:
+            raise ConfigError(f"AffineSpace.rows[{dependent}]: got a row that is (nearly) zero or a combination of the rows before it, "
+                              "expected linearly independent rows (full row rank, relative tolerance 1e-10)")
         object.__setattr__(self, "rows", rows)
         object.__setattr__(self, "b", b)
 
@@ -399,24 +406,33 @@ class AffineSpace(Constraint):
         return f"Box::new({_RT}::AffineSpace::new({_vec(flat)}, {_vec(self.b)})?)"
 
 
-def _rank(rows: tuple[tuple[float, ...], ...]) -> int:
-    """Numerical rank by Gaussian elimination with partial pivoting (no numpy needed)."""
-    m = [list(r) for r in rows]
-    n_cols = len(m[0])
-    scale = max(abs(v) for r in m for v in r) or 1.0
-    rank = 0
-    for col in range(n_cols):
-        pivot = max(range(rank, len(m)), key=lambda i: abs(m[i][col]), default=None)
-        if pivot is None or abs(m[pivot][col]) <= 1e-12 * scale:
-            continue
-        m[rank], m[pivot] = m[pivot], m[rank]
-        for i in range(rank + 1, len(m)):
-            f = m[i][col] / m[rank][col]
-            m[i] = [a - f * b for a, b in zip(m[i], m[rank])]
-        rank += 1
-        if rank == len(m):
-            break
-    return rank
+def _seq_sum(values: Iterable[float]) -> float:
+    """Left-to-right float sum, as Rust's `Iterator::sum` (Python 3.12's sum() compensates)."""
+    acc = 0.0
+    for v in values:
+        acc += v
+    return acc
+
+
+def _first_dependent_row(rows: tuple[tuple[float, ...], ...]) -> int | None:
+    """Index of the first row the runtime's `AffineSpace::new` finds dependent, or None.
+
+    The same modified Gram-Schmidt (two passes) in the same floating-point order as the Rust
+    code, so both sides agree on borderline matrices: row i is dependent when what is left of it
+    after removing the earlier rows has norm <= 1e-10 times its own norm.
+    """
+    q = [list(r) for r in rows]
+    for i, qi in enumerate(q):
+        row_norm = math.sqrt(_seq_sum(v * v for v in qi))
+        for _pass in range(2):
+            for qj in q[:i]:
+                r = _seq_sum(x * y for x, y in zip(qi, qj))
+                qi[:] = [x - r * y for x, y in zip(qi, qj)]
+        nu = math.sqrt(_seq_sum(v * v for v in qi))
+        if nu <= 1e-10 * row_norm:
+            return i
+        qi[:] = [v / nu for v in qi]
+    return None
 
 
 @dataclass(frozen=True)
