@@ -112,15 +112,24 @@ class SolveResult:
 def _vector(name: str, value: ArrayLike) -> list[float]:
     """A 1-D sequence of finite numbers as a list of Python floats (which JSON round-trips exactly)."""
     try:
-        array = np.asarray(value, dtype=np.float64)
+        raw = np.asarray(value)
+        # Booleans, strings and complex numbers would convert silently (True -> 1.0, "2" -> 2.0, 1+1j -> 1.0);
+        # the server rejects the first two, so the client does too.
+        if raw.dtype.kind not in "iufO":
+            kind = {"b": "booleans", "U": "strings", "S": "bytes", "c": "complex numbers"}.get(raw.dtype.kind, raw.dtype)
+            raise ConfigError(f"{name} = {value!r:.200}: expected a 1-D sequence of numbers, got {kind}")
+        array = raw.astype(np.float64, copy=False)
     except (TypeError, ValueError) as exc:
+        if isinstance(exc, ConfigError):
+            raise
         raise ConfigError(f"{name} = {value!r:.200}: expected a 1-D sequence of numbers ({exc})") from exc
     if array.ndim != 1:
         raise ConfigError(f"{name} has shape {array.shape}: expected a 1-D sequence of numbers")
     bad = np.flatnonzero(~np.isfinite(array))
     if bad.size:
         i = int(bad[0])
-        raise ConfigError(f"{name}[{i}] = {array[i]}: expected a finite number")
+        shown = raw[i] if raw.dtype.kind == "O" else array[i]  # None, not the nan it became
+        raise ConfigError(f"{name}[{i}] = {shown}: expected a finite number")
     return array.tolist()
 
 
