@@ -11,6 +11,7 @@ import math
 from abc import ABC, abstractmethod
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
+from typing import ClassVar
 
 from atrgen.errors import ConfigError
 
@@ -180,96 +181,62 @@ class Rectangle(Constraint):
         return f"Box::new({_RT}::Rectangle::new({lo}, {hi})?)"
 
 
-def _ball_center_dim(center: tuple[float, ...] | None) -> int | None:
-    return None if center is None else len(center)
+@dataclass(frozen=True)
+class _RadiusCenterSet(Constraint):
+    """The balls and the sphere: a radius > 0 around an optional center (None = the origin, any length).
+
+    Each subclass names its runtime type and whether it is convex; the checks, the dimension and
+    the rendering are the same for all four.
+    """
+
+    radius: float
+    center: tuple[float, ...] | None = None
+    _rust_type: ClassVar[str]
+    _convex: ClassVar[bool] = True
+
+    def __post_init__(self) -> None:
+        kind = self._rust_type
+        object.__setattr__(self, "radius", _scalar(f"{kind}.radius", self.radius, positive=True))
+        object.__setattr__(self, "center", _center(f"{kind}.center", self.center))
+
+    def dimension(self) -> int | None:
+        return None if self.center is None else len(self.center)
+
+    def is_convex(self) -> bool:
+        return self._convex
+
+    def render_rust(self) -> str:
+        c = "None" if self.center is None else f"Some({_vec(self.center)})"
+        return f"Box::new({_RT}::{self._rust_type}::new({c}, {rust_f64(self.radius)})?)"
 
 
 @dataclass(frozen=True)
-class Ball2(Constraint):
+class Ball2(_RadiusCenterSet):
     """Euclidean ball {x : ||x - center||_2 <= radius} (center None = origin)."""
 
-    radius: float
-    center: tuple[float, ...] | None = None
-
-    def __post_init__(self) -> None:
-        object.__setattr__(self, "radius", _scalar("Ball2.radius", self.radius, positive=True))
-        object.__setattr__(self, "center", _center("Ball2.center", self.center))
-
-    def dimension(self) -> int | None:
-        return _ball_center_dim(self.center)
-
-    def is_convex(self) -> bool:
-        return True
-
-    def render_rust(self) -> str:
-        c = "None" if self.center is None else f"Some({_vec(self.center)})"
-        return f"Box::new({_RT}::Ball2::new({c}, {rust_f64(self.radius)})?)"
+    _rust_type: ClassVar[str] = "Ball2"
 
 
 @dataclass(frozen=True)
-class BallInf(Constraint):
+class BallInf(_RadiusCenterSet):
     """Infinity-norm ball {x : ||x - center||_inf <= radius}."""
 
-    radius: float
-    center: tuple[float, ...] | None = None
-
-    def __post_init__(self) -> None:
-        object.__setattr__(self, "radius", _scalar("BallInf.radius", self.radius, positive=True))
-        object.__setattr__(self, "center", _center("BallInf.center", self.center))
-
-    def dimension(self) -> int | None:
-        return _ball_center_dim(self.center)
-
-    def is_convex(self) -> bool:
-        return True
-
-    def render_rust(self) -> str:
-        c = "None" if self.center is None else f"Some({_vec(self.center)})"
-        return f"Box::new({_RT}::BallInf::new({c}, {rust_f64(self.radius)})?)"
+    _rust_type: ClassVar[str] = "BallInf"
 
 
 @dataclass(frozen=True)
-class Ball1(Constraint):
+class Ball1(_RadiusCenterSet):
     """1-norm ball {x : ||x - center||_1 <= radius}."""
 
-    radius: float
-    center: tuple[float, ...] | None = None
-
-    def __post_init__(self) -> None:
-        object.__setattr__(self, "radius", _scalar("Ball1.radius", self.radius, positive=True))
-        object.__setattr__(self, "center", _center("Ball1.center", self.center))
-
-    def dimension(self) -> int | None:
-        return _ball_center_dim(self.center)
-
-    def is_convex(self) -> bool:
-        return True
-
-    def render_rust(self) -> str:
-        c = "None" if self.center is None else f"Some({_vec(self.center)})"
-        return f"Box::new({_RT}::Ball1::new({c}, {rust_f64(self.radius)})?)"
+    _rust_type: ClassVar[str] = "Ball1"
 
 
 @dataclass(frozen=True)
-class Sphere2(Constraint):
+class Sphere2(_RadiusCenterSet):
     """Euclidean sphere {x : ||x - center||_2 = radius} (not convex)."""
 
-    radius: float
-    center: tuple[float, ...] | None = None
-
-    def __post_init__(self) -> None:
-        object.__setattr__(self, "radius", _scalar("Sphere2.radius", self.radius, positive=True))
-        object.__setattr__(self, "center", _center("Sphere2.center", self.center))
-
-    def dimension(self) -> int | None:
-        return _ball_center_dim(self.center)
-
-    def is_convex(self) -> bool:
-        return False
-
-    def render_rust(self) -> str:
-        c = "None" if self.center is None else f"Some({_vec(self.center)})"
-        return f"Box::new({_RT}::Sphere2::new({c}, {rust_f64(self.radius)})?)"
+    _rust_type: ClassVar[str] = "Sphere2"
+    _convex: ClassVar[bool] = False
 
 
 @dataclass(frozen=True)
