@@ -1,6 +1,6 @@
 //! 1-norm balls.
 
-use super::{check_finite_vec, check_positive, Constraint};
+use super::{check_radius_center, Constraint};
 use crate::SolverError;
 
 /// The ball {x : ‖x − center‖₁ ≤ radius} (center `None` = origin, any dimension).
@@ -13,10 +13,7 @@ pub struct Ball1 {
 impl Ball1 {
     /// A 1-norm ball; the radius must be finite and > 0, the center finite.
     pub fn new(center: Option<Vec<f64>>, radius: f64) -> Result<Self, SolverError> {
-        check_positive("Ball1.radius", radius)?;
-        if let Some(c) = &center {
-            check_finite_vec("Ball1.center", c)?;
-        }
+        check_radius_center(["Ball1.radius", "Ball1.center"], radius, center.as_deref())?;
         Ok(Ball1 { center, radius })
     }
 }

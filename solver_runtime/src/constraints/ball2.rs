@@ -1,6 +1,6 @@
 //! Euclidean balls.
 
-use super::{check_finite_vec, check_positive, dist_sq, Constraint};
+use super::{check_radius_center, dist_sq, Constraint};
 use crate::SolverError;
 
 /// The ball {x : ‖x − center‖₂ ≤ radius} (center `None` = origin, any dimension).
@@ -13,10 +13,7 @@ pub struct Ball2 {
 impl Ball2 {
     /// A Euclidean ball; the radius must be finite and > 0, the center finite.
     pub fn new(center: Option<Vec<f64>>, radius: f64) -> Result<Self, SolverError> {
-        check_positive("Ball2.radius", radius)?;
-        if let Some(c) = &center {
-            check_finite_vec("Ball2.center", c)?;
-        }
+        check_radius_center(["Ball2.radius", "Ball2.center"], radius, center.as_deref())?;
         Ok(Ball2 { center, radius })
     }
 }

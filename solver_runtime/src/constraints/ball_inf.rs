@@ -1,6 +1,6 @@
 //! Infinity-norm balls.
 
-use super::{check_finite_vec, check_positive, Constraint};
+use super::{check_radius_center, Constraint};
 use crate::SolverError;
 
 /// The ball {x : ‖x − center‖∞ ≤ radius} (center `None` = origin, any dimension).
@@ -13,10 +13,11 @@ pub struct BallInf {
 impl BallInf {
     /// An infinity-norm ball; the radius must be finite and > 0, the center finite.
     pub fn new(center: Option<Vec<f64>>, radius: f64) -> Result<Self, SolverError> {
-        check_positive("BallInf.radius", radius)?;
-        if let Some(c) = &center {
-            check_finite_vec("BallInf.center", c)?;
-        }
+        check_radius_center(
+            ["BallInf.radius", "BallInf.center"],
+            radius,
+            center.as_deref(),
+        )?;
         Ok(BallInf { center, radius })
     }
 }

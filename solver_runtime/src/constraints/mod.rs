@@ -60,6 +60,16 @@ pub(crate) fn check_positive(field: &'static str, value: f64) -> Result<f64, Sol
     }
 }
 
+/// Checks the parameters of a ball or sphere: radius finite and > 0, center (if any) finite and non-empty.
+pub(crate) fn check_radius_center(
+    fields: [&'static str; 2],
+    radius: f64,
+    center: Option<&[f64]>,
+) -> Result<(), SolverError> {
+    check_positive(fields[0], radius)?;
+    center.map_or(Ok(()), |c| check_finite_vec(fields[1], c))
+}
+
 /// Checks that every entry of a vector parameter is finite and that it is not empty.
 pub(crate) fn check_finite_vec(field: &'static str, v: &[f64]) -> Result<(), SolverError> {
     if v.is_empty() {

@@ -1,6 +1,6 @@
 //! Euclidean spheres (not convex).
 
-use super::{check_finite_vec, check_positive, dist_sq, Constraint};
+use super::{check_radius_center, dist_sq, Constraint};
 use crate::SolverError;
 
 /// The sphere {x : ‖x − center‖₂ = radius} (center `None` = origin, any dimension).
@@ -13,10 +13,11 @@ pub struct Sphere2 {
 impl Sphere2 {
     /// A Euclidean sphere; the radius must be finite and > 0, the center finite.
     pub fn new(center: Option<Vec<f64>>, radius: f64) -> Result<Self, SolverError> {
-        check_positive("Sphere2.radius", radius)?;
-        if let Some(c) = &center {
-            check_finite_vec("Sphere2.center", c)?;
-        }
+        check_radius_center(
+            ["Sphere2.radius", "Sphere2.center"],
+            radius,
+            center.as_deref(),
+        )?;
         Ok(Sphere2 { center, radius })
     }
 }
