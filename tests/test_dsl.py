@@ -98,6 +98,15 @@ def test_problem_rejects_bad_constraints() -> None:
         prob.with_aug_lagrangian_constraints(u, None)  # type: ignore[arg-type]
     with pytest.raises(ConfigError, match=r"^Y: BallInf has dimension 3, expected 2"):
         prob.with_aug_lagrangian_constraints(u, C.Zero(), C.BallInf(5.0, [0, 0, 0]))
+    # Y must be compact and convex (the multipliers are projected onto it)
+    for y in (C.NoConstraints(), C.Rectangle([-1.0, -1.0], [1.0, math.inf]), C.Rectangle([-1.0, -1.0], None),
+              C.Halfspace([1.0, 0.0], 1.0), C.Sphere2(1.0), C.FiniteSet([[0.0, 0.0], [1.0, 1.0]]),
+              C.CartesianProduct([1, 2], [C.BallInf(1.0), C.NoConstraints()])):
+        with pytest.raises(ConfigError, match=r"^Y: got .*, expected a convex, bounded set"):
+            prob.with_aug_lagrangian_constraints(u, C.Zero(), y)
+    for y in (C.Rectangle([-1.0, -1.0], [1.0, 1.0]), C.Ball2(3.0), C.Ball1(1.0), C.Simplex(1.0), C.Zero(),
+              C.CartesianProduct([1, 2], [C.BallInf(1.0), C.Rectangle([0.0], [2.0])])):
+        assert prob.with_aug_lagrangian_constraints(u, C.Zero(), y).y_set == y
 
 
 def test_problem_accepts_lists_and_mx() -> None:

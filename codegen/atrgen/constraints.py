@@ -105,6 +105,10 @@ class Constraint(ABC):
     def render_rust(self) -> str:
         """A Rust expression of type `Box<dyn atrgen_runtime::constraints::Constraint>`."""
 
+    def is_bounded(self) -> bool:
+        """Whether the set is bounded (the ALM's multiplier set Y must be compact); False unless known."""
+        return False
+
     def check_dimension(self, n: int, what: str) -> None:
         """Raise ConfigError unless the set can hold vectors of length `n`."""
         d = self.dimension()
@@ -134,6 +138,9 @@ class Zero(Constraint):
         return None
 
     def is_convex(self) -> bool:
+        return True
+
+    def is_bounded(self) -> bool:
         return True
 
     def render_rust(self) -> str:
@@ -175,6 +182,10 @@ class Rectangle(Constraint):
     def is_convex(self) -> bool:
         return True
 
+    def is_bounded(self) -> bool:
+        bounds = (self.xmin, self.xmax)
+        return all(b is not None and all(math.isfinite(v) for v in b) for b in bounds)
+
     def render_rust(self) -> str:
         lo = "None" if self.xmin is None else f"Some({_vec(self.xmin)})"
         hi = "None" if self.xmax is None else f"Some({_vec(self.xmax)})"
@@ -204,6 +215,9 @@ class _RadiusCenterSet(Constraint):
 
     def is_convex(self) -> bool:
         return self._convex
+
+    def is_bounded(self) -> bool:
+        return True
 
     def render_rust(self) -> str:
         c = "None" if self.center is None else f"Some({_vec(self.center)})"
@@ -283,6 +297,9 @@ class Simplex(Constraint):
     def is_convex(self) -> bool:
         return True
 
+    def is_bounded(self) -> bool:
+        return True
+
     def render_rust(self) -> str:
         return f"Box::new({_RT}::Simplex::new({rust_f64(self.alpha)})?)"
 
@@ -310,6 +327,9 @@ class FiniteSet(Constraint):
 
     def is_convex(self) -> bool:
         return len(self.points) == 1
+
+    def is_bounded(self) -> bool:
+        return True
 
     def render_rust(self) -> str:
         pts = ", ".join(_vec(p) for p in self.points)
@@ -436,6 +456,9 @@ class CartesianProduct(Constraint):
 
     def is_convex(self) -> bool:
         return all(s.is_convex() for s in self.sets)
+
+    def is_bounded(self) -> bool:
+        return all(s.is_bounded() for s in self.sets)
 
     def render_rust(self) -> str:
         parts = "".join(f".add({end}, {s.render_rust()})?" for end, s in zip(self.segments, self.sets))

@@ -127,8 +127,8 @@ class Problem:
     def with_aug_lagrangian_constraints(self, f1: object, c_set: Constraint, y_set: Constraint | None = None) -> Problem:
         """Set F1(u, p) in C (replacing any earlier F1), handled by the augmented Lagrangian method.
 
-        `c_set` must be convex. `y_set` bounds the multipliers; by default a large box, as in
-        Optimization Engine, so that the multiplier update stays finite.
+        `c_set` must be convex. `y_set` bounds the multipliers (convex and bounded); by default a
+        large box, as in Optimization Engine, so that the multiplier update stays finite.
         """
         expr = _as_expr("F1", f1, self.u)
         if expr.numel() == 0:
@@ -146,6 +146,10 @@ class Problem:
         if not isinstance(y_set, Constraint):
             raise ConfigError(f"Y: got {y_set!r}, expected a set from atrgen.constraints")
         y_set.check_dimension(expr.numel(), "Y")
+        # the multiplier update projects onto Y; its convergence theory needs Y convex and compact
+        if not (y_set.is_convex() and y_set.is_bounded()):
+            raise ConfigError(f"Y: got {y_set!r}, expected a convex, bounded set (e.g. BallInf(1e12) or a finite "
+                              "Rectangle)")
         return replace(self, f1=expr, c_set=c_set, y_set=y_set)
 
     # -- queries ----------------------------------------------------------------------------
