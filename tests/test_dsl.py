@@ -526,3 +526,23 @@ def test_ocp_exact_unicycle_discretisation() -> None:
     assert got == pytest.approx(float(x @ x), rel=1e-12)
     with pytest.raises(ConfigError, match=r"'exact_unicycle' needs k stacked unicycles \(nx = 3k, nu = 2k\)"):
         OptimalControlProblem(4, 2, 3, 0.1, None, "exact_unicycle")
+
+
+def test_the_dsl_is_importable_from_the_package() -> None:
+    """`from atrgen import Problem, constraints` (and `*`) give the classes of their modules."""
+    import subprocess
+    import sys
+
+    import atrgen
+    from atrgen.ocp import OptimalControlProblem as Ocp
+
+    assert atrgen.Problem is Problem and atrgen.OptimalControlProblem is Ocp and atrgen.constraints is C
+    assert atrgen.SolverSettings is SolverSettings and atrgen.ConfigError is ConfigError
+    namespace: dict[str, object] = {}
+    exec("from atrgen import *", namespace)
+    assert namespace["Problem"] is Problem and namespace["formation_problem"] is formation_problem
+    with pytest.raises(AttributeError, match="no attribute 'Solver'"):
+        atrgen.Solver  # noqa: B018
+    # importing the package alone does not pull in CasADi (the CLI starts fast)
+    code = "import sys, atrgen; print('casadi' in sys.modules)"
+    assert subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout == "False\n"
