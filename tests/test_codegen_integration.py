@@ -320,8 +320,9 @@ def test_generated_c_has_no_mutable_state(alm_crate: Path) -> None:
     assert globals_ and all(name.startswith("itest_alm_") for name in globals_), globals_
 
 
-def _scratch_binary(root: Path, name: str, deps: dict[str, Path], main_rs: str) -> Path:
-    """A release binary crate at `root` depending on the given crates by path; returns the executable."""
+def scratch_binary(root: Path, name: str, deps: dict[str, Path], main_rs: str, *, release: bool = True) -> Path:
+    """Build a binary crate at `root` (its own workspace) depending on the given crates by path;
+    returns the executable. Shared by the tests that drive a runtime or a generated crate from Rust."""
     (root / "src").mkdir(parents=True)
     dep_lines = "\n".join(f'{dep} = {{ path = "{path}" }}' for dep, path in deps.items())
     (root / "Cargo.toml").write_text(
@@ -329,8 +330,8 @@ def _scratch_binary(root: Path, name: str, deps: dict[str, Path], main_rs: str) 
         "[profile.release]\nopt-level = 3\nlto = true\ncodegen-units = 1\n\n[workspace]\n"
     )
     (root / "src" / "main.rs").write_text(main_rs)
-    out = subprocess.run(["cargo", "build", "--release", "--message-format=json-render-diagnostics"], cwd=root,
-                         capture_output=True, text=True)
+    cmd = ["cargo", "build", "--message-format=json-render-diagnostics", *(["--release"] if release else [])]
+    out = subprocess.run(cmd, cwd=root, capture_output=True, text=True)
     assert out.returncode == 0, out.stderr[-3000:]
     exe = [json.loads(ln).get("executable") for ln in out.stdout.splitlines() if '"executable"' in ln]
     exe = [e for e in exe if e and e.endswith(name)]
@@ -375,7 +376,7 @@ def test_two_solvers_link_into_one_binary(rosen_crate: Path, alm_crate: Path, tm
             println!("threads agree: {same}");
         }
         """)
-    exe = str(_scratch_binary(tmp_path / "both", "itest_both", {"itest_rosen": rosen_crate, "itest_alm": alm_crate},
+    exe = str(scratch_binary(tmp_path / "both", "itest_both", {"itest_rosen": rosen_crate, "itest_alm": alm_crate},
                               main_rs))
     lines = subprocess.run([exe], check=True, capture_output=True, text=True).stdout.splitlines()
     assert lines[0].startswith("Converged") and lines[1].startswith("Converged"), lines
@@ -465,7 +466,7 @@ def test_hostile_numbers_into_the_generated_solver_are_errors_not_panics(alm_cra
     """NaN/inf/huge parameters, guesses, multipliers and penalties, wrong lengths: each solve returns
     (an error for the non-finite and mis-sized ones), the process never panics, and the solver still
     solves the good problem afterwards."""
-    exe = _scratch_binary(tmp_path / "hostile", "itest_hostile", {"itest_alm": alm_crate}, HOSTILE_MAIN)
+    exe = scratch_binary(tmp_path / "hostile", "itest_hostile", {"itest_alm": alm_crate}, HOSTILE_MAIN)
     run = subprocess.run([str(exe)], capture_output=True, text=True, timeout=120)
     assert run.returncode == 0 and "panicked" not in run.stderr, run.stderr
     got = dict(line.split(": ", 1) for line in run.stdout.splitlines())

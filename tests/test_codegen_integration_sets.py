@@ -8,7 +8,6 @@ Python; those it accepts are rendered with `render_rust()` into a scratch progra
 
 from __future__ import annotations
 
-import json
 import math
 import subprocess
 import textwrap
@@ -19,6 +18,7 @@ import pytest
 
 from atrgen import constraints as C
 from atrgen.errors import ConfigError
+from test_codegen_integration import scratch_binary
 
 pytestmark = pytest.mark.cargo
 
@@ -88,20 +88,9 @@ def test_every_set_python_accepts_rust_constructs(tmp_path: Path, repo_root: Pat
             }
         }
         """) + fns + "\nfn main() {\n" + calls + "\n}\n"
-    crate = tmp_path / "sets"
-    (crate / "src").mkdir(parents=True)
-    (crate / "Cargo.toml").write_text(
-        '[package]\nname = "itest_sets_parity"\nversion = "0.1.0"\nedition = "2021"\n\n[dependencies]\n'
-        f'atrgen_runtime = {{ path = "{repo_root / "solver_runtime"}" }}\n\n[workspace]\n'
-    )
-    (crate / "src" / "main.rs").write_text(main)
-    build = subprocess.run([require_cargo, "build", "--message-format=json-render-diagnostics"], cwd=crate,
-                           capture_output=True, text=True)
-    assert build.returncode == 0, build.stderr[-3000:]
-    exe = [json.loads(ln).get("executable") for ln in build.stdout.splitlines() if '"executable"' in ln]
-    exe = [e for e in exe if e and e.endswith("itest_sets_parity")]
-    assert exe, build.stdout[-2000:]
-    out = subprocess.run([exe[0]], capture_output=True, text=True, check=True).stdout.splitlines()
+    exe = scratch_binary(tmp_path / "sets", "itest_sets_parity", {"atrgen_runtime": repo_root / "solver_runtime"},
+                         main, release=False)
+    out = subprocess.run([str(exe)], capture_output=True, text=True, check=True).stdout.splitlines()
     assert len(out) == len(accepted)
     rejected = [line for line in out if not line.endswith(": ok")]
     assert not rejected, "Python accepted, Rust rejected:\n" + "\n".join(rejected)

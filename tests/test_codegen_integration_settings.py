@@ -8,10 +8,8 @@ become an error at `Solver::new` on the robot, which is what the Python check ex
 
 from __future__ import annotations
 
-import json
 import math
 import subprocess
-import textwrap
 from dataclasses import fields
 from pathlib import Path
 from typing import Any
@@ -20,6 +18,7 @@ import pytest
 
 from atrgen.errors import ConfigError
 from atrgen.settings import SolverSettings
+from test_codegen_integration import scratch_binary
 
 pytestmark = pytest.mark.cargo
 
@@ -100,30 +99,12 @@ def _python_accepts(case: dict[str, Any]) -> bool:
 
 
 def test_python_and_rust_accept_the_same_settings(tmp_path: Path, repo_root: Path, require_cargo: str) -> None:
-    crate = tmp_path / "parity"
-    (crate / "src").mkdir(parents=True)
-    (crate / "Cargo.toml").write_text(textwrap.dedent(f"""\
-        [package]
-        name = "itest_settings_parity"
-        version = "0.1.0"
-        edition = "2021"
-
-        [dependencies]
-        atrgen_runtime = {{ path = "{repo_root / 'solver_runtime'}" }}
-
-        [workspace]
-        """))
-    (crate / "src" / "main.rs").write_text(PROGRAM)
-    build = subprocess.run([require_cargo, "build", "--message-format=json-render-diagnostics"], cwd=crate,
-                           capture_output=True, text=True)
-    assert build.returncode == 0, build.stderr[-3000:]
-    exe = [json.loads(ln).get("executable") for ln in build.stdout.splitlines() if '"executable"' in ln]
-    exe = [e for e in exe if e and e.endswith("itest_settings_parity")]
-    assert exe, build.stdout[-2000:]
+    exe = scratch_binary(tmp_path / "parity", "itest_settings_parity",
+                         {"atrgen_runtime": repo_root / "solver_runtime"}, PROGRAM, release=False)
 
     cases = _cases()
     stdin = "".join(" ".join(_rust_text(c[f.name]) for f in fields(SolverSettings)) + "\n" for c in cases)
-    run = subprocess.run([exe[0]], input=stdin, capture_output=True, text=True, check=True)
+    run = subprocess.run([str(exe)], input=stdin, capture_output=True, text=True, check=True)
     verdicts = run.stdout.splitlines()
     assert len(verdicts) == len(cases)
     # Python is stricter in one documented place only: a max_duration under 1 ns (Rust rounds it to
