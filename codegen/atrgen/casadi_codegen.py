@@ -6,6 +6,9 @@ helpers are prefixed `NAME__` and the generated code keeps no mutable state):
 - `NAME_constraints(u, p) -> (F1, F2)`
 - `NAME_cost_grad(u, p, w1, w2) -> (f, grad)` with grad = ∇f + J_F1ᵀ w1 + J_F2ᵀ w2, the gradient of
   f + w1ᵀF1 + w2ᵀF2 by reverse mode, so the runtime needs one call per iterate (DESIGN.md §1).
+- only for a penalty-only problem (no F1, some F2): `NAME_psi_grad(u, p, c) -> (f, F2, grad)` with
+  grad = ∇f + c J_F2ᵀ F2, the gradient of ψ = f + (c/2)‖F2‖²: f, F2 and ∇ψ share one rollout, so the
+  runtime evaluates ψ with one call instead of `constraints` + `cost_grad`.
 
 Common subexpressions are eliminated (`cse`), and the output is byte-for-byte deterministic.
 """
@@ -23,7 +26,7 @@ from atrgen import __version__
 from atrgen.errors import CodegenError
 from atrgen.problem import Problem
 
-__all__ = ["WorkSizes", "GeneratedC", "build_functions", "generate_c", "generated_banner"]
+__all__ = ["WorkSizes", "GeneratedC", "build_functions", "build_psi_grad", "generate_c", "generated_banner"]
 
 
 def generated_banner(comment: str = "//") -> str:
@@ -55,6 +58,8 @@ class GeneratedC:
     header: str
     cost_grad_work: WorkSizes
     constraints_work: WorkSizes
+    #: Buffer sizes of `NAME_psi_grad`, None when it is not generated (the problem has F1 or no F2).
+    psi_grad_work: WorkSizes | None = None
 
 
 def build_functions(problem: Problem, name: str) -> tuple[ca.Function, ca.Function]:
@@ -82,6 +87,23 @@ def build_functions(problem: Problem, name: str) -> tuple[ca.Function, ca.Functi
     return cost_grad, constraints
 
 
+def build_psi_grad(problem: Problem, name: str) -> ca.Function | None:
+    """`NAME_psi_grad(u, p, c) -> (f, F2, grad)` of a penalty-only problem, else None."""
+    if problem.n_f1 or not problem.n_f2:
+        return None
+    u, p = problem.u, problem.p
+    c = type(u).sym("c")
+    f2 = problem.f2_expr()
+    grad = ca.gradient(problem.cost + 0.5 * c * ca.sumsqr(f2), u)
+    try:
+        return ca.Function(
+            f"{name}_psi_grad", [u, p, c], [problem.cost, f2, grad], ["u", "p", "c"], ["f", "f2", "grad"],
+            {"cse": True},
+        )
+    except RuntimeError as err:
+        raise CodegenError(f"CasADi could not build the fused function of {name!r}: {err}") from None
+
+
 def _work(header: str, fn_name: str) -> WorkSizes:
     """The buffer sizes the generated C code itself declares (`#define NAME_SZ_ARG 4` ...).
 
@@ -100,6 +122,7 @@ def _work(header: str, fn_name: str) -> WorkSizes:
 def generate_c(problem: Problem, name: str) -> GeneratedC:
     """Generate `NAME_functions.c` / `.h` for `problem` (in memory; `render` writes them)."""
     cost_grad, constraints = build_functions(problem, name)
+    psi_grad = build_psi_grad(problem, name)
     c_name = f"{name}_functions.c"
     h_name = f"{name}_functions.h"
     opts = {
@@ -118,6 +141,8 @@ def generate_c(problem: Problem, name: str) -> GeneratedC:
         gen = ca.CodeGenerator(c_name, opts)
         gen.add(cost_grad)
         gen.add(constraints)
+        if psi_grad is not None:
+            gen.add(psi_grad)
         with tempfile.TemporaryDirectory(prefix="atrgen-cg-") as tmp:
             gen.generate(tmp + "/")
             c_src = (Path(tmp) / c_name).read_text(encoding="utf-8")
@@ -133,6 +158,7 @@ def generate_c(problem: Problem, name: str) -> GeneratedC:
         header=_normalise(banner, h_src),
         cost_grad_work=_work(h_src, cost_grad.name()),
         constraints_work=_work(h_src, constraints.name()),
+        psi_grad_work=None if psi_grad is None else _work(h_src, psi_grad.name()),
     )
 
 

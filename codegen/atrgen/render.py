@@ -30,6 +30,9 @@ __all__ = ["RenderedCrate", "render_crate", "write_crate", "MANIFEST", "read_man
            "runtime_copy"]
 
 MANIFEST = "atrgen.json"
+#: The generated crate's version; `render_crate` appends `+<IDENTITY_HEX hex digits of its files' hash>`.
+CRATE_VERSION = "0.1.0"
+IDENTITY_HEX = 12
 _TEMPLATE_ROOT = "crate"
 
 
@@ -82,27 +85,33 @@ def runtime_files() -> list[tuple[str, bytes]]:
     return files
 
 
-def runtime_manifest(text: str, name: str) -> str:
-    """The runtime's Cargo.toml with the package renamed to `NAME_runtime` (library still `atrgen_runtime`).
+def runtime_manifest(text: str, name: str, build_metadata: str = "") -> str:
+    """The runtime's Cargo.toml with the package renamed to `NAME_runtime` (library still `atrgen_runtime`)
+    and, given `build_metadata`, its version tagged `X.Y.Z+build_metadata`.
 
     Two generated crates carry two copies of the runtime; with one package name cargo refuses to
     put both in one dependency graph ("package collision in the lockfile"). A per-solver package
     name lets several solvers link into one binary, while the code still says `atrgen_runtime`.
+    The version tag keeps two different copies with the same package name apart in one target dir.
     """
     pattern = re.compile(r'^name\s*=\s*"atrgen_runtime"\s*$', re.MULTILINE)
-    if not pattern.search(text) or re.search(r"^\[lib\]", text, re.MULTILINE):
-        raise CodegenError('runtime Cargo.toml: expected name = "atrgen_runtime" and no [lib] section')
+    version = re.compile(r'^version\s*=\s*"([0-9A-Za-z.\-]+)"\s*$', re.MULTILINE)
+    if not pattern.search(text) or not version.search(text) or re.search(r"^\[lib\]", text, re.MULTILINE):
+        raise CodegenError('runtime Cargo.toml: expected name = "atrgen_runtime", a version without build '
+                           'metadata and no [lib] section')
     renamed = pattern.sub(f'name = "{name}_runtime"', text, count=1)
+    if build_metadata:
+        renamed = version.sub(lambda m: f'version = "{m.group(1)}+{build_metadata}"', renamed, count=1)
     header = f"{generated_banner('#')}: copy of atrgen_runtime with the package renamed for {name}\n"
     return header + renamed.rstrip("\n") + '\n\n[lib]\nname = "atrgen_runtime"\npath = "src/lib.rs"\n'
 
 
-def runtime_copy(rel: str, data: bytes, name: str) -> bytes:
+def runtime_copy(rel: str, data: bytes, name: str, build_metadata: str = "") -> bytes:
     """One runtime source as it goes into the crate: with the generated-file banner (and, for
-    Cargo.toml, the package renamed), so no file of the crate looks like one to edit by hand."""
+    Cargo.toml, the package renamed and the version tagged), so no file of the crate looks like one to edit by hand."""
     text = data.decode("utf-8")
     if rel == "Cargo.toml":
-        return runtime_manifest(text, name).encode("utf-8")
+        return runtime_manifest(text, name, build_metadata).encode("utf-8")
     note = f"copy of atrgen_runtime's {rel}"
     if rel.endswith(".rs"):
         return f"{generated_banner('//')}: {note}\n{text}".encode("utf-8")
@@ -157,8 +166,31 @@ def _context(problem: Problem, gen: GeneratedC, solver: SolverSettings, build: B
         "h_filename": gen.h_filename,
         "cost_grad_work": gen.cost_grad_work,
         "constraints_work": gen.constraints_work,
+        "psi_grad_work": gen.psi_grad_work,
         "bins": bins,
     }
+
+
+def _render_templates(templates: list[tuple[str, str]], ctx: dict[str, Any]) -> dict[str, bytes]:
+    files: dict[str, bytes] = {}
+    env = _jinja_env(dict(templates))
+    for rel, _ in templates:
+        try:
+            text = env.get_template(rel).render(**ctx)
+        except jinja2.TemplateError as err:
+            raise CodegenError(f"template {rel}: {err}") from None
+        files[rel[: -len(".jinja")]] = text.encode("utf-8")
+    return files
+
+
+def _files_hash(files: dict[str, bytes], settings_json: str | None = None) -> str:
+    """sha256 (hex) over the settings (if given) and every (path, bytes) of `files`, in path order."""
+    h = hashlib.sha256()
+    if settings_json is not None:
+        h.update(b"settings\0" + hashlib.sha256(settings_json.encode()).digest())
+    for rel, data in sorted(files.items()):
+        h.update(rel.encode() + b"\0" + hashlib.sha256(data).digest())
+    return h.hexdigest()
 
 
 def render_crate(
@@ -179,31 +211,28 @@ def render_crate(
     bins = sorted(rel[len("src/bin/") : -len(".rs.jinja")] for rel, _ in templates if rel.startswith("src/bin/"))
     ctx = _context(problem, gen, solver, build, bins, description or f"atrgen solver {build.name}", notes)
 
-    files: dict[str, bytes] = {}
-    env = _jinja_env(dict(templates))
-    for rel, _ in templates:
-        try:
-            text = env.get_template(rel).render(**ctx)
-        except jinja2.TemplateError as err:
-            raise CodegenError(f"template {rel}: {err}") from None
-        files[rel[: -len(".jinja")]] = text.encode("utf-8")
-    files[f"c/{gen.c_filename}"] = gen.c_source.encode("utf-8")
-    files[f"c/{gen.h_filename}"] = gen.header.encode("utf-8")
-    for rel, data in runtime:
-        files[f"runtime/{rel}"] = runtime_copy(rel, data, build.name)
+    # cargo names the build outputs of a path package after its name, version and path relative to its
+    # own workspace root -- the same for two crates NAME in two directories -- and may then call the
+    # second one fresh and hand over the first one's binary in a shared target dir. So each package's
+    # version carries (as semver build metadata) a hash of its own files as rendered with the bare version.
+    runtime_bare = {f"runtime/{rel}": runtime_copy(rel, data, build.name) for rel, data in runtime}
+    runtime_meta = _files_hash(runtime_bare)[:IDENTITY_HEX]
+    runtime_tagged = {f"runtime/{rel}": runtime_copy(rel, data, build.name, runtime_meta) for rel, data in runtime}
 
-    # The hash covers everything the crate is made of: the C code, the settings, the rendered templates
-    # and the runtime sources -- i.e. every generated file, so any change to the generator shows too.
-    h = hashlib.sha256()
     settings_json = json.dumps(
         {"solver": solver.to_dict(), "name": build.name, "debug": build.debug, "target": build.target,
          "vendor": build.vendor, "extra": extra_manifest or {}},
         sort_keys=True,
     )
-    h.update(b"settings\0" + hashlib.sha256(settings_json.encode()).digest())
-    for rel, data in sorted(files.items()):
-        h.update(rel.encode() + b"\0" + hashlib.sha256(data).digest())
-    input_hash = h.hexdigest()
+    generated_c = {f"c/{gen.c_filename}": gen.c_source.encode("utf-8"),
+                   f"c/{gen.h_filename}": gen.header.encode("utf-8")}
+    bare = {**_render_templates(templates, {**ctx, "crate_version": CRATE_VERSION}), **generated_c, **runtime_tagged}
+    crate_version = f"{CRATE_VERSION}+{_files_hash(bare, settings_json)[:IDENTITY_HEX]}"
+    files = {**_render_templates(templates, {**ctx, "crate_version": crate_version}), **generated_c, **runtime_tagged}
+
+    # The hash covers everything the crate is made of: the C code, the settings, the rendered templates
+    # and the runtime sources -- i.e. every generated file, so any change to the generator shows too.
+    input_hash = _files_hash(files, settings_json)
 
     manifest = {
         "_generated": generated_banner("").strip(),

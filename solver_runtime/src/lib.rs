@@ -57,6 +57,6 @@ mod status;
 pub use alm::{AlmSets, Optimizer};
 pub use constraints::Constraint;
 pub use error::SolverError;
-pub use problem::{Dimensions, ProblemFunctions};
+pub use problem::{scale_penalty_weights, Dimensions, ProblemFunctions};
 pub use settings::Settings;
 pub use status::{ExitStatus, SolverStatus};

@@ -17,9 +17,11 @@ pub struct Dimensions {
 
 /// `min f(u,p)  s.t.  u ∈ U,  F1(u,p) ∈ C,  F2(u,p) = 0`.
 ///
-/// The optimizer calls [`constraints`](Self::constraints) and then
-/// [`cost_gradient`](Self::cost_gradient) once per point it evaluates; all slices have the
-/// lengths given by [`dimensions`](Self::dimensions).
+/// For a problem with F1 (n_f1 > 0) the optimizer calls [`constraints`](Self::constraints) and
+/// then [`cost_gradient`](Self::cost_gradient) once per point it evaluates; for a penalty-only
+/// problem (n_f1 = 0) it calls [`penalty_cost_gradient`](Self::penalty_cost_gradient) instead,
+/// whose default does the same two calls. All slices have the lengths given by
+/// [`dimensions`](Self::dimensions).
 pub trait ProblemFunctions {
     /// The sizes of the problem; must not change between calls.
     fn dimensions(&self) -> Dimensions;
@@ -41,4 +43,36 @@ pub trait ProblemFunctions {
         w2: &[f64],
         grad: &mut [f64],
     ) -> Result<f64, SolverError>;
+    /// For n_f1 = 0 only: returns (f(u,p), ‖F2(u,p)‖²), writes w2 = c·F2(u,p) (len n_f2) and
+    /// grad = ∇f(u,p) + c·J_F2(u,p)ᵀ F2(u,p), the gradient of ψ = f + (c/2)‖F2‖².
+    ///
+    /// The default calls [`constraints`](Self::constraints) and then
+    /// [`cost_gradient`](Self::cost_gradient) with w2 = c·F2; override it with a fused
+    /// evaluation when the two share work (a generated solver computes the rollout once).
+    fn penalty_cost_gradient(
+        &mut self,
+        u: &[f64],
+        p: &[f64],
+        c: f64,
+        w2: &mut [f64],
+        grad: &mut [f64],
+    ) -> Result<(f64, f64), SolverError> {
+        self.constraints(u, p, &mut [], w2)?;
+        let f2_sq = scale_penalty_weights(c, w2);
+        let f = self.cost_gradient(u, p, &[], w2, grad)?;
+        Ok((f, f2_sq))
+    }
+}
+
+/// Turns F2 into the penalty weights c·F2 in place and returns ‖F2‖² (taken before scaling).
+///
+/// For implementations of [`ProblemFunctions::penalty_cost_gradient`] whose fused evaluation
+/// writes F2: the optimizer's own two-call path uses exactly this arithmetic.
+pub fn scale_penalty_weights(c: f64, f2: &mut [f64]) -> f64 {
+    let mut f2_sq = 0.0;
+    for v in f2.iter_mut() {
+        f2_sq += *v * *v;
+        *v *= c;
+    }
+    f2_sq
 }

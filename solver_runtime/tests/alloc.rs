@@ -130,6 +130,23 @@ fn solve_allocates_nothing() {
     assert!(r.is_err());
     assert_eq!(count, 0);
 
+    // Nor does the penalty-only path (one `penalty_cost_gradient` call per point), cold or warm.
+    let mut penalty_only = Optimizer::new(
+        Fns::new(N, 1, 0, 1, cost, cons),
+        Box::new(BallInf::new(None, 2.0).unwrap()),
+        None,
+        Settings::default(),
+    )
+    .unwrap();
+    let mut u = [0.0; N];
+    let (count, status) = allocations(|| penalty_only.solve(&p, &mut u, None, None));
+    let status = status.unwrap();
+    assert!(status.num_inner_iterations > 10, "{status:?}");
+    assert_eq!(count, 0, "penalty-only cold solve allocated {count} times");
+    let (count, r) = allocations(|| penalty_only.solve(&p, &mut u, None, Some(status.penalty)));
+    r.unwrap();
+    assert_eq!(count, 0, "penalty-only warm solve allocated {count} times");
+
     // Neither do early exits.
     let mut fast = Optimizer::new(
         Fns::new(N, 1, 0, 1, cost, cons),

@@ -1,7 +1,9 @@
-//! The augmented cost ψ and its gradient from one `constraints` and one `cost_gradient` call.
+//! The augmented cost ψ and its gradient: one `penalty_cost_gradient` call for a penalty-only
+//! problem (n_f1 = 0), one `constraints` and one `cost_gradient` call otherwise.
 
 use crate::constraints::Constraint;
 use crate::panoc::engine::Oracle;
+use crate::problem::scale_penalty_weights;
 use crate::{ProblemFunctions, SolverError};
 
 /// Buffers of the outer loop: F1 values, the F1 weights w1, the multipliers y, and F2.
@@ -39,6 +41,9 @@ pub(crate) struct AugmentedCost<'a, P> {
     pub(crate) w1: &'a mut [f64],
     pub(crate) y: &'a [f64],
     pub(crate) f2: &'a mut [f64],
+    /// (dist²_C(t), ‖F2‖²) of the last successful evaluation, whose weights are still in
+    /// `w1` and `f2`: the outer loop reuses them when the inner solution was that point.
+    pub(crate) last_terms: (f64, f64),
 }
 
 impl<P: ProblemFunctions> AugmentedCost<'_, P> {
@@ -64,22 +69,34 @@ impl<P: ProblemFunctions> AugmentedCost<'_, P> {
                 *w = c * s;
             }
         }
-        let mut f2_sq = 0.0;
-        for v in self.f2.iter_mut() {
-            f2_sq += *v * *v;
-            *v *= c;
-        }
-        if !dist_sq.is_finite() || !f2_sq.is_finite() {
-            return Err(SolverError::NotFiniteComputation {
-                what: "constraints",
-            });
-        }
+        let f2_sq = scale_penalty_weights(c, self.f2);
+        check_terms(dist_sq, f2_sq)?;
+        self.last_terms = (dist_sq, f2_sq);
         Ok((dist_sq, f2_sq))
+    }
+}
+
+fn check_terms(dist_sq: f64, f2_sq: f64) -> Result<(), SolverError> {
+    if dist_sq.is_finite() && f2_sq.is_finite() {
+        Ok(())
+    } else {
+        Err(SolverError::NotFiniteComputation {
+            what: "constraints",
+        })
     }
 }
 
 impl<P: ProblemFunctions> Oracle for AugmentedCost<'_, P> {
     fn eval(&mut self, u: &[f64], grad: &mut [f64]) -> Result<(f64, f64), SolverError> {
+        if self.f1.is_empty() && !self.f2.is_empty() {
+            // Penalty only: one fused call (the rollout is computed once for f, F2 and ∇ψ).
+            let (f, f2_sq) = self
+                .problem
+                .penalty_cost_gradient(u, self.p, self.c, self.f2, grad)?;
+            check_terms(0.0, f2_sq)?;
+            self.last_terms = (0.0, f2_sq);
+            return Ok((f + 0.5 * self.c * f2_sq, f));
+        }
         let (dist_sq, f2_sq) = self.penalty_terms(u)?;
         let f = self
             .problem

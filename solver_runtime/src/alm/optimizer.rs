@@ -200,6 +200,7 @@ impl<P: ProblemFunctions> Optimizer<P> {
                 w1: &mut alm.w1,
                 y: &alm.y,
                 f2: &mut alm.f2,
+                last_terms: (0.0, 0.0),
             };
             let inner = minimise(
                 panoc,
@@ -210,7 +211,12 @@ impl<P: ProblemFunctions> Optimizer<P> {
                 deadline,
             )?;
             // Constraint values at the inner solution; w1 becomes y + c(F1 − Π_C(F1 + y/c)).
-            let (_, f2_sq) = cost.penalty_terms(&panoc.u)?;
+            // When the solution was the last point evaluated, w1 and c·F2 are already there.
+            let (_, f2_sq) = if inner.last_evaluated {
+                cost.last_terms
+            } else {
+                cost.penalty_terms(&panoc.u)?
+            };
             let f2_norm = f2_sq.sqrt();
             // ‖Δy‖ is measured before Π_Y: ‖w1 − y‖/c = ‖F1 − Π_C(F1 + y/c)‖, the violation
             // of F1 ∈ C and of complementarity. (After Π_Y it would vanish whenever Y clips y,

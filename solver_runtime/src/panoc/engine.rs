@@ -43,6 +43,9 @@ pub(crate) struct InnerOutcome {
     pub(crate) fpr_norm: f64,
     /// f at the returned point.
     pub(crate) cost: f64,
+    /// The returned point is the one the oracle evaluated last (so its by-products, such as
+    /// the constraint values, are still current).
+    pub(crate) last_evaluated: bool,
 }
 
 /// Evaluates ψ and ∇ψ, turning NaN or infinity into an error.
@@ -178,6 +181,8 @@ pub(crate) fn minimise<O: Oracle>(
                 iterations: k,
                 fpr_norm: fpr_inf,
                 cost: f_bar,
+                // ū was evaluated by the backtracking loop just above.
+                last_evaluated: true,
             });
         }
         let out_of_time = deadline.is_some_and(|d| Instant::now() >= d);
@@ -192,6 +197,7 @@ pub(crate) fn minimise<O: Oracle>(
                 iterations: k,
                 fpr_norm: best.1,
                 cost: best.2,
+                last_evaluated: false,
             });
         }
 
