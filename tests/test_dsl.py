@@ -29,6 +29,10 @@ from atrgen.problem import Problem
 from atrgen.settings import BuildSettings, SolverSettings
 
 
+_X = ca.SX.sym("x", 2)
+_M = ca.MX.sym("m", 2)
+
+
 def _uvp(n_u: int = 2, n_p: int = 1) -> tuple[ca.SX, ca.SX]:
     return ca.SX.sym("u", n_u), ca.SX.sym("p", n_p)
 
@@ -57,6 +61,10 @@ def test_problem_dimensions_and_immutability() -> None:
         ((ca.SX.sym("u", 2) * 2, ca.SX.sym("p", 1), 0), r"^u: got an expression, expected purely symbolic"),
         ((ca.SX.sym("u", 0), ca.SX.sym("p", 1), 0), r"^u: got 0 decision variables"),
         ((ca.SX.sym("u", 2), ca.MX.sym("p", 1), 0), r"^p: got MX, expected SX like u"),
+        ((_X, _X, 0), r"^u, p: got \[x_0, x_1\] and \[x_0, x_1\], expected distinct symbols"),
+        ((ca.vertcat(_X, _X[0]), ca.SX.sym("p", 1), 0), r"^u, p: got .*, expected distinct symbols"),
+        ((_X, ca.vertcat(ca.SX.sym("q"), _X[1]), 0), r"^u, p: got .*, expected distinct symbols"),
+        ((_M, _M, 0), r"^u, p: got m and m, expected distinct symbols"),
     ],
 )
 def test_problem_rejects_bad_symbols(args: tuple, match: str) -> None:

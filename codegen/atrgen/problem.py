@@ -98,6 +98,12 @@ class Problem:
         p = _check_symbol("p", self.p)
         if type(u) is not type(p):
             raise ConfigError(f"p: got {type(p).__name__}, expected {type(u).__name__} like u")
+        try:
+            ca.Function("inputs", [u, p], [])
+        except RuntimeError:
+            # CasADi: "the input expressions are not independent" -- a symbol used twice
+            raise ConfigError(f"u, p: got {u} and {p}, expected distinct symbols (none repeated within u, "
+                              "none shared between u and p)") from None
         cost = _as_expr("cost", self.cost, u)
         if cost.numel() != 1:
             raise ConfigError(f"cost: got shape {cost.shape}, expected a scalar (1, 1)")
