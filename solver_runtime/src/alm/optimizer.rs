@@ -190,7 +190,11 @@ impl<P: ProblemFunctions> Optimizer<P> {
             penalty: c,
             cost: f64::NAN,
         };
+        // The penalty of the previous inner solve if it converged (ψ and ∇ψ at its solution
+        // are then in the cache); without F1 the next ψ is the same function when c is.
+        let mut converged_at: Option<f64> = None;
         for outer in 0..s.max_outer_iterations {
+            let evaluated = dims.n_f1 == 0 && converged_at == Some(c);
             let mut cost = AugmentedCost {
                 problem: &mut *problem,
                 p,
@@ -209,7 +213,9 @@ impl<P: ProblemFunctions> Optimizer<P> {
                 tolerance,
                 s.max_inner_iterations,
                 deadline,
+                evaluated,
             )?;
+            converged_at = inner.last_evaluated.then_some(c);
             // Constraint values at the inner solution; w1 becomes y + c(F1 − Π_C(F1 + y/c)).
             // When the solution was the last point evaluated, w1 and c·F2 are already there.
             let (_, f2_sq) = if inner.last_evaluated {

@@ -31,6 +31,9 @@ pub(crate) struct PanocCache {
     /// Best forward-backward point seen, returned on early exit.
     pub(crate) best_u: Vec<f64>,
     pub(crate) lbfgs: Lbfgs,
+    /// ψ(u) after a converged inner solve, whose ∇ψ(u) is then in `grad`: the next inner solve
+    /// starts from it without evaluating again when ψ has not changed.
+    pub(crate) psi: f64,
 }
 
 impl PanocCache {
@@ -51,6 +54,7 @@ impl PanocCache {
             r_trial: v(),
             best_u: v(),
             lbfgs: Lbfgs::new(n, memory),
+            psi: f64::NAN,
         }
     }
 

@@ -118,6 +118,9 @@ fn estimate_lipschitz<O: Oracle>(
 /// Stops when max(‖R‖∞, AKKT) ≤ `tolerance`, the AKKT measure being
 /// ‖R − ∇ψ(u) + ∇ψ(ū)‖∞, the residual of the optimality condition at ū. On reaching
 /// `max_iterations` or `deadline`, it returns the best forward-backward point seen.
+///
+/// `evaluated`: the previous call converged (`last_evaluated`) on this same ψ, so `cache.psi`
+/// and `cache.grad` already hold ψ and ∇ψ at `cache.u` and need not be evaluated again.
 pub(crate) fn minimise<O: Oracle>(
     cache: &mut PanocCache,
     oracle: &mut O,
@@ -125,9 +128,14 @@ pub(crate) fn minimise<O: Oracle>(
     tolerance: f64,
     max_iterations: usize,
     deadline: Option<Instant>,
+    evaluated: bool,
 ) -> Result<InnerOutcome, SolverError> {
     let c = cache;
-    let (mut psi, _) = eval_checked(oracle, &c.u, &mut c.grad)?;
+    let mut psi = if evaluated {
+        c.psi
+    } else {
+        eval_checked(oracle, &c.u, &mut c.grad)?.0
+    };
     let mut lip = estimate_lipschitz(oracle, &c.u, &c.grad, &mut c.u_trial, &mut c.grad_trial)?;
     let mut gamma = GAMMA_L_COEFF / lip;
     c.lbfgs.reset();
@@ -176,6 +184,8 @@ pub(crate) fn minimise<O: Oracle>(
         }
         if criterion <= tolerance {
             c.u.copy_from_slice(&c.u_bar);
+            c.grad.copy_from_slice(&c.grad_bar);
+            c.psi = psi_bar;
             return Ok(InnerOutcome {
                 status: InnerStatus::Converged,
                 iterations: k,
