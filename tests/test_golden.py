@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 from pathlib import Path
 
 import casadi as ca
@@ -53,6 +54,12 @@ def test_two_renders_are_byte_identical() -> None:
     assert a.input_hash == b.input_hash
 
 
+def _unhashed(data: bytes) -> bytes:
+    """The file with the package version's build metadata masked: it hashes every file of the crate
+    (runtime, server, C -- pinned elsewhere or CasADi's), and test_build_identity checks it."""
+    return re.sub(rb'^(version = "[0-9.]+)\+[0-9a-f]{12}"$', rb'\1+<hash>"', data, count=1, flags=re.MULTILINE)
+
+
 def test_rendered_files_match_golden() -> None:
     files = render().files
     meta_path = GOLDEN / "casadi_version.txt"
@@ -64,7 +71,7 @@ def test_rendered_files_match_golden() -> None:
         meta_path.write_text(ca.__version__ + "\n")
     if meta_path.read_text().strip() != ca.__version__:
         pinned = PINNED  # the C text is CasADi's; compare it only with the version it was recorded with
-    mismatched = [rel for rel in pinned if (GOLDEN / rel).read_bytes() != files[rel]]
+    mismatched = [rel for rel in pinned if _unhashed((GOLDEN / rel).read_bytes()) != _unhashed(files[rel])]
     assert not mismatched, f"rendered files differ from tests/golden/tiny: {mismatched} (ATRGEN_UPDATE_GOLDEN=1 refreshes)"
 
 
