@@ -130,12 +130,17 @@ fn solve_allocates_nothing() {
     assert!(r.is_err());
     assert_eq!(count, 0);
 
-    // Nor does the penalty-only path (one `penalty_cost_gradient` call per point), cold or warm.
+    // Nor does the penalty-only path (one `penalty_cost_gradient` call per point), cold or warm,
+    // including inner solves that resume the previous one (the tolerance tightens at a fixed c).
     let mut penalty_only = Optimizer::new(
         Fns::new(N, 1, 0, 1, cost, cons),
         Box::new(BallInf::new(None, 2.0).unwrap()),
         None,
-        Settings::default(),
+        Settings {
+            initial_tolerance: 1e-2,
+            tolerance: 1e-6,
+            ..Settings::default()
+        },
     )
     .unwrap();
     let mut u = [0.0; N];
@@ -143,8 +148,10 @@ fn solve_allocates_nothing() {
     let status = status.unwrap();
     assert!(status.num_inner_iterations > 10, "{status:?}");
     assert_eq!(count, 0, "penalty-only cold solve allocated {count} times");
-    let (count, r) = allocations(|| penalty_only.solve(&p, &mut u, None, Some(status.penalty)));
-    r.unwrap();
+    let (count, r) = allocations(|| penalty_only.solve(&p, &mut u, None, Some(1e6)));
+    let warm = r.unwrap();
+    assert!(warm.num_outer_iterations > 1, "{warm:?}");
+    assert_eq!(warm.penalty, 1e6, "{warm:?}");
     assert_eq!(count, 0, "penalty-only warm solve allocated {count} times");
 
     // Neither do early exits.

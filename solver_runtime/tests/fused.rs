@@ -183,3 +183,38 @@ fn fused_and_two_call_paths_give_the_same_solves() {
         f.inner.constraints_calls
     );
 }
+
+/// With c unchanged between outer iterations (only the tolerance tightens), each inner solve
+/// resumes the previous one; the answer is that of one inner solve run to the final tolerance.
+#[test]
+fn tightening_the_tolerance_at_a_fixed_penalty_resumes_and_reaches_the_same_point() {
+    let staged = Settings {
+        initial_tolerance: 1e-2,
+        tolerance: 1e-10,
+        tolerance_update_factor: 0.1,
+        delta_tolerance: 1e-2,
+        max_outer_iterations: 20,
+        ..Settings::default()
+    };
+    let direct = Settings {
+        initial_tolerance: 1e-10,
+        ..staged
+    };
+    let c0 = Some(1e3);
+    let p = [0.9];
+    let mut a = Optimizer::new(Fused::default(), u_set(), None, staged).unwrap();
+    let mut b = Optimizer::new(Fused::default(), u_set(), None, direct).unwrap();
+    let (mut ua, mut ub) = ([0.1; N], [0.1; N]);
+    let sa = a.solve(&p, &mut ua, None, c0).unwrap();
+    let sb = b.solve(&p, &mut ub, None, c0).unwrap();
+    assert_eq!(sa.exit_status, ExitStatus::Converged, "{sa:?}");
+    assert_eq!(sb.exit_status, ExitStatus::Converged, "{sb:?}");
+    // Nine tolerance steps at the same penalty: the resumed path was taken.
+    assert_eq!(sa.num_outer_iterations, 9, "{sa:?}");
+    assert_eq!(sa.penalty, 1e3);
+    assert_eq!(sb.penalty, 1e3);
+    for (x, y) in ua.iter().zip(&ub) {
+        assert!((x - y).abs() <= 1e-8, "{x} vs {y}");
+    }
+    assert!(rel(sa.cost, sb.cost) <= 1e-10, "{} vs {}", sa.cost, sb.cost);
+}

@@ -190,11 +190,11 @@ impl<P: ProblemFunctions> Optimizer<P> {
             penalty: c,
             cost: f64::NAN,
         };
-        // The penalty of the previous inner solve if it converged (ψ and ∇ψ at its solution
-        // are then in the cache); without F1 the next ψ is the same function when c is.
+        // The penalty of the previous inner solve if it converged (its state is then in the
+        // cache); without F1 the next ψ is the same function when c is, so PANOC resumes.
         let mut converged_at: Option<f64> = None;
         for outer in 0..s.max_outer_iterations {
-            let evaluated = dims.n_f1 == 0 && converged_at == Some(c);
+            let resume = dims.n_f1 == 0 && converged_at == Some(c);
             let mut cost = AugmentedCost {
                 problem: &mut *problem,
                 p,
@@ -213,7 +213,7 @@ impl<P: ProblemFunctions> Optimizer<P> {
                 tolerance,
                 s.max_inner_iterations,
                 deadline,
-                evaluated,
+                resume,
             )?;
             converged_at = inner.last_evaluated.then_some(c);
             // Constraint values at the inner solution; w1 becomes y + c(F1 − Π_C(F1 + y/c)).

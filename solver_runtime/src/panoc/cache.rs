@@ -34,6 +34,9 @@ pub(crate) struct PanocCache {
     /// ψ(u) after a converged inner solve, whose ∇ψ(u) is then in `grad`: the next inner solve
     /// starts from it without evaluating again when ψ has not changed.
     pub(crate) psi: f64,
+    /// The Lipschitz estimate L and step γ that solve ended with (valid along its path).
+    pub(crate) lip: f64,
+    pub(crate) gamma: f64,
 }
 
 impl PanocCache {
@@ -55,6 +58,8 @@ impl PanocCache {
             best_u: v(),
             lbfgs: Lbfgs::new(n, memory),
             psi: f64::NAN,
+            lip: f64::NAN,
+            gamma: f64::NAN,
         }
     }
 

@@ -119,8 +119,10 @@ fn estimate_lipschitz<O: Oracle>(
 /// ‖R − ∇ψ(u) + ∇ψ(ū)‖∞, the residual of the optimality condition at ū. On reaching
 /// `max_iterations` or `deadline`, it returns the best forward-backward point seen.
 ///
-/// `evaluated`: the previous call converged (`last_evaluated`) on this same ψ, so `cache.psi`
-/// and `cache.grad` already hold ψ and ∇ψ at `cache.u` and need not be evaluated again.
+/// `resume`: the previous call converged (`last_evaluated`) on this same ψ, so this one carries
+/// on from where it stopped: `cache.psi` and `cache.grad` already hold ψ and ∇ψ at `cache.u`,
+/// and its L, γ and L-BFGS pairs (all valid for this ψ) are kept, as if one run had simply
+/// been given the tighter tolerance.
 pub(crate) fn minimise<O: Oracle>(
     cache: &mut PanocCache,
     oracle: &mut O,
@@ -128,17 +130,22 @@ pub(crate) fn minimise<O: Oracle>(
     tolerance: f64,
     max_iterations: usize,
     deadline: Option<Instant>,
-    evaluated: bool,
+    resume: bool,
 ) -> Result<InnerOutcome, SolverError> {
     let c = cache;
-    let mut psi = if evaluated {
+    let mut psi = if resume {
         c.psi
     } else {
         eval_checked(oracle, &c.u, &mut c.grad)?.0
     };
-    let mut lip = estimate_lipschitz(oracle, &c.u, &c.grad, &mut c.u_trial, &mut c.grad_trial)?;
-    let mut gamma = GAMMA_L_COEFF / lip;
-    c.lbfgs.reset();
+    let (mut lip, mut gamma) = if resume {
+        // The same ψ: carry on with the step and the curvature pairs of the previous solve.
+        (c.lip, c.gamma)
+    } else {
+        c.lbfgs.reset();
+        let lip = estimate_lipschitz(oracle, &c.u, &c.grad, &mut c.u_trial, &mut c.grad_trial)?;
+        (lip, GAMMA_L_COEFF / lip)
+    };
     let mut r_sq = forward_backward(&c.u, &c.grad, gamma, u_set, &mut c.u_bar, &mut c.r)?;
 
     let mut best = (f64::INFINITY, f64::INFINITY, f64::NAN); // (criterion, ‖R‖∞, f)
@@ -186,6 +193,8 @@ pub(crate) fn minimise<O: Oracle>(
             c.u.copy_from_slice(&c.u_bar);
             c.grad.copy_from_slice(&c.grad_bar);
             c.psi = psi_bar;
+            c.lip = lip;
+            c.gamma = gamma;
             return Ok(InnerOutcome {
                 status: InnerStatus::Converged,
                 iterations: k,
