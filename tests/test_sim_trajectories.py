@@ -252,6 +252,34 @@ def test_path_error_interpolates_the_path_angle_and_ignores_time():
     assert dist2[0] == pytest.approx(0.1)
 
 
+def _nearest_by_brute_force(point: np.ndarray, path: np.ndarray) -> float:
+    """Every segment of the path, for one point: the reference for the pruned search."""
+    a, ab = path[:-1], np.diff(path, axis=0)
+    len2 = (ab**2).sum(axis=1)
+    t = np.clip(((point - a) * ab).sum(axis=1) / np.where(len2 > 0, len2, 1.0), 0.0, 1.0)
+    return float(np.hypot(*(point - (a + t[:, None] * ab)).T).min())
+
+
+@pytest.mark.parametrize("pairs", [1 << 20, 7])
+def test_nearest_on_path_pruned_search_equals_brute_force(monkeypatch, pairs):
+    """Loops that cross themselves, standing points, points far from their time-matched vertex, n != m."""
+    monkeypatch.setattr(m, "_PAIRS", pairs)  # 7: many small batches
+    rng = np.random.default_rng(11)
+    s = np.linspace(0.0, 4 * math.pi, 300)
+    loops = np.column_stack([np.cos(s) + 0.2 * s, np.sin(2 * s)])  # a figure-eight drifting right
+    loops[100:110] = loops[100]  # the robot stands still: zero-length segments
+    vertical = np.column_stack([np.zeros(50), np.linspace(0.0, 1.0, 50)])  # no spread in X
+    for path in (loops, vertical):
+        for n in (40, len(path), 2 * len(path)):
+            points = path[rng.integers(0, len(path), n)] + rng.normal(0.0, 0.3, (n, 2))
+            dist, index, frac = m.nearest_on_path(points, path)
+            for k in range(n):
+                d = _nearest_by_brute_force(points[k], path)
+                assert dist[k] == pytest.approx(d, abs=1e-12), k
+                got = path[index[k]] + frac[k] * (path[index[k] + 1] - path[index[k]])
+                assert float(np.hypot(*(points[k] - got))) == pytest.approx(d, abs=1e-12)
+
+
 def test_trajectory_error_holds_the_last_point_and_distance_error():
     ref = np.array([[0.0, 0.0], [1.0, 0.0]])
     pos = np.array([[0.0, 0.1], [1.0, 0.0], [1.3, 0.4]])

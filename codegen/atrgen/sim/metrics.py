@@ -25,7 +25,7 @@ __all__ = [
     "status_counts",
 ]
 
-_CHUNK = 128  # query points per block: bounds the (points x segments) work arrays to a few MB
+_PAIRS = 1 << 20  # (point, segment) pairs evaluated at once: bounds the work arrays to a few tens of MB
 
 
 def nearest_on_path(
@@ -33,32 +33,64 @@ def nearest_on_path(
 ) -> tuple[NDArray[np.float64], NDArray[np.int64], NDArray[np.float64]]:
     """Nearest point of the polyline `path` ``(m, 2)`` to each of `points` ``(n, 2)``.
 
-    Returns the distance ``(n,)``, the index i of the segment ``path[i] -> path[i+1]`` it lies on, and the
-    fraction t in [0, 1] along it. A path of one point (or of repeated points only) is that point.
+    Returns the distance ``(n,)``, the index i of the segment ``path[i] -> path[i+1]`` it lies on (the lowest
+    index on a tie), and the fraction t in [0, 1] along it. A path of one point (or of repeated points only)
+    is that point.
+
+    The search is exact but pruned, so a long trajectory costs about n log m rather than n m: point k is
+    at most its distance r_k to the path vertex k away from the path (for a robot following its reference
+    that is millimetres), and a segment of half-length h whose midpoint is farther than r_k + h cannot be
+    nearer. Only segments whose midpoints lie within that reach along one coordinate are evaluated.
     """
     pts = np.asarray(points, dtype=float).reshape(-1, 2)
     path = np.asarray(path, dtype=float).reshape(-1, 2)
     if path.shape[0] == 1:
         path = np.vstack([path, path])
+    n = pts.shape[0]
     a = path[:-1]
     seg = path[1:] - a
     len2 = np.einsum("ij,ij->i", seg, seg)
     safe = np.where(len2 > 0.0, len2, 1.0)
-    dist = np.empty(pts.shape[0])
-    index = np.empty(pts.shape[0], dtype=np.int64)
-    frac = np.empty(pts.shape[0])
-    for start in range(0, pts.shape[0], _CHUNK):
-        p = pts[start : start + _CHUNK]
-        rel = p[:, None, :] - a[None, :, :]  # (c, s, 2)
-        t = np.where(len2 > 0.0, np.einsum("csk,sk->cs", rel, seg) / safe, 0.0)
+    dist = np.empty(n)
+    index = np.empty(n, dtype=np.int64)
+    frac = np.empty(n)
+    if n == 0:
+        return dist, index, frac
+
+    anchor = path[np.minimum(np.arange(n), path.shape[0] - 1)]
+    bound = np.hypot(pts[:, 0] - anchor[:, 0], pts[:, 1] - anchor[:, 1])
+    mid = a + 0.5 * seg
+    # A margin against rounding, so the segment next to the anchor vertex is always a candidate.
+    reach = (bound + 0.5 * float(np.sqrt(len2.max()))) * (1.0 + 1e-9) + 1e-12
+    axis = 0 if np.ptp(mid[:, 0]) >= np.ptp(mid[:, 1]) else 1
+    order = np.argsort(mid[:, axis], kind="stable")
+    keys = mid[order, axis]
+    lo = np.searchsorted(keys, pts[:, axis] - reach, side="left")
+    hi = np.searchsorted(keys, pts[:, axis] + reach, side="right")
+    empty = hi <= lo  # cannot happen in exact arithmetic; search those points over the whole path
+    lo[empty], hi[empty] = 0, keys.shape[0]
+    counts = hi - lo
+
+    begin = 0
+    while begin < n:
+        # As many points as fit the pair budget (at least one).
+        total = np.cumsum(counts[begin:])
+        stop = begin + max(1, int(np.searchsorted(total, _PAIRS, side="right")))
+        c = counts[begin:stop]
+        starts = np.cumsum(c) - c
+        pidx = np.repeat(np.arange(begin, stop), c)
+        sidx = order[np.repeat(lo[begin:stop] - starts, c) + np.arange(int(c.sum()))]
+        rel = pts[pidx] - a[sidx]
+        t = np.where(len2[sidx] > 0.0, np.einsum("ij,ij->i", rel, seg[sidx]) / safe[sidx], 0.0)
         t = np.clip(t, 0.0, 1.0)
-        diff = rel - t[:, :, None] * seg[None, :, :]
-        d2 = np.einsum("csk,csk->cs", diff, diff)
-        best = np.argmin(d2, axis=1)
-        rows = np.arange(p.shape[0])
-        dist[start : start + p.shape[0]] = np.sqrt(d2[rows, best])
-        index[start : start + p.shape[0]] = best
-        frac[start : start + p.shape[0]] = t[rows, best]
+        diff = rel - t[:, None] * seg[sidx]
+        d2 = np.einsum("ij,ij->i", diff, diff)
+        # Per point: the smallest d2, and on a tie the lowest segment index.
+        best = np.lexsort((sidx, d2, pidx))[starts]
+        dist[begin:stop] = np.sqrt(d2[best])
+        index[begin:stop] = sidx[best]
+        frac[begin:stop] = t[best]
+        begin = stop
     return dist, index, frac
 
 
