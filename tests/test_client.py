@@ -8,6 +8,7 @@ import socket
 import stat
 import sys
 import threading
+import time
 from pathlib import Path
 from typing import Callable, Iterator
 
@@ -257,6 +258,28 @@ def test_client_times_out_and_drops_the_connection(fake_server) -> None:
     release.set()
     with pytest.raises(AtrgenError, match="is closed"):
         client.ping()
+
+
+@pytest.mark.parametrize("form", ["line", "one-shot"])
+def test_a_server_trickling_bytes_cannot_stretch_the_timeout(fake_server, form: str) -> None:
+    """A space every 0.05 s for 1.5 s, then a Pong: the 0.3 s timeout is for the whole reply, not per recv."""
+
+    def script(conn: socket.socket) -> None:
+        conn.recv(100)
+        try:
+            for _ in range(30):
+                conn.sendall(b" ")
+                time.sleep(0.05)
+            conn.sendall(b'{"Pong":1}\n')
+        except OSError:
+            pass  # the client gave up and closed
+
+    port = fake_server(script)
+    with pytest.raises(AtrgenError, match=r"no reply (from the solver server at \S+ )?within 0.3 s"):
+        if form == "line":
+            SolverClient("127.0.0.1", port, timeout=0.3).ping()
+        else:
+            request_one_shot("127.0.0.1", port, {"Ping": 1}, timeout=0.3)
 
 
 def test_one_shot_form_half_closes_and_reads_to_the_end(fake_server) -> None:

@@ -221,6 +221,15 @@ def _connect(host: str, port: int, timeout: float) -> socket.socket:
     return sock
 
 
+def _recv_before(sock: socket.socket, deadline: float) -> bytes:
+    """One recv that gives up (socket.timeout) at `deadline` (time.monotonic()); leaves the timeout changed."""
+    remaining = deadline - time.monotonic()
+    if remaining <= 0:
+        raise socket.timeout("deadline passed")
+    sock.settimeout(remaining)
+    return sock.recv(1 << 16)
+
+
 def request_one_shot(host: str, port: int, request: dict[str, Any], timeout: float = 5.0) -> Any:
     """Sends one request in the one-shot form and returns the decoded reply (None when there is none, as for Kill)."""
     _check_endpoint(host, port, timeout)
@@ -230,8 +239,9 @@ def request_one_shot(host: str, port: int, request: dict[str, Any], timeout: flo
             sock.shutdown(socket.SHUT_WR)
             chunks: list[bytes] = []
             size = 0
+            deadline = time.monotonic() + timeout
             while True:
-                chunk = sock.recv(1 << 16)
+                chunk = _recv_before(sock, deadline)
                 if not chunk:
                     break
                 chunks.append(chunk)
@@ -333,6 +343,8 @@ class SolverClient:
             raise self._fail(f"sending the request failed: {exc}", exc) from exc
 
     def _receive_line(self) -> bytes:
+        # One deadline for the whole reply: a server trickling bytes must not reset the timeout forever.
+        deadline = time.monotonic() + self.timeout
         while True:
             end = self._buffer.find(b"\n")
             if end >= 0:
@@ -342,7 +354,8 @@ class SolverClient:
             if self._sock is None:
                 raise AtrgenError(f"the connection to {self.host}:{self.port} is closed")
             try:
-                chunk = self._sock.recv(1 << 16)
+                chunk = _recv_before(self._sock, deadline)
+                self._sock.settimeout(self.timeout)
             except socket.timeout as exc:
                 raise self._fail(f"no reply within {self.timeout} s", exc) from exc
             except OSError as exc:
