@@ -72,6 +72,19 @@ def _floats(name: str, values: object, *, allow_inf: bool = False, length: int |
     return tuple(out)
 
 
+def _rows(name: str, values: object, what: str) -> tuple[tuple[float, ...], ...]:
+    """A non-empty sequence of non-empty float vectors, all of one length (points, matrix rows)."""
+    if isinstance(values, (str, bytes)) or not isinstance(values, Iterable):
+        raise ConfigError(f"{name}: got {values!r}, expected a sequence of {what}")
+    rows = tuple(_floats(f"{name}[{i}]", r) for i, r in enumerate(values))
+    if not rows:
+        raise ConfigError(f"{name}: got no {what}, expected at least one")
+    for i, r in enumerate(rows):
+        if len(r) != len(rows[0]):
+            raise ConfigError(f"{name}[{i}]: got {len(r)} values, expected {len(rows[0])} like {what}[0]")
+    return rows
+
+
 def _scalar(name: str, value: object, *, positive: bool = False, nonneg: bool = False) -> float:
     try:
         f = float(value)  # type: ignore[arg-type]
@@ -283,44 +296,13 @@ class Halfspace(Constraint):
 
 
 @dataclass(frozen=True)
-class Simplex(Constraint):
-    """Simplex {x : x >= 0, sum(x) = alpha}, alpha > 0, any length."""
-
-    alpha: float = 1.0
-
-    def __post_init__(self) -> None:
-        object.__setattr__(self, "alpha", _scalar("Simplex.alpha", self.alpha, positive=True))
-
-    def dimension(self) -> int | None:
-        return None
-
-    def is_convex(self) -> bool:
-        return True
-
-    def is_bounded(self) -> bool:
-        return True
-
-    def render_rust(self) -> str:
-        return f"Box::new({_RT}::Simplex::new({rust_f64(self.alpha)})?)"
-
-
-@dataclass(frozen=True)
 class FiniteSet(Constraint):
     """A finite set of points, all of one length (not convex unless it has one point)."""
 
     points: tuple[tuple[float, ...], ...]
 
     def __post_init__(self) -> None:
-        if isinstance(self.points, (str, bytes)) or not isinstance(self.points, Iterable):
-            raise ConfigError(f"FiniteSet.points: got {self.points!r}, expected a sequence of points")
-        pts = tuple(_floats(f"FiniteSet.points[{i}]", p) for i, p in enumerate(self.points))
-        if not pts:
-            raise ConfigError("FiniteSet.points: got no points, expected at least one")
-        n = len(pts[0])
-        for i, p in enumerate(pts):
-            if len(p) != n:
-                raise ConfigError(f"FiniteSet.points[{i}]: got {len(p)} values, expected {n} like points[0]")
-        object.__setattr__(self, "points", pts)
+        object.__setattr__(self, "points", _rows("FiniteSet.points", self.points, "points"))
 
     def dimension(self) -> int | None:
         return len(self.points[0])
@@ -337,13 +319,14 @@ class FiniteSet(Constraint):
 
 
 @dataclass(frozen=True)
-class SecondOrderCone(Constraint):
-    """Second-order cone {(z, t) : ||z||_2 <= alpha t}, alpha > 0, any length >= 2."""
+class _AlphaSet(Constraint):
+    """The simplex and the second-order cone: one parameter alpha > 0, any length."""
 
     alpha: float = 1.0
+    _rust_type: ClassVar[str]
 
     def __post_init__(self) -> None:
-        object.__setattr__(self, "alpha", _scalar("SecondOrderCone.alpha", self.alpha, positive=True))
+        object.__setattr__(self, "alpha", _scalar(f"{self._rust_type}.alpha", self.alpha, positive=True))
 
     def dimension(self) -> int | None:
         return None
@@ -352,7 +335,24 @@ class SecondOrderCone(Constraint):
         return True
 
     def render_rust(self) -> str:
-        return f"Box::new({_RT}::SecondOrderCone::new({rust_f64(self.alpha)})?)"
+        return f"Box::new({_RT}::{self._rust_type}::new({rust_f64(self.alpha)})?)"
+
+
+@dataclass(frozen=True)
+class Simplex(_AlphaSet):
+    """Simplex {x : x >= 0, sum(x) = alpha}, alpha > 0, any length."""
+
+    _rust_type: ClassVar[str] = "Simplex"
+
+    def is_bounded(self) -> bool:
+        return True
+
+
+@dataclass(frozen=True)
+class SecondOrderCone(_AlphaSet):
+    """Second-order cone {(z, t) : ||z||_2 <= alpha t}, alpha > 0, any length (t is the last entry)."""
+
+    _rust_type: ClassVar[str] = "SecondOrderCone"
 
 
 @dataclass(frozen=True)
@@ -363,15 +363,8 @@ class AffineSpace(Constraint):
     b: tuple[float, ...]
 
     def __post_init__(self) -> None:
-        if isinstance(self.rows, (str, bytes)) or not isinstance(self.rows, Iterable):
-            raise ConfigError(f"AffineSpace.rows: got {self.rows!r}, expected a sequence of rows")
-        rows = tuple(_floats(f"AffineSpace.rows[{i}]", r) for i, r in enumerate(self.rows))
-        if not rows:
-            raise ConfigError("AffineSpace.rows: got no rows, expected at least one")
+        rows = _rows("AffineSpace.rows", self.rows, "rows")
         n = len(rows[0])
-        for i, r in enumerate(rows):
-            if len(r) != n:
-                raise ConfigError(f"AffineSpace.rows[{i}]: got {len(r)} values, expected {n} like rows[0]")
         if len(rows) > n:
             raise ConfigError(f"AffineSpace.rows: got {len(rows)} rows of length {n}, expected at most {n} rows")
         b = _floats("AffineSpace.b", self.b, length=len(rows))
