@@ -1,8 +1,8 @@
 """Problem -> crate on disk -> `cargo build` -> `DIR/bin/NAME-server`.
 
 The build is skipped when the crate's manifest hash equals the hash of the new inputs, the files
-on disk are the generated ones, and the binary was built from them. cargo's progress is streamed compactly; a failed build raises `BuildError` with
-cargo's own error lines.
+on disk are the generated ones, and the binary was built from them. cargo's progress is streamed
+compactly; a failed build raises `BuildError` with cargo's own error lines.
 """
 
 from __future__ import annotations

@@ -370,7 +370,8 @@ class AffineSpace(Constraint):
         b = _floats("AffineSpace.b", self.b, length=len(rows))
         dependent = _first_dependent_row(rows)
         if dependent is not None:
-            raise ConfigError(f"AffineSpace.rows[{dependent}]: got a row that is (nearly) zero or a combination of the rows before it, "
+            raise ConfigError(f"AffineSpace.rows[{dependent}]: got a row that is (nearly) zero or a combination of the "
+                              "rows before it, "
                               "expected linearly independent rows (full row rank, relative tolerance 1e-10)")
         object.__setattr__(self, "rows", rows)
         object.__setattr__(self, "b", b)
