@@ -110,6 +110,48 @@ def exact_unicycle_step(x: Any, u: Any, ts: float) -> Any:
     return out
 
 
+class UnicycleRk4:
+    """`rk4_step(unicycle_rhs, x, u, ts)` for symbolic inputs with half the transcendental functions.
+
+    For a unicycle the RK4 stages see the headings phi, phi + a, phi + a, phi + 2a (a = w ts / 2), so
+    with sin/cos of phi and of a the other two follow by angle addition, and sin/cos of the next heading
+    (phi + 2a) are carried to the next step of the same rollout instead of being computed again: one
+    sin/cos pair per unicycle and step instead of three. The expressions are the same function up to
+    rounding (the carried sin/cos drift by ~1e-16 per step). Numeric inputs go to `rk4_step`.
+    One instance per rollout: it remembers the headings of its last output.
+    """
+
+    def __init__(self) -> None:
+        self._carried: list[tuple[Any, Any, Any]] = []  # (heading SX, sin, cos) of the last output
+
+    def _sin_cos(self, phi: Any) -> tuple[Any, Any]:
+        for known, s, c in self._carried:
+            if ca.is_equal(phi, known, 0):
+                return s, c
+        return ca.sin(phi), ca.cos(phi)
+
+    def __call__(self, x: Any, u: Any, ts: float) -> Any:
+        if not _symbolic(x, u):
+            return rk4_step(unicycle_rhs, x, u, ts)
+        k = x.numel() // 3
+        rows, carried = [], []
+        for j in range(k):
+            X, Y, phi = x[3 * j], x[3 * j + 1], x[3 * j + 2]
+            v, w = u[2 * j], u[2 * j + 1]
+            s0, c0 = self._sin_cos(phi)
+            a = ts / 2 * w
+            sa, ca_ = ca.sin(a), ca.cos(a)
+            s1, c1 = s0 * ca_ + c0 * sa, c0 * ca_ - s0 * sa  # heading phi + a (stages 2 and 3)
+            s2, c2 = s1 * ca_ + c1 * sa, c1 * ca_ - s1 * sa  # heading phi + 2a (stage 4, next step)
+            # x + ts/6 (k1 + 2 k2 + 2 k3 + k4), stages 2 and 3 being equal for a unicycle
+            phi_next = phi + ts / 6 * (w + 2 * w + 2 * w + w)
+            rows += [X + ts / 6 * (v * c0 + 4 * (v * c1) + v * c2), Y + ts / 6 * (v * s0 + 4 * (v * s1) + v * s2),
+                     phi_next]
+            carried.append((phi_next, s2, c2))
+        self._carried = carried
+        return ca.vertcat(*rows)
+
+
 DISCRETISATIONS = ("rk4", "euler", "exact_unicycle")
 
 
@@ -258,6 +300,8 @@ class OptimalControlProblem:
         """The discrete step `x_next = step(x, u, ts)` this problem uses."""
         d = self.discretisation
         if d == "rk4":
+            if self.dynamics is unicycle_rhs:
+                return UnicycleRk4()
             return lambda x, u, ts: rk4_step(self.dynamics, x, u, ts)  # type: ignore[arg-type]
         if d == "euler":
             return lambda x, u, ts: euler_step(self.dynamics, x, u, ts)  # type: ignore[arg-type]
