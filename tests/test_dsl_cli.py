@@ -117,6 +117,13 @@ def test_bad_options_exit_2(tmp_path: Path) -> None:
         assert code == 2 and f"BuildSettings.name: got '{name}', expected a name that does not clash" in out
 
 
+def test_a_config_error_shows_the_usage_of_the_failing_subcommand(tmp_path: Path) -> None:
+    code, out = _run("build", "--no-build", "--name", "Bad Name", "--out", str(tmp_path / "o"))
+    assert code == 2 and out.startswith("Usage: atrgen build [OPTIONS] [PROBLEM]")
+    code, out = _run("sim", "--case", "3")
+    assert code == 2 and out.startswith("Usage: atrgen sim [OPTIONS]") and "--case: got '3'" in out
+
+
 def test_help_has_examples() -> None:
     code, out = _run("--help")
     assert code == 0 and "Examples:" in out and "atrgen build --config atr.toml" in out

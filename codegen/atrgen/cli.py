@@ -27,9 +27,15 @@ class AtrgenGroup(click.Group):
         try:
             return super().invoke(ctx)
         except ConfigError as err:
-            raise click.UsageError(str(err), ctx) from None
+            raise click.UsageError(str(err), self._subcommand_context(ctx)) from None
         except AtrgenError as err:
             raise click.ClickException(str(err)) from None
+
+    def _subcommand_context(self, ctx: click.Context) -> click.Context:
+        """A context for the failing subcommand, so the usage line printed is its own, not the group's."""
+        name = ctx.invoked_subcommand
+        command = self.get_command(ctx, name) if name else None
+        return click.Context(command, info_name=name, parent=ctx) if command else ctx
 
 
 @click.group(cls=AtrgenGroup, context_settings={"help_option_names": ["-h", "--help"]})
