@@ -58,6 +58,8 @@ REPLY_FIELDS = (
     "cost",
 )
 
+_REPLY_FIELD_SET = frozenset(REPLY_FIELDS)
+
 _MAX_REPLY_BYTES = 64 << 20
 
 
@@ -87,8 +89,8 @@ class SolveResult:
     @classmethod
     def from_reply(cls, reply: dict[str, Any], round_trip_ms: float) -> SolveResult:
         """Builds the result from a decoded reply; a reply lacking a field is a protocol error."""
-        missing = [name for name in REPLY_FIELDS if name not in reply]
-        if missing:
+        if not _REPLY_FIELD_SET <= reply.keys():
+            missing = [name for name in REPLY_FIELDS if name not in reply]
             raise AtrgenError(f"malformed reply from the solver server: missing fields {missing} in {reply!r:.300}")
         try:
             return cls(
@@ -109,8 +111,12 @@ class SolveResult:
             raise AtrgenError(f"malformed reply from the solver server: {exc}: {reply!r:.300}") from exc
 
 
-def _vector(name: str, value: ArrayLike) -> list[float]:
-    """A 1-D sequence of finite numbers as a list of Python floats (which JSON round-trips exactly)."""
+def _vector_array(name: str, value: ArrayLike) -> NDArray[np.float64]:
+    """A 1-D sequence of finite numbers as a float64 array (ConfigError naming the first bad entry)."""
+    if type(value) is np.ndarray and value.dtype == np.float64 and value.ndim == 1:
+        # The closed loop's case: one vectorised finiteness check, no conversion.
+        if np.isfinite(value).all():
+            return value
     try:
         raw = np.asarray(value)
         # Booleans, strings and complex numbers would convert silently (True -> 1.0, "2" -> 2.0, 1+1j -> 1.0);
@@ -130,7 +136,12 @@ def _vector(name: str, value: ArrayLike) -> list[float]:
         i = int(bad[0])
         shown = raw[i] if raw.dtype.kind == "O" else array[i]  # None, not the nan it became
         raise ConfigError(f"{name}[{i}] = {shown}: expected a finite number")
-    return array.tolist()
+    return array
+
+
+def _vector(name: str, value: ArrayLike) -> list[float]:
+    """A 1-D sequence of finite numbers as a list of Python floats (which JSON round-trips exactly)."""
+    return _vector_array(name, value).tolist()
 
 
 #: The keys of a crate's `atrgen.json` "dimensions" that the lengths of a `Run` are checked against.
@@ -163,15 +174,30 @@ def run_request(
     With `dimensions` (`n_p`, `n_u`, `n_f1`, as in a crate's `atrgen.json`) the lengths are checked here too,
     so a wrong one is reported before anything is sent.
     """
-    body: dict[str, Any] = {"parameter": _vector("parameter", parameter)}
-    if initial_guess is not None:
-        body["initial_guess"] = _vector("initial_guess", initial_guess)
-    if initial_y is not None:
-        body["initial_lagrange_multipliers"] = _vector("initial_y", initial_y)
+    fields = _run_fields(parameter, initial_guess, initial_y, initial_penalty, dimensions)
+    body: dict[str, Any] = {key: value.tolist() if isinstance(value, np.ndarray) else value for key, value in fields}
+    return {"Run": body}
+
+
+def _run_fields(
+    parameter: ArrayLike,
+    initial_guess: ArrayLike | None,
+    initial_y: ArrayLike | None,
+    initial_penalty: float | None,
+    dimensions: Mapping[str, int] | None,
+) -> list[tuple[str, NDArray[np.float64] | float]]:
+    """The validated fields of a `Run` in wire order (vectors as float64 arrays); see `run_request`."""
+    p = _vector_array("parameter", parameter)
+    u0 = None if initial_guess is None else _vector_array("initial_guess", initial_guess)
+    y0 = None if initial_y is None else _vector_array("initial_y", initial_y)
+    fields: list[tuple[str, NDArray[np.float64] | float]] = [("parameter", p)]
+    if u0 is not None:
+        fields.append(("initial_guess", u0))
+    if y0 is not None:
+        fields.append(("initial_lagrange_multipliers", y0))
     dims = _check_dimensions(dimensions)
     if dims is not None:
-        given = {"parameter": body["parameter"], "initial_guess": body.get("initial_guess"),
-                 "initial_y": body.get("initial_lagrange_multipliers")}
+        given = {"parameter": p, "initial_guess": u0, "initial_y": y0}
         for name, key in _LENGTHS:
             values = given[name]
             if values is not None and len(values) != dims[key]:
@@ -183,8 +209,20 @@ def run_request(
             raise ConfigError(f"initial_penalty = {initial_penalty!r}: expected a positive finite number") from exc
         if not (math.isfinite(c) and c > 0.0):
             raise ConfigError(f"initial_penalty = {initial_penalty!r}: expected a positive finite number")
-        body["initial_penalty"] = c
-    return {"Run": body}
+        fields.append(("initial_penalty", c))
+    return fields
+
+
+def _run_line(fields: list[tuple[str, NDArray[np.float64] | float]]) -> bytes:
+    """The `Run` request as one line, written directly: repr of a float is the shortest text that reads
+    back the same double (what json.dumps writes too), without building and walking a dict of lists."""
+    parts = []
+    for key, value in fields:
+        if isinstance(value, np.ndarray):
+            parts.append(f'"{key}":[{",".join(map(float.__repr__, value.tolist()))}]')
+        else:
+            parts.append(f'"{key}":{value!r}')
+    return ('{"Run":{' + ",".join(parts) + "}}").encode("ascii")
 
 
 def _encode(request: dict[str, Any]) -> bytes:
@@ -194,7 +232,7 @@ def _encode(request: dict[str, Any]) -> bytes:
 def _decode(data: bytes) -> Any:
     """The decoded reply; error replies raise SolverError(code, message)."""
     try:
-        reply = json.loads(data.decode("utf-8"))
+        reply = json.loads(data)  # bytes straight in: no decoded copy of the text
     except (UnicodeDecodeError, json.JSONDecodeError) as exc:
         raise AtrgenError(f"malformed reply from the solver server: {exc}: {data[:300]!r}") from exc
     if isinstance(reply, dict) and reply.get("type") == "Error":
@@ -233,9 +271,13 @@ def _recv_before(sock: socket.socket, deadline: float) -> bytes:
 def request_one_shot(host: str, port: int, request: dict[str, Any], timeout: float = 5.0) -> Any:
     """Sends one request in the one-shot form and returns the decoded reply (None when there is none, as for Kill)."""
     _check_endpoint(host, port, timeout)
+    return _one_shot(host, port, _encode(request), timeout)
+
+
+def _one_shot(host: str, port: int, data: bytes, timeout: float) -> Any:
     with _connect(host, port, timeout) as sock:
         try:
-            sock.sendall(_encode(request))
+            sock.sendall(data)
             sock.shutdown(socket.SHUT_WR)
             chunks: list[bytes] = []
             size = 0
@@ -268,9 +310,10 @@ def solve_one_shot(
     timeout: float = 5.0,
 ) -> SolveResult:
     """One `Run` in the Optimization Engine one-shot form (a fresh connection, so no warm start)."""
-    request = run_request(parameter, initial_guess, initial_y, initial_penalty)
+    data = _run_line(_run_fields(parameter, initial_guess, initial_y, initial_penalty, None))
+    _check_endpoint(host, port, timeout)
     start = time.perf_counter()
-    reply = request_one_shot(host, port, request, timeout)
+    reply = _one_shot(host, port, data, timeout)
     round_trip_ms = (time.perf_counter() - start) * 1000.0
     if not isinstance(reply, dict):
         raise AtrgenError(f"malformed reply from the solver server: {reply!r:.300}")
@@ -335,10 +378,13 @@ class SolverClient:
         return error
 
     def _send(self, request: dict[str, Any]) -> None:
+        self._send_line(_encode(request) + b"\n")
+
+    def _send_line(self, line: bytes) -> None:
         if self._sock is None:
             raise AtrgenError(f"the connection to {self.host}:{self.port} is closed")
         try:
-            self._sock.sendall(_encode(request) + b"\n")
+            self._sock.sendall(line)
         except OSError as exc:
             raise self._fail(f"sending the request failed: {exc}", exc) from exc
 
@@ -384,9 +430,10 @@ class SolverClient:
         initial_penalty: float | None = None,
     ) -> SolveResult:
         """Solves for `parameter`; omitted initial values default to this connection's previous solve."""
-        request = run_request(parameter, initial_guess, initial_y, initial_penalty, self.dimensions)
+        line = _run_line(_run_fields(parameter, initial_guess, initial_y, initial_penalty, self.dimensions)) + b"\n"
         start = time.perf_counter()
-        reply = self.request(request)
+        self._send_line(line)
+        reply = _decode(self._receive_line())
         round_trip_ms = (time.perf_counter() - start) * 1000.0
         if not isinstance(reply, dict):
             raise AtrgenError(f"malformed reply from the solver server: {reply!r:.300}")
