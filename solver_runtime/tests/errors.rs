@@ -2,7 +2,8 @@
 
 mod common;
 
-use atrgen_runtime::constraints::{Ball2, FiniteSet, NoConstraints, Rectangle};
+use atrgen_runtime::constraints::{Ball2, FiniteSet, NoConstraints, Rectangle, Sphere2};
+use atrgen_runtime::Constraint;
 use atrgen_runtime::{AlmSets, ExitStatus, Optimizer, Settings, SolverError};
 use common::{rosenbrock, Fns};
 use std::time::Duration;
@@ -264,6 +265,22 @@ fn construction_errors_by_variant() {
         s,
     );
     assert_eq!(field_of(e.err().unwrap()), "alm_sets.c");
+
+    // Y must be compact and convex: unbounded and nonconvex multiplier sets are refused.
+    let unbounded_y: [Box<dyn Constraint>; 3] = [
+        Box::new(NoConstraints),
+        Box::new(Rectangle::new(Some(vec![0.0, 0.0]), None).unwrap()),
+        Box::new(Sphere2::new(None, 1.0).unwrap()),
+    ];
+    for y in unbounded_y {
+        let e = Optimizer::new(
+            f1_problem(2),
+            ball(None),
+            Some(AlmSets { c: ball(None), y }),
+            s,
+        );
+        assert_eq!(field_of(e.err().unwrap()), "alm_sets.y");
+    }
 
     let empty = Fns::unconstrained(0, 0, |_, _, _, _, _| 0.0);
     assert_eq!(

@@ -205,3 +205,44 @@ fn sets_by_name(name: &str) -> Box<dyn Constraint> {
         .map(|(_, s)| s)
         .unwrap()
 }
+
+/// `is_bounded` against the geometry: the projections of far-away points stay near the
+/// origin exactly for the bounded sets (the ALM relies on it to accept a multiplier set Y).
+#[test]
+fn is_bounded_matches_the_projection_of_far_points() {
+    let mut all = sets();
+    all.push(("NoConstraints", Box::new(NoConstraints)));
+    all.push(("Sphere2", Box::new(Sphere2::new(None, 2.0).unwrap())));
+    all.push((
+        "FiniteSet",
+        Box::new(FiniteSet::new(vec![vec![0.0; N], vec![1.0; N]]).unwrap()),
+    ));
+    all.push((
+        "bounded Rectangle",
+        Box::new(Rectangle::new(Some(vec![-1.0; N]), Some(vec![1.0; N])).unwrap()),
+    ));
+    let mut seed = 0x9e37_79b9_7f4a_7c15_u64;
+    let mut next = move || {
+        seed ^= seed << 13;
+        seed ^= seed >> 7;
+        seed ^= seed << 17;
+        (seed >> 11) as f64 / (1u64 << 53) as f64 * 2.0 - 1.0
+    };
+    let directions: Vec<[f64; N]> = (0..400).map(|_| std::array::from_fn(|_| next())).collect();
+    for (name, set) in &all {
+        let farthest = directions
+            .iter()
+            .map(|d| {
+                let mut x = d.map(|v| v * 1e6);
+                set.project(&mut x);
+                x.iter().map(|v| v * v).sum::<f64>().sqrt()
+            })
+            .fold(0.0, f64::max);
+        assert_eq!(
+            set.is_bounded(),
+            farthest < 1e3,
+            "{name}: is_bounded() = {}, farthest projection {farthest:e}",
+            set.is_bounded()
+        );
+    }
+}

@@ -54,6 +54,22 @@ fn rosenbrock_with_an_active_bound_reaches_its_kkt_point() {
     assert!((st.cost - 0.25).abs() < 1e-9);
 }
 
+#[test]
+fn an_initial_guess_far_outside_u_starts_from_its_projection() {
+    // Evaluated as given, (±1e300)² overflows the cost; projected onto the box it is a corner.
+    let mut opt = Optimizer::new(
+        Fns::unconstrained(2, 2, rosenbrock),
+        rect(&[-2.0, -2.0], &[0.5, 2.0]),
+        None,
+        tight(),
+    )
+    .unwrap();
+    let mut u = [1e300, -1e300];
+    let st = opt.solve(&[1.0, 100.0], &mut u, None, None).unwrap();
+    assert_eq!(st.exit_status, ExitStatus::Converged, "{st:?}");
+    assert!(max_abs_diff(&u, &[0.5, 0.25]) < 1e-8, "{u:?}");
+}
+
 /// ½ uᵀQu + qᵀu over a box, with q built from a chosen KKT point: Qu* + q + ν = 0, ν_i ≥ 0 at
 /// an upper bound, ≤ 0 at a lower bound, 0 inside. Strict convexity makes u* the solution.
 #[test]

@@ -97,6 +97,13 @@ impl<P: ProblemFunctions> Optimizer<P> {
                         expected: "a convex set C (value is is_convex() as 0/1)",
                     });
                 }
+                if !(sets.y.is_convex() && sets.y.is_bounded()) {
+                    return Err(SolverError::InvalidSettings {
+                        field: "alm_sets.y",
+                        value: 0.0,
+                        expected: "a convex, bounded set Y for the multipliers",
+                    });
+                }
             }
         }
         Ok(Optimizer {
@@ -175,7 +182,15 @@ impl<P: ProblemFunctions> Optimizer<P> {
         if let Some(set_y) = set_y {
             set_y.project(&mut alm.y);
         }
+        // Start from the initial guess's projection onto U: a guess far outside U (a huge
+        // number, say) would otherwise be evaluated as given and could overflow the cost.
         panoc.u.copy_from_slice(u);
+        u_set.project(&mut panoc.u);
+        if !panoc.u.iter().all(|v| v.is_finite()) {
+            return Err(SolverError::ProjectionFailed {
+                what: "initial guess onto U",
+            });
+        }
 
         let mut tolerance = s.initial_tolerance;
         let (mut prev_f2, mut prev_dy) = (0.0, 0.0);

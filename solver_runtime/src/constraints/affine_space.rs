@@ -74,6 +74,9 @@ impl Constraint for AffineSpace {
     fn is_convex(&self) -> bool {
         true
     }
+    fn is_bounded(&self) -> bool {
+        false
+    }
     fn dimension(&self) -> Option<usize> {
         Some(self.n)
     }

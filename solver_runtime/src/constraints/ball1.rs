@@ -60,6 +60,9 @@ impl Constraint for Ball1 {
     fn is_convex(&self) -> bool {
         true
     }
+    fn is_bounded(&self) -> bool {
+        true
+    }
     fn dimension(&self) -> Option<usize> {
         self.center.as_ref().map(Vec::len)
     }

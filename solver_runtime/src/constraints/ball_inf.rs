@@ -37,6 +37,9 @@ impl Constraint for BallInf {
     fn is_convex(&self) -> bool {
         true
     }
+    fn is_bounded(&self) -> bool {
+        true
+    }
     fn dimension(&self) -> Option<usize> {
         self.center.as_ref().map(Vec::len)
     }

@@ -66,6 +66,9 @@ impl Constraint for CartesianProduct {
     fn is_convex(&self) -> bool {
         self.parts.iter().all(|p| p.is_convex())
     }
+    fn is_bounded(&self) -> bool {
+        self.parts.iter().all(|p| p.is_bounded())
+    }
     fn dimension(&self) -> Option<usize> {
         Some(self.ends.last().copied().unwrap_or(0))
     }

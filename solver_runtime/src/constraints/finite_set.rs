@@ -51,6 +51,9 @@ impl Constraint for FiniteSet {
     fn is_convex(&self) -> bool {
         self.points.len() == self.dim
     }
+    fn is_bounded(&self) -> bool {
+        true
+    }
     fn dimension(&self) -> Option<usize> {
         Some(self.dim)
     }

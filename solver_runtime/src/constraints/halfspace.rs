@@ -51,6 +51,9 @@ impl Constraint for Halfspace {
     fn is_convex(&self) -> bool {
         true
     }
+    fn is_bounded(&self) -> bool {
+        false
+    }
     fn dimension(&self) -> Option<usize> {
         Some(self.normal.len())
     }

@@ -43,6 +43,8 @@ pub trait Constraint: Send {
     fn project(&self, x: &mut [f64]);
     /// Whether the set is convex (the ALM needs a convex `C`).
     fn is_convex(&self) -> bool;
+    /// Whether the set is bounded (the ALM keeps its multipliers in a compact convex `Y`).
+    fn is_bounded(&self) -> bool;
     /// The length of the vectors in the set, or `None` when the set takes any length.
     fn dimension(&self) -> Option<usize>;
 }

@@ -18,6 +18,9 @@ impl Constraint for NoConstraints {
     fn is_convex(&self) -> bool {
         true
     }
+    fn is_bounded(&self) -> bool {
+        false
+    }
     fn dimension(&self) -> Option<usize> {
         None
     }

@@ -79,6 +79,11 @@ impl Constraint for Rectangle {
     fn is_convex(&self) -> bool {
         true
     }
+    fn is_bounded(&self) -> bool {
+        [&self.xmin, &self.xmax]
+            .iter()
+            .all(|b| b.as_ref().is_some_and(|b| b.iter().all(|v| v.is_finite())))
+    }
     fn dimension(&self) -> Option<usize> {
         self.xmin.as_ref().or(self.xmax.as_ref()).map(Vec::len)
     }

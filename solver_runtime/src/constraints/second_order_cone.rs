@@ -43,6 +43,9 @@ impl Constraint for SecondOrderCone {
     fn is_convex(&self) -> bool {
         true
     }
+    fn is_bounded(&self) -> bool {
+        false
+    }
     fn dimension(&self) -> Option<usize> {
         None
     }

@@ -47,6 +47,9 @@ impl Constraint for Simplex {
     fn is_convex(&self) -> bool {
         true
     }
+    fn is_bounded(&self) -> bool {
+        true
+    }
     fn dimension(&self) -> Option<usize> {
         None
     }

@@ -50,6 +50,9 @@ impl Constraint for Sphere2 {
     fn is_convex(&self) -> bool {
         false
     }
+    fn is_bounded(&self) -> bool {
+        true
+    }
     fn dimension(&self) -> Option<usize> {
         self.center.as_ref().map(Vec::len)
     }

@@ -20,6 +20,9 @@ impl Constraint for Zero {
     fn is_convex(&self) -> bool {
         true
     }
+    fn is_bounded(&self) -> bool {
+        true
+    }
     fn dimension(&self) -> Option<usize> {
         None
     }
