@@ -512,7 +512,8 @@ def test_no_build_in_between_does_not_leave_a_stale_binary(rosen_crate: Path, tm
     out = tmp_path / "crate"
     shutil.copytree(rosen_crate, out, ignore=shutil.ignore_patterns("target"))
     args = ["build", str(changed), "--name", "itest_rosen", "--out", str(out)]
-    assert CliRunner().invoke(atrgen, [*args, "--no-build"]).exit_code == 0
+    generated = CliRunner().invoke(atrgen, [*args, "--no-build"])
+    assert generated.exit_code == 0, generated.output
     result = CliRunner().invoke(atrgen, args)
     assert result.exit_code == 0, result.output
     assert "cargo build" in result.output and "up to date" not in result.output
