@@ -255,7 +255,8 @@ def _bad_requests(dims: dict, p: np.ndarray) -> list[tuple[bytes, int, str]]:
          f"wrong length of initial_guess: provided 3, expected {n_u}"),
         (run(parameter=p.tolist(), initial_lagrange_multipliers=[0.0] * (n_y + 2)), 1700,
          f"wrong length of initial_lagrange_multipliers: provided {n_y + 2}, expected {n_y}"),
-        (run(parameter=p.tolist(), initial_guess=[1e300] * n_u), 2000, "solver failed: ..."),
+        # A huge parameter overflows the cost (a huge initial guess no longer does: it is projected onto U).
+        (run(parameter=[1e300] * n_p), 2000, "solver failed: non-finite ..."),
         (b'{"Run":{"parameter":[1,2', 1000, "malformed JSON: the request ended before the document was complete ..."),
         (b'{"Run" "parameter"}', 1000, "malformed JSON: expected `:` at line 1 column 8"),
         (b'{"Run":{"parameter":[0.5\xff]}}', 1000, "request is not valid UTF-8: invalid byte at offset 24"),
