@@ -334,8 +334,13 @@ class SolverClient:
         timeout: float = 5.0,
         *,
         dimensions: Mapping[str, int] | None = None,
+        poll_s: float = 0.0005,
     ) -> None:
         _check_endpoint(host, port, timeout)
+        if not (isinstance(poll_s, (int, float)) and math.isfinite(poll_s) and 0 <= poll_s <= 1):
+            raise ConfigError(f"poll_s = {poll_s!r}: expected seconds in [0, 1] (0 never busy-polls)")
+        #: How long a reply is busy-polled for before the client blocks in recv (see `_poll_line`).
+        self.poll_s = float(poll_s)
         self.host = host
         self.port = port
         self.timeout = float(timeout)
@@ -388,9 +393,56 @@ class SolverClient:
         except OSError as exc:
             raise self._fail(f"sending the request failed: {exc}", exc) from exc
 
+    def _take_line(self) -> bytes | None:
+        end = self._buffer.find(b"\n")
+        if end < 0:
+            return None
+        line = bytes(self._buffer[:end])
+        del self._buffer[: end + 1]
+        return line
+
+    def _poll_line(self) -> bytes | None:
+        """The reply if it arrives within `poll_s`, read without blocking; None to go on with blocking reads.
+
+        A solve takes tens of microseconds. Blocking in recv lets this CPU idle, and waking it again when
+        the reply lands costs about as much again on a virtual machine (50-100 us measured here), so a
+        short busy-poll cuts the round trip; past `poll_s` the client blocks as usual.
+        """
+        sock = self._sock
+        if self.poll_s <= 0 or sock is None:
+            return None
+        until = time.perf_counter() + self.poll_s
+        sock.setblocking(False)
+        try:
+            while True:
+                try:
+                    chunk = sock.recv(1 << 16)
+                except (BlockingIOError, InterruptedError):
+                    if time.perf_counter() >= until:
+                        return None
+                    continue
+                except OSError as exc:
+                    raise self._fail(f"receiving the reply failed: {exc}", exc) from exc
+                if not chunk:
+                    return None  # the blocking path reports the close (and any last error reply)
+                self._buffer += chunk
+                line = self._take_line()
+                if line is not None:
+                    return line
+                if len(self._buffer) > _MAX_REPLY_BYTES:
+                    raise self._fail(f"reply exceeds {_MAX_REPLY_BYTES} bytes")
+        finally:
+            if self._sock is not None:
+                self._sock.settimeout(self.timeout)
+
     def _receive_line(self) -> bytes:
         # One deadline for the whole reply: a server trickling bytes must not reset the timeout forever.
         deadline = time.monotonic() + self.timeout
+        line = self._take_line()
+        if line is None:
+            line = self._poll_line()
+        if line is not None:
+            return line
         while True:
             end = self._buffer.find(b"\n")
             if end >= 0:
@@ -675,6 +727,6 @@ class SolverServer:
         """The last `lines` lines the server wrote to stderr."""
         return "\n".join(list(self._stderr)[-lines:])
 
-    def client(self, timeout: float = 5.0) -> SolverClient:
+    def client(self, timeout: float = 5.0, *, poll_s: float = 0.0005) -> SolverClient:
         """A new persistent connection to this server (input lengths checked against the crate's dimensions)."""
-        return SolverClient(self.host, self.port, timeout, dimensions=self.dimensions)
+        return SolverClient(self.host, self.port, timeout, dimensions=self.dimensions, poll_s=poll_s)
