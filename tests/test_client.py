@@ -10,7 +10,7 @@ import sys
 import threading
 import time
 from pathlib import Path
-from typing import Callable, Iterator
+from typing import Any, Callable, Iterator
 
 import jinja2
 import numpy as np
@@ -370,3 +370,49 @@ def test_server_that_closes_stdout_is_reported_at_once(tmp_path: Path) -> None:
     binary = _script(tmp_path / "mute-server", "import os, time\nos.close(1)\ntime.sleep(30)\n")
     with pytest.raises(AtrgenError, match="closed stdout before listening"):
         SolverServer(binary, startup_timeout=20.0).start()
+
+
+def test_solve_sends_what_json_dumps_would_and_every_double_reads_back_bit_for_bit(fake_server) -> None:
+    rng = np.random.default_rng(7)
+    p = rng.normal(size=40) * 10.0 ** rng.integers(-300, 300, 40)
+    p[:4] = [-0.0, 5e-324, 1.7976931348623157e308, 0.1]
+    u0, y0 = rng.normal(size=3), [1, 2]  # ints are sent as doubles
+    seen: list[bytes] = []
+
+    def script(conn: socket.socket) -> None:
+        seen.append(_read_line(conn))
+        conn.sendall(json.dumps(REPLY).encode() + b"\n")
+
+    port = fake_server(script)
+    with SolverClient("127.0.0.1", port, timeout=5.0) as client:
+        client.solve(p, initial_guess=u0, initial_y=y0, initial_penalty=3)
+    expected = json.dumps(run_request(p, u0, y0, 3), separators=(",", ":"), allow_nan=False).encode() + b"\n"
+    assert seen == [expected]
+    sent = json.loads(seen[0])["Run"]
+    assert np.array(sent["parameter"]).tobytes() == p.tobytes()  # -0.0 and the subnormal included
+    assert np.array(sent["initial_guess"]).tobytes() == u0.tobytes()
+
+
+@pytest.mark.parametrize("poll_s", [0.0, 0.001])
+def test_a_reply_later_than_the_poll_and_in_pieces_is_still_read(fake_server, poll_s: float) -> None:
+    text = json.dumps(REPLY).encode()
+
+    def script(conn: socket.socket) -> None:
+        _read_line(conn)
+        time.sleep(0.05)  # well past poll_s: the client has gone over to blocking reads
+        conn.sendall(text[:7])
+        time.sleep(0.01)
+        conn.sendall(text[7:] + b"\n")
+        _read_line(conn)
+        conn.sendall(text + b"\n")  # at once: read within the poll
+
+    port = fake_server(script)
+    with SolverClient("127.0.0.1", port, timeout=5.0, poll_s=poll_s) as client:
+        assert client.solve([1.0]).solution.tolist() == REPLY["solution"]
+        assert client.solve([1.0]).cost == REPLY["cost"]
+
+
+@pytest.mark.parametrize("poll_s", [-1.0, 2.0, float("nan"), "0.1"])
+def test_a_bad_poll_time_is_a_config_error(poll_s: Any) -> None:
+    with pytest.raises(ConfigError, match=r"poll_s = .*: expected seconds in \[0, 1\]"):
+        SolverClient("127.0.0.1", 8333, timeout=1.0, poll_s=poll_s)
