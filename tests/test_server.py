@@ -512,6 +512,7 @@ def test_command_line_errors_exit_2_with_a_message(crate: Path) -> None:
         (["--log-level", "loud"], "invalid value 'loud' for --log-level: expected error, warn, info or debug"),
         (["--max-request-bytes", "1"], "invalid value '1' for --max-request-bytes: expected an integer >= 64"),
         (["--idle-timeout-s", "-1"], "invalid value '-1' for --idle-timeout-s"),
+        (["--poll-us", "0.5"], "invalid value '0.5' for --poll-us: expected an integer in 0..=100000"),
         (["--bogus"], "unknown argument '--bogus'"),
         (["--port"], "missing value for --port"),
         (["--host", "no-such-host.invalid"], "invalid value 'no-such-host.invalid' for --host: cannot resolve it"),
