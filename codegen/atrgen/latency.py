@@ -79,7 +79,7 @@ def summarise(label: str, times_ms: NDArray[np.float64]) -> str:
     )
 
 
-def _run(host: str, port: int, requests: int, warmup: int) -> list[str]:
+def _run(host: str, port: int, requests: int, warmup: int, poll_s: float = 0.0005) -> list[str]:
     n_p = _probe_parameter_length(host, port)
     # n_p = 6 (x0) + 6 (N + 1) (xref) + 4 N (uref) = 12 + 10 N
     if n_p <= 2 * NX or (n_p - 2 * NX) % (NX + NU) != 0:
@@ -87,7 +87,7 @@ def _run(host: str, port: int, requests: int, warmup: int) -> list[str]:
     horizon = (n_p - 2 * NX) // (NX + NU)
     params = formation_parameters(requests + warmup, horizon=horizon)
     lines = [f"server {host}:{port}, two-ATR problem with N = {horizon} ({n_p} parameters)"]
-    with SolverClient(host, port, timeout=10.0) as client:
+    with SolverClient(host, port, timeout=10.0, poll_s=poll_s) as client:
         solve_times: list[float] = []
 
         def persistent(p: NDArray[np.float64]) -> None:
@@ -111,15 +111,22 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--port", type=int, help="measure the server already listening on this port")
     parser.add_argument("--requests", type=int, default=2000, help="measured requests per form [default: 2000]")
     parser.add_argument("--warmup", type=int, default=100, help="unmeasured requests first [default: 100]")
+    parser.add_argument("--poll-s", type=float, default=0.0005,
+                        help="client busy-poll per reply, seconds; 0 blocks at once [default: 0.0005]")
+    parser.add_argument("--server-poll-us", type=int,
+                        help="--poll-us of the server started here [default: the server's own, 200]")
     args = parser.parse_args(argv)
     if args.requests < 1 or args.warmup < 0:
         parser.error(f"--requests {args.requests} / --warmup {args.warmup}: expected >= 1 and >= 0")
+    if args.port is not None and args.server_poll_us is not None:
+        parser.error("--server-poll-us applies to a server started here, not to one given by --port")
     try:
         if args.port is not None:
-            lines = _run(args.host, args.port, args.requests, args.warmup)
+            lines = _run(args.host, args.port, args.requests, args.warmup, args.poll_s)
         else:
-            with SolverServer(args.crate, log_level="error") as server:
-                lines = _run(server.host, server.port, args.requests, args.warmup)
+            extra = [] if args.server_poll_us is None else ["--poll-us", str(args.server_poll_us)]
+            with SolverServer(args.crate, log_level="error", extra_args=extra) as server:
+                lines = _run(server.host, server.port, args.requests, args.warmup, args.poll_s)
     except AtrgenError as err:
         print(f"error: {err}", file=sys.stderr)
         return 1
