@@ -15,7 +15,7 @@ import pytest
 from click.testing import CliRunner
 
 from atrgen.bench import casadi_peers, harness, opengen_peer, stats
-from atrgen.bench.formulation import bench_problem, reference_problem
+from atrgen.bench.formulation import BenchProblem, bench_problem
 from atrgen.bench.records import Results, read_results, read_workload, write_results, write_workload
 from atrgen.bench.workload import RecordingController, subset
 from atrgen.errors import ConfigError
@@ -37,6 +37,55 @@ def tiny_workload(n: int, seed: int = 3) -> np.ndarray:
 
 
 # -- statistics ---------------------------------------------------------------------------------------
+
+
+
+def _unicycle_pair(x: ca.SX, u: ca.SX) -> ca.SX:
+    return ca.vertcat(
+        u[0] * ca.cos(x[2]), u[0] * ca.sin(x[2]), u[1], u[2] * ca.cos(x[5]), u[2] * ca.sin(x[5]), u[3]
+    )
+
+
+def _rk4(x: ca.SX, u: ca.SX, ts: float) -> ca.SX:
+    k1 = _unicycle_pair(x, u)
+    k2 = _unicycle_pair(x + ts / 2 * k1, u)
+    k3 = _unicycle_pair(x + ts / 2 * k2, u)
+    k4 = _unicycle_pair(x + ts * k3, u)
+    return x + ts / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+
+
+def reference_problem(
+    horizon: int = 10,
+    ts: float = 0.01,
+    q: float = 100.0,
+    qf: float = 2000.0,
+    r: float = 0.1,
+    length: float = 0.5,
+    delta: float = 0.005,
+    v_max: float = 1.0,
+    w_max: float = 10.0,
+) -> BenchProblem:
+    """The two-ATR problem of REFERENCE §2 written out independently of atrgen.formation, as a reference."""
+    n = horizon
+    u = ca.SX.sym("u", 4 * n)
+    p = ca.SX.sym("p", 6 + 6 * (n + 1) + 4 * n)
+    off_uref = 6 + 6 * (n + 1)
+    x = p[0:6]
+    cost = 0
+    dist_sq = []
+    for i in range(n):
+        ui = u[4 * i : 4 * i + 4]
+        xt = x - p[6 + 6 * i : 12 + 6 * i]
+        ut = ui - p[off_uref + 4 * i : off_uref + 4 * i + 4]
+        cost += 0.5 * (q * ca.dot(xt, xt) + r * ca.dot(ut, ut))
+        x = _rk4(x, ui, ts)
+        dist_sq.append((x[0] - x[3]) ** 2 + (x[1] - x[4]) ** 2)
+    xt = x - p[6 + 6 * n : 12 + 6 * n]
+    cost += 0.5 * qf * ca.dot(xt, xt)
+    d2 = ca.vertcat(*dist_sq)
+    f2 = ca.vertcat(ca.fmax(0, d2 - (length + delta) ** 2), ca.fmax(0, (length - delta) ** 2 - d2))
+    umax = np.tile([v_max, w_max, v_max, w_max], n).astype(float)
+    return BenchProblem(u, p, cost, f2, d2, -umax, umax, length, delta, n, "tests.test_bench reference")
 
 
 def test_time_summary_of_a_known_sample() -> None:
