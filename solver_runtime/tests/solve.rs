@@ -19,6 +19,20 @@ fn rect(lo: &[f64], hi: &[f64]) -> Box<Rectangle> {
     Box::new(Rectangle::new(Some(lo.to_vec()), Some(hi.to_vec())).unwrap())
 }
 
+/// f(u, p) = ½‖u − p‖² with F1(u) = u (see [`identity_f1`]): the ALM form of projecting p onto C.
+fn projection_cost(u: &[f64], p: &[f64], w1: &[f64], _: &[f64], g: &mut [f64]) -> f64 {
+    let mut f = 0.0;
+    for i in 0..u.len() {
+        g[i] = u[i] - p[i] + w1[i];
+        f += 0.5 * (u[i] - p[i]).powi(2);
+    }
+    f
+}
+
+fn identity_f1(u: &[f64], _: &[f64], f1: &mut [f64], _: &mut [f64]) {
+    f1.copy_from_slice(u);
+}
+
 #[test]
 fn rosenbrock_minimum_inside_the_box_is_one_one() {
     let mut opt = Optimizer::new(
@@ -147,17 +161,6 @@ fn penalty_problem_reaches_the_minimum_norm_point() {
 /// multiplier is y* = −∇f(u*) = z − u*.
 #[test]
 fn alm_projection_onto_a_ball_with_its_multiplier() {
-    fn cost(u: &[f64], p: &[f64], w1: &[f64], _: &[f64], g: &mut [f64]) -> f64 {
-        let mut f = 0.0;
-        for i in 0..3 {
-            g[i] = u[i] - p[i] + w1[i];
-            f += 0.5 * (u[i] - p[i]).powi(2);
-        }
-        f
-    }
-    fn cons(u: &[f64], _: &[f64], f1: &mut [f64], _: &mut [f64]) {
-        f1.copy_from_slice(u);
-    }
     let sets = AlmSets {
         c: Box::new(Ball2::new(None, 1.0).unwrap()),
         y: Box::new(BallInf::new(None, 1e6).unwrap()),
@@ -170,7 +173,7 @@ fn alm_projection_onto_a_ball_with_its_multiplier() {
         ..Settings::default()
     };
     let mut opt = Optimizer::new(
-        Fns::new(3, 3, 3, 0, cost, cons),
+        Fns::new(3, 3, 3, 0, projection_cost, identity_f1),
         Box::new(NoConstraints::new()),
         Some(sets),
         settings,
@@ -304,17 +307,6 @@ fn sphere_constrained_problems_reach_their_minimisers() {
 /// the penalty, and u still approaches the projection as c grows).
 #[test]
 fn multipliers_are_kept_in_y() {
-    fn cost(u: &[f64], p: &[f64], w1: &[f64], _: &[f64], g: &mut [f64]) -> f64 {
-        let mut f = 0.0;
-        for i in 0..2 {
-            g[i] = u[i] - p[i] + w1[i];
-            f += 0.5 * (u[i] - p[i]).powi(2);
-        }
-        f
-    }
-    fn cons(u: &[f64], _: &[f64], f1: &mut [f64], _: &mut [f64]) {
-        f1.copy_from_slice(u);
-    }
     let sets = AlmSets {
         c: Box::new(Ball2::new(None, 1.0).unwrap()),
         y: Box::new(BallInf::new(None, 0.25).unwrap()),
@@ -324,7 +316,7 @@ fn multipliers_are_kept_in_y() {
         ..Settings::default()
     };
     let mut opt = Optimizer::new(
-        Fns::new(2, 2, 2, 0, cost, cons),
+        Fns::new(2, 2, 2, 0, projection_cost, identity_f1),
         Box::new(NoConstraints::new()),
         Some(sets),
         settings,
