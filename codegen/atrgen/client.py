@@ -139,11 +139,6 @@ def _vector_array(name: str, value: ArrayLike) -> NDArray[np.float64]:
     return array
 
 
-def _vector(name: str, value: ArrayLike) -> list[float]:
-    """A 1-D sequence of finite numbers as a list of Python floats (which JSON round-trips exactly)."""
-    return _vector_array(name, value).tolist()
-
-
 #: The keys of a crate's `atrgen.json` "dimensions" that the lengths of a `Run` are checked against.
 _LENGTHS = (("parameter", "n_p"), ("initial_guess", "n_u"), ("initial_y", "n_f1"))
 
