@@ -439,10 +439,8 @@ class SolverClient:
         if line is not None:
             return line
         while True:
-            end = self._buffer.find(b"\n")
-            if end >= 0:
-                line = bytes(self._buffer[:end])
-                del self._buffer[: end + 1]
+            line = self._take_line()
+            if line is not None:
                 return line
             if self._sock is None:
                 raise AtrgenError(f"the connection to {self.host}:{self.port} is closed")
