@@ -187,7 +187,7 @@ def simulate(
     controller.reset()
     t_start = time.perf_counter()
     for k in range(cap):
-        x_hat = kf.state if noise else x
+        x_hat = estimates[-1]  # the filter's estimate (the true state without noise), as recorded
         xref, uref = trajectory.window(k, cfg.N)
         t0 = time.perf_counter()
         u, info = controller.solve(x_hat, xref, uref)
