@@ -45,6 +45,11 @@ LOCALISATION_STEPS = 100
 EXTRA_STEPS = 1000
 
 
+def _goal_gaps(x: NDArray[np.float64], end: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Distance of each robot of formation state `x` ``(6,)`` from its goal `end` ``(2, 2)`` (the stop rule's test)."""
+    return np.hypot(x[[0, 3]] - end[:, 0], x[[1, 4]] - end[:, 1])
+
+
 @dataclass
 class RunResult:
     """Everything one closed-loop run produced; arrays are per step (true states include the start)."""
@@ -97,8 +102,7 @@ class RunResult:
         if not self.errors:
             self.compute_errors()
         e = self.errors
-        end = self.trajectory.end_positions()
-        final = np.hypot(self.states[-1, [0, 3]] - end[:, 0], self.states[-1, [1, 4]] - end[:, 1])
+        final = _goal_gaps(self.states[-1], self.trajectory.end_positions())
         status = m.status_counts(self.exit_status)
         return {
             "seed": self.seed,
@@ -209,8 +213,7 @@ def simulate(
         solve_ms.append(float(info.get("solve_time_ms", np.nan)))
         if on_step is not None:
             on_step(k)
-        gap = np.hypot(x[[0, 3]] - end[:, 0], x[[1, 4]] - end[:, 1])
-        if np.all(gap <= goal_tolerance):
+        if np.all(_goal_gaps(x, end) <= goal_tolerance):
             reached = True
             break
     total = time.perf_counter() - t_start
