@@ -33,6 +33,7 @@ from typing import Any
 import numpy as np
 
 from atrgen.bench import casadi_peers, opengen_peer, stats
+from atrgen.bench.cargo_env import cargo_target_dir
 from atrgen.bench.formulation import BenchProblem, bench_problem
 from atrgen.bench.records import Results, read_results, write_workload
 from atrgen.bench.workload import load_or_record, subset
@@ -95,9 +96,7 @@ def build_atrgen(crate_dir: Path, log: Log, target_dir: Path | None = None) -> d
     from atrgen.settings import BuildSettings
 
     cfg = FormationConfig()
-    env_before = os.environ.get("CARGO_TARGET_DIR")
-    os.environ["CARGO_TARGET_DIR"] = str(target_dir or bench_target_dir())
-    try:
+    with cargo_target_dir(target_dir or bench_target_dir()):
         t0 = time.perf_counter()
         result = build_crate(
             formation_problem(cfg),
@@ -109,11 +108,6 @@ def build_atrgen(crate_dir: Path, log: Log, target_dir: Path | None = None) -> d
         )
         build_s = time.perf_counter() - t0
         bench_bin = _bench_binary(crate_dir)
-    finally:
-        if env_before is None:
-            os.environ.pop("CARGO_TARGET_DIR", None)
-        else:
-            os.environ["CARGO_TARGET_DIR"] = env_before
     return {"server_binary": result.binary, "bench_binary": bench_bin, "build_s": build_s, "skipped": result.skipped}
 
 

@@ -23,6 +23,7 @@ import time
 from collections.abc import Iterator
 from pathlib import Path
 
+from atrgen.bench.cargo_env import cargo_target_dir
 from atrgen.bench.formulation import BenchProblem
 from atrgen.errors import BuildError
 
@@ -175,9 +176,7 @@ def build(problem: BenchProblem, settings: dict, build_dir: Path, name: str = OP
         return {"bench_binary": bench_bin, "tcp_binary": tcp_bin, "build_s": 0.0, "cached": True}
 
     t0 = time.perf_counter()
-    env_before = os.environ.get("CARGO_TARGET_DIR")
-    os.environ["CARGO_TARGET_DIR"] = str(target)
-    try:
+    with cargo_target_dir(target):
         og_problem = (
             og.builder.Problem(problem.u, problem.p, problem.cost)
             .with_penalty_constraints(problem.f2)
@@ -228,11 +227,6 @@ def build(problem: BenchProblem, settings: dict, build_dir: Path, name: str = OP
         proc = subprocess.run(cmd, cwd=bench_src, capture_output=True, text=True)
         if proc.returncode != 0:
             raise BuildError("the OpEn in-process bench program did not build", cmd, proc.stderr[-3000:])
-    finally:
-        if env_before is None:
-            os.environ.pop("CARGO_TARGET_DIR", None)
-        else:
-            os.environ["CARGO_TARGET_DIR"] = env_before
     stamp.write_text(digest)
     return {"bench_binary": bench_bin, "tcp_binary": tcp_bin, "build_s": time.perf_counter() - t0, "cached": False}
 
