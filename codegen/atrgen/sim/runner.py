@@ -27,7 +27,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from atrgen.errors import ConfigError
-from atrgen.formation import FormationConfig
+from atrgen.formation import FormationConfig, input_bounds
 from atrgen.sim import metrics as m
 from atrgen.sim.controllers import CONVERGED, Controller
 from atrgen.sim.kalman import P0, KalmanFilter
@@ -177,8 +177,8 @@ def simulate(
     else:
         x_hat0 = x.copy()
     end = trajectory.end_positions()
-    lower = np.array([-cfg.v_max, -cfg.w_max, -cfg.v_max, -cfg.w_max])
-    upper = -lower
+    box = input_bounds(cfg)
+    lower, upper = np.array(box.xmin), np.array(box.xmax)
 
     states = [x.copy()]
     estimates = [x_hat0]
