@@ -239,11 +239,11 @@ def formation_ocp(config: FormationConfig | None = None, **overrides: Any) -> Op
 
     discretisation = "exact_unicycle" if cfg.discretisation == "exact" else cfg.discretisation
     ocp = OptimalControlProblem(NX, NU, n, cfg.Ts, unicycle_rhs, discretisation, parameter_length(n) - NX)
-    bound = [cfg.v_max, cfg.w_max, cfg.v_max, cfg.w_max]
+    box = input_bounds(cfg)
     return (
         ocp.with_stage_cost(stage_cost)
         .with_terminal_cost(terminal_cost)
-        .with_input_bounds([-b for b in bound], bound)
+        .with_input_bounds(box.xmin, box.xmax)
         .with_penalty_constraint(lambda x, u, params, i: distance_penalty(x, cfg.l, cfg.delta), range(1, n + 1))
     )
 
@@ -266,7 +266,7 @@ def formation_notes(config: FormationConfig) -> str:
 
 
 def input_bounds(config: FormationConfig) -> Rectangle:
-    """The per-stage input box of one stage (for the simulation's saturation)."""
+    """The input box of one stage: the problem's bound on every stage and the simulation's saturation."""
     b = (config.v_max, config.w_max, config.v_max, config.w_max)
     return Rectangle(tuple(-v for v in b), b)
 
