@@ -16,7 +16,6 @@ import contextlib
 import hashlib
 import json
 import os
-import shutil
 import socket
 import subprocess
 import time
@@ -296,8 +295,3 @@ def one_shot(port: int, request: bytes, expect_reply: bool = True, host: str = "
                 break
             chunks.append(chunk)
     return b"".join(chunks)
-
-
-def clean(build_dir: Path) -> None:
-    """Remove the generated OpEn sources (not the shared cargo target dir)."""
-    shutil.rmtree(build_dir, ignore_errors=True)

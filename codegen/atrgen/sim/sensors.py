@@ -39,11 +39,6 @@ class Odometry:
         self._chol = np.linalg.cholesky(self.covariance_per_metre) if noise else None
         self.noise = noise
 
-    def covariance(self, ds: ArrayLike) -> NDArray[np.float64]:
-        """The increment's covariance ``Q_odom * |ds|`` for each robot (shape ``(..., 3, 3)``)."""
-        ds = np.abs(np.asarray(ds, dtype=float))
-        return ds[..., None, None] * self.covariance_per_metre
-
     def measure(self, x_before: ArrayLike, x_after: ArrayLike, ds: ArrayLike) -> NDArray[np.float64]:
         """The increment ``x_after - x_before`` plus noise of covariance ``Q_odom * |ds|``.
 
