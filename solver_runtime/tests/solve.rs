@@ -33,15 +33,20 @@ fn identity_f1(u: &[f64], _: &[f64], f1: &mut [f64], _: &mut [f64]) {
     f1.copy_from_slice(u);
 }
 
-#[test]
-fn rosenbrock_minimum_inside_the_box_is_one_one() {
-    let mut opt = Optimizer::new(
+/// Rosenbrock (p = [a, b]) over the box [-2, 2] × [-2, 2] with the upper bounds given.
+fn rosenbrock_in_box(upper: [f64; 2]) -> Optimizer<Fns> {
+    Optimizer::new(
         Fns::unconstrained(2, 2, rosenbrock),
-        rect(&[-2.0, -2.0], &[2.0, 2.0]),
+        rect(&[-2.0, -2.0], &upper),
         None,
         tight(),
     )
-    .unwrap();
+    .unwrap()
+}
+
+#[test]
+fn rosenbrock_minimum_inside_the_box_is_one_one() {
+    let mut opt = rosenbrock_in_box([2.0, 2.0]);
     let mut u = [-1.2, 1.0];
     let st = opt.solve(&[1.0, 100.0], &mut u, None, None).unwrap();
     assert_eq!(st.exit_status, ExitStatus::Converged, "{st:?}");
@@ -54,13 +59,7 @@ fn rosenbrock_minimum_inside_the_box_is_one_one() {
 #[test]
 fn rosenbrock_with_an_active_bound_reaches_its_kkt_point() {
     // x ≤ 0.5 active: y = x² and (1 − x)² decreasing ⇒ (0.5, 0.25), multiplier −∂f/∂x = 1 > 0.
-    let mut opt = Optimizer::new(
-        Fns::unconstrained(2, 2, rosenbrock),
-        rect(&[-2.0, -2.0], &[0.5, 2.0]),
-        None,
-        tight(),
-    )
-    .unwrap();
+    let mut opt = rosenbrock_in_box([0.5, 2.0]);
     let mut u = [-1.0, 1.5];
     let st = opt.solve(&[1.0, 100.0], &mut u, None, None).unwrap();
     assert_eq!(st.exit_status, ExitStatus::Converged, "{st:?}");
@@ -71,13 +70,7 @@ fn rosenbrock_with_an_active_bound_reaches_its_kkt_point() {
 #[test]
 fn an_initial_guess_far_outside_u_starts_from_its_projection() {
     // Evaluated as given, (±1e300)² overflows the cost; projected onto the box it is a corner.
-    let mut opt = Optimizer::new(
-        Fns::unconstrained(2, 2, rosenbrock),
-        rect(&[-2.0, -2.0], &[0.5, 2.0]),
-        None,
-        tight(),
-    )
-    .unwrap();
+    let mut opt = rosenbrock_in_box([0.5, 2.0]);
     let mut u = [1e300, -1e300];
     let st = opt.solve(&[1.0, 100.0], &mut u, None, None).unwrap();
     assert_eq!(st.exit_status, ExitStatus::Converged, "{st:?}");
