@@ -416,3 +416,17 @@ def test_a_reply_later_than_the_poll_and_in_pieces_is_still_read(fake_server, po
 def test_a_bad_poll_time_is_a_config_error(poll_s: Any) -> None:
     with pytest.raises(ConfigError, match=r"poll_s = .*: expected seconds in \[0, 1\]"):
         SolverClient("127.0.0.1", 8333, timeout=1.0, poll_s=poll_s)
+
+
+def test_error_replies_carry_an_error_code() -> None:
+    from atrgen.client import ErrorCode
+    from atrgen.client.protocol import decode_reply
+
+    with pytest.raises(SolverError) as caught:
+        decode_reply(b'{"type":"Error","code":3003,"message":"wrong number of parameters: provided 1, expected 112"}')
+    assert caught.value.code is ErrorCode.PARAMETER_LENGTH and caught.value.code == 3003
+    assert str(caught.value) == "[3003] wrong number of parameters: provided 1, expected 112"
+    assert [int(c) for c in ErrorCode] == [1000, 1600, 1700, 2000, 3003]
+    with pytest.raises(SolverError) as caught:  # a code this client does not know stays a plain number
+        decode_reply(b'{"type":"Error","code":4242,"message":"new"}')
+    assert caught.value.code == 4242 and not isinstance(caught.value.code, ErrorCode)

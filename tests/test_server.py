@@ -23,7 +23,7 @@ import pytest
 
 from atrgen.client import SolveResult, SolverClient, SolverServer, request_one_shot, solve_one_shot
 from atrgen.errors import SolverError
-from atrgen.latency import formation_parameters
+from atrgen.bench.latency import formation_parameters
 
 pytestmark = pytest.mark.cargo
 
@@ -385,17 +385,20 @@ def test_hostile_framing_and_nesting_then_a_valid_run(server: SolverServer, para
     assert _same(solve_one_shot("127.0.0.1", server.port, params[0]), cold)
 
 
-def test_latency_program_prints_median_and_p99_of_both_forms(
-    server: SolverServer, capsys: pytest.CaptureFixture[str]
-) -> None:
-    from atrgen.latency import main as latency_main
+def test_latency_command_prints_median_and_p99_of_both_forms(server: SolverServer) -> None:
+    from click.testing import CliRunner
 
-    assert latency_main(["--port", str(server.port), "--requests", "20", "--warmup", "2"]) == 0
-    lines = capsys.readouterr().out.splitlines()
+    from atrgen.cli import atrgen
+
+    result = CliRunner().invoke(atrgen, ["bench", "latency", "--port", str(server.port), "--requests", "20",
+                                         "--warmup", "2"])
+    assert result.exit_code == 0, result.output
+    lines = result.stdout.splitlines()
     for form in ("persistent line mode", "one-shot (OpEn form)"):
         line = next(line for line in lines if line.startswith(form))
         assert re.search(r"20 requests +median +\d+\.\d+ ms +p99 +\d+\.\d+ ms", line), line
-    assert latency_main(["--port", "70000"]) == 1 and "port = 70000" in capsys.readouterr().err
+    result = CliRunner().invoke(atrgen, ["bench", "latency", "--port", "70000"])
+    assert result.exit_code == 2 and "70000 is not in the range 1<=x<=65535" in result.output
 
 
 def test_pipelined_requests_are_answered_in_order(server: SolverServer, params: np.ndarray, cold: tuple) -> None:

@@ -21,7 +21,7 @@ import numpy as np
 
 from atrgen.constraints import Rectangle
 from atrgen.errors import ConfigError
-from atrgen.ocp import OptimalControlProblem, _symbolic, euler_step, exact_unicycle_step, rk4_step, unicycle_rhs
+from atrgen.ocp import OptimalControlProblem, euler_step, exact_unicycle_step, is_symbolic, rk4_step, unicycle_rhs
 from atrgen.problem import Problem
 from atrgen.settings import SolverSettings, check_unknown_keys
 
@@ -211,7 +211,7 @@ def unpack_parameters(p: Any, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarra
 
 def distance_penalty(x: Any, l: float, delta: float) -> Any:  # noqa: E741
     """[max(0, d^2 - (l+delta)^2), max(0, (l-delta)^2 - d^2)] with d the distance between the robots."""
-    if _symbolic(x):
+    if is_symbolic(x):
         d2 = (x[0] - x[3]) ** 2 + (x[1] - x[4]) ** 2
         return ca.vertcat(ca.fmax(0, d2 - (l + delta) ** 2), ca.fmax(0, (l - delta) ** 2 - d2))
     xa = np.asarray(x, dtype=float).reshape(-1)

@@ -22,7 +22,8 @@ from atrgen.constraints import CartesianProduct, Constraint, NoConstraints, Rect
 from atrgen.errors import ConfigError
 from atrgen.problem import Problem
 
-__all__ = ["OptimalControlProblem", "rk4_step", "euler_step", "unicycle_rhs", "exact_unicycle_step", "DISCRETISATIONS"]
+__all__ = ["OptimalControlProblem", "rk4_step", "euler_step", "unicycle_rhs", "exact_unicycle_step", "DISCRETISATIONS",
+           "is_symbolic"]
 
 Vector = Any  # a CasADi SX/MX/DM column or a numpy array
 Dynamics = Callable[[Vector, Vector], Vector]
@@ -47,13 +48,14 @@ def euler_step(f: Dynamics, x: Vector, u: Vector, ts: float) -> Vector:
 _SINC_SWITCH = 1e-3
 
 
-def _symbolic(*xs: Any) -> bool:
+def is_symbolic(*xs: Any) -> bool:
+    """True when any argument is a CasADi symbol (SX/MX): model functions then build expressions, not numbers."""
     return any(isinstance(x, (ca.SX, ca.MX)) for x in xs)
 
 
 def unicycle_rhs(x: Any, u: Any) -> Any:
     """Continuous dynamics of k stacked unicycles (thesis 3.4): x = [X Y phi]*k, u = [v omega]*k."""
-    if _symbolic(x, u):
+    if is_symbolic(x, u):
         k = x.numel() // 3
         rows = []
         for j in range(k):
@@ -88,7 +90,7 @@ def exact_unicycle_step(x: Any, u: Any, ts: float) -> Any:
     Written as X+ = X + v ts sinc(w ts/2) cos(phi + w ts/2) (same for Y with sin), which equals (3.7)
     for w != 0 and tends smoothly to the straight-line step as w -> 0, so it is safe to differentiate.
     """
-    if _symbolic(x, u):
+    if is_symbolic(x, u):
         k = x.numel() // 3
         rows = []
         for j in range(k):
@@ -131,7 +133,7 @@ class UnicycleRk4:
         return ca.sin(phi), ca.cos(phi)
 
     def __call__(self, x: Any, u: Any, ts: float) -> Any:
-        if not _symbolic(x, u):
+        if not is_symbolic(x, u):
             return rk4_step(unicycle_rhs, x, u, ts)
         k = x.numel() // 3
         rows, carried = [], []
