@@ -79,9 +79,14 @@ def test_problem_file_with_ocp_and_settings(tmp_path: Path) -> None:
 def test_problem_file_errors_exit_2_naming_the_problem(tmp_path: Path) -> None:
     cases = {
         "no_fn.py": ("x = 1\n", "has no function problem()"),
-        "raises.py": ("def problem():\n    raise RuntimeError('boom')\n", "problem() in"),
+        # the user's own file and line, not just the exception
+        "raises.py": ("def problem():\n    raise RuntimeError('boom')\n",
+                      "problem() in"),
+        "raises_deeper.py": ("import math\n\ndef helper():\n    return math.sqrt(-1)\n\ndef problem():\n    return helper()\n",
+                             "ValueError: math domain error (at raises_deeper.py:4, in helper: return math.sqrt(-1))"),
         "wrong.py": ("def problem():\n    return 42\n", "problem: got int, expected an atrgen Problem"),
-        "syntax.py": ("def problem(:\n", "importing"),
+        "syntax.py": ("def problem(:\n", "(at syntax.py:1)"),
+        "import_raise.py": ("x = 1\ny = {}['missing']\n", "KeyError: 'missing' (at import_raise.py:2, in <module>"),
         "ocp_raise.py": (GOOD_FILE.replace("x[0] ** 2 + u[0] ** 2", "1 / 0"),
                          "lowering the optimal-control problem failed in a user function (dynamics, cost or "
                          "constraint): ZeroDivisionError"),
@@ -109,6 +114,8 @@ def test_bad_options_exit_2(tmp_path: Path) -> None:
     assert code == 2 and "BuildSettings.target: got 'not a triple'" in out
     code, out = _run("build", str(tmp_path / "missing.py"))
     assert code == 2 and "does not exist" in out
+    code, out = _run("build", "no_such_problem")
+    assert code == 2 and "PROBLEM: got 'no_such_problem', expected a built-in problem (atr_formation)" in out
     code, out = _run("build", "--no-build", "--name", "", "--out", str(tmp_path / "o"))
     assert code == 2 and "BuildSettings.name: got ''" in out
     # a crate named like one of its dependencies: rustc finds two `serde` crates in the bins

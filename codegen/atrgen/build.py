@@ -26,11 +26,13 @@ from atrgen.render import RenderedCrate, read_manifest, render_crate, write_crat
 from atrgen.settings import BuildSettings, SolverSettings
 
 __all__ = ["BuildResult", "build_crate", "cargo_build", "cargo_vendor", "server_binary_path", "as_problem",
-           "check_target_installed"]
+           "check_target_installed", "default_cargo_target_dir"]
 
 Echo = Callable[[str], None]
 # cargo status lines worth showing while it runs (the rest is noise or goes into the error report).
 _PROGRESS = re.compile(r"^\s*(Compiling|Finished|Downloaded|Downloading|Updating|Locking|Vendoring|Checking)\b")
+# cargo's own progress bar ("Building [=====>    ] 12/46: serde, ..."), redrawn with \r, read here as lines.
+_PROGRESS_BAR = re.compile(r"^\s*Building \[")
 _VENDOR_CONFIG = """{banner}
 # Offline builds: every dependency is read from vendor/ (written by `atrgen build --vendor`).
 [source.crates-io]
@@ -67,6 +69,18 @@ def as_problem(obj: Any, where: str = "problem") -> Problem:
     raise ConfigError(f"{where}: got {type(obj).__name__}, expected an atrgen Problem or OptimalControlProblem")
 
 
+def default_cargo_target_dir() -> Path:
+    """Where cargo builds every crate: `$CARGO_TARGET_DIR`, else `$XDG_CACHE_HOME/atrgen/target` (~/.cache/...).
+
+    One directory for all crates, outside any clone or crate, so serde & co. compile once per machine.
+    """
+    given = os.environ.get("CARGO_TARGET_DIR")
+    if given:
+        return Path(given)
+    cache = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
+    return Path(cache) / "atrgen" / "target"
+
+
 def server_binary_path(crate_dir: Path, name: str) -> Path:
     """Where `atrgen build` puts the server executable (independent of CARGO_TARGET_DIR)."""
     return Path(crate_dir) / "bin" / f"{name}-server"
@@ -82,8 +96,13 @@ def build_crate(
     extra_manifest: dict[str, Any] | None = None,
     notes: str = "",
     echo: Echo | None = None,
+    progress: Echo | None = None,
 ) -> BuildResult:
-    """Render the crate for `problem` into `build.out_dir` and (unless `no_build`) build its server."""
+    """Render the crate for `problem` into `build.out_dir` and (unless `no_build`) build its server.
+
+    `echo` gets the status lines (what was generated, cargo's Compiling/Finished lines), `progress`
+    cargo's progress bar as it redraws (for a terminal; dropped when None).
+    """
     say = echo or (lambda _line: None)
     prob = as_problem(problem)
     if build.target and not no_build:
@@ -105,10 +124,10 @@ def build_crate(
     changed = _write(rendered, crate_dir)
     say(f"generated {crate_dir} ({len(changed)} file(s) written)")
     if build.vendor:
-        cargo_vendor(crate_dir, echo=say)
+        cargo_vendor(crate_dir, echo=say, progress=progress)
     if no_build:
         return BuildResult(crate_dir, None, False, changed, rendered.input_hash)
-    built = cargo_build(crate_dir, build, echo=say)
+    built = cargo_build(crate_dir, build, echo=say, progress=progress)
     binary.parent.mkdir(parents=True, exist_ok=True)
     tmp = binary.with_name(binary.name + ".tmp")
     shutil.copy2(built, tmp)
@@ -168,11 +187,19 @@ def _cargo() -> str:
     return cargo
 
 
-def _run_streaming(cmd: list[str], cwd: Path, echo: Echo) -> tuple[int, list[str], list[str]]:
-    """Run `cmd`, echoing cargo's progress lines from stderr; returns (code, stdout lines, stderr lines)."""
+def _run_streaming(cmd: list[str], cwd: Path, echo: Echo,
+                   progress: Echo | None = None) -> tuple[int, list[str], list[str]]:
+    """Run `cmd`, echoing cargo's status lines from stderr and handing its progress bar to `progress`.
+
+    Returns (code, stdout lines, stderr lines without the progress bar).
+    """
     env = dict(os.environ)
     env.setdefault("CARGO_TERM_COLOR", "never")
-    env["CARGO_TERM_PROGRESS_WHEN"] = "never"
+    env["CARGO_TARGET_DIR"] = str(default_cargo_target_dir())
+    # cargo draws its bar only on a terminal unless told; on a pipe each redraw ends in \r, which the
+    # text-mode reader below (universal newlines) turns into one line per redraw.
+    env["CARGO_TERM_PROGRESS_WHEN"] = "always" if progress is not None else "never"
+    env.setdefault("CARGO_TERM_PROGRESS_WIDTH", "100")
     try:
         proc = subprocess.Popen(
             cmd, cwd=cwd, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, errors="replace"
@@ -192,6 +219,10 @@ def _run_streaming(cmd: list[str], cwd: Path, echo: Echo) -> tuple[int, list[str
     assert proc.stderr is not None
     for line in proc.stderr:
         line = line.rstrip("\n")
+        if _PROGRESS_BAR.match(line):
+            if progress is not None:
+                progress(line.strip())
+            continue
         err_lines.append(line)
         if _PROGRESS.match(line):
             echo("  " + line.strip())
@@ -210,8 +241,13 @@ def _error_report(err_lines: list[str], limit: int = 80) -> str:
     return "\n".join(tail)
 
 
-def cargo_build(crate_dir: Path, build: BuildSettings, echo: Echo | None = None) -> Path:
-    """`cargo build` the crate; returns the path of the `NAME-server` executable cargo produced."""
+def cargo_build(crate_dir: Path, build: BuildSettings, echo: Echo | None = None,
+                progress: Echo | None = None) -> Path:
+    """`cargo build` the crate; returns the path of the `NAME-server` executable cargo produced.
+
+    The build runs in `default_cargo_target_dir()`, shared by every crate (each crate's version carries
+    a hash of its files, so two crates of one name do not take each other's artifacts there).
+    """
     say = echo or (lambda _line: None)
     crate_dir = Path(crate_dir).resolve()
     cmd = [_cargo(), "build", "--manifest-path", str(crate_dir / "Cargo.toml"), "--bins",
@@ -223,7 +259,7 @@ def cargo_build(crate_dir: Path, build: BuildSettings, echo: Echo | None = None)
     if (crate_dir / ".cargo" / "config.toml").is_file() and (crate_dir / "vendor").is_dir():
         cmd.append("--offline")
     say(f"cargo build ({build.profile}{', ' + build.target if build.target else ''}) of {build.name} ...")
-    code, out_lines, err_lines = _run_streaming(cmd, crate_dir, say)
+    code, out_lines, err_lines = _run_streaming(cmd, crate_dir, say, progress)
     if code != 0:
         raise BuildError(f"cargo build of {build.name!r} failed (exit code {code})", cmd, _error_report(err_lines))
     wanted = build.server_binary_name
@@ -241,7 +277,7 @@ def cargo_build(crate_dir: Path, build: BuildSettings, echo: Echo | None = None)
     return Path(exe)
 
 
-def cargo_vendor(crate_dir: Path, echo: Echo | None = None) -> None:
+def cargo_vendor(crate_dir: Path, echo: Echo | None = None, progress: Echo | None = None) -> None:
     """`cargo vendor` into `crate_dir/vendor` and point `.cargo/config.toml` at it, for offline builds."""
     say = echo or (lambda _line: None)
     crate_dir = Path(crate_dir).resolve()
@@ -251,7 +287,7 @@ def cargo_vendor(crate_dir: Path, echo: Echo | None = None) -> None:
         config.unlink()
     cmd = [_cargo(), "vendor", "--manifest-path", str(crate_dir / "Cargo.toml"), "--versioned-dirs", "vendor"]
     say("cargo vendor ...")
-    code, _out, err_lines = _run_streaming(cmd, crate_dir, say)
+    code, _out, err_lines = _run_streaming(cmd, crate_dir, say, progress)
     if code != 0:
         raise BuildError("cargo vendor failed", cmd, _error_report(err_lines))
     config.parent.mkdir(parents=True, exist_ok=True)

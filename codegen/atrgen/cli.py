@@ -1,13 +1,11 @@
 """The `atrgen` command line: a click group; each step of the pipeline registers a subcommand here.
 
 Commands raise `AtrgenError` subclasses; the group turns them into a clean message and a
-non-zero exit code (1 for errors, 2 for bad usage as click does).
+non-zero exit code (1 for errors, 2 for bad usage as click does, 130 after Ctrl-C).
 """
 
 from __future__ import annotations
 
-import importlib.util
-import re
 import sys
 from pathlib import Path
 from typing import Any
@@ -15,9 +13,13 @@ from typing import Any
 import click
 
 from atrgen import __version__
+from atrgen.console import Console, quiet_option
 from atrgen.errors import AtrgenError, ConfigError
 
-__all__ = ["atrgen", "main"]
+__all__ = ["atrgen", "main", "EXIT_INTERRUPTED"]
+
+#: Exit code after Ctrl-C, as a shell reports a process ended by SIGINT (128 + 2).
+EXIT_INTERRUPTED = 130
 
 
 class AtrgenGroup(click.Group):
@@ -30,6 +32,9 @@ class AtrgenGroup(click.Group):
             raise click.UsageError(str(err), self._subcommand_context(ctx)) from None
         except AtrgenError as err:
             raise click.ClickException(str(err)) from None
+        except KeyboardInterrupt:
+            click.echo("\ninterrupted", err=True)
+            raise click.exceptions.Exit(EXIT_INTERRUPTED) from None
 
     def _subcommand_context(self, ctx: click.Context) -> click.Context:
         """A context for the failing subcommand, so the usage line printed is its own, not the group's."""
@@ -52,66 +57,28 @@ def atrgen() -> None:
     """
 
 
-def _load_problem_file(path: Path) -> tuple[Any, Any]:
-    """Import a Python file and return (problem(), solver_settings() or None)."""
-    spec = importlib.util.spec_from_file_location(f"atrgen_user_problem_{abs(hash(str(path)))}", path)
-    if spec is None or spec.loader is None:
-        raise ConfigError(f"PROBLEM: got {str(path)!r}, expected a Python file")
-    module = importlib.util.module_from_spec(spec)
-    sys.path.insert(0, str(path.parent.resolve()))
-    try:
-        spec.loader.exec_module(module)
-    except AtrgenError:
-        raise
-    except Exception as err:  # the user's file may raise anything; report it as a config error
-        raise ConfigError(f"PROBLEM: importing {str(path)!r} failed: {type(err).__name__}: {err}") from None
-    finally:
-        sys.path.pop(0)
-    fn = getattr(module, "problem", None)
-    if not callable(fn):
-        raise ConfigError(f"PROBLEM: {str(path)!r} has no function problem(), expected one returning a Problem")
-    try:
-        prob = fn()
-    except AtrgenError:
-        raise
-    except Exception as err:  # same: user code
-        raise ConfigError(f"PROBLEM: problem() in {str(path)!r} failed: {type(err).__name__}: {err}") from None
-    settings_fn = getattr(module, "solver_settings", None)
-    if not callable(settings_fn):
-        return prob, None
-    try:
-        return prob, settings_fn()
-    except AtrgenError:
-        raise
-    except Exception as err:  # user code, as above
-        raise ConfigError(f"PROBLEM: solver_settings() in {str(path)!r} failed: {type(err).__name__}: {err}") from None
-
-
-def _default_name(path: Path) -> str:
-    name = re.sub(r"[^a-z0-9_]", "_", path.stem.lower())
-    return name if re.match(r"^[a-z]", name) else f"p_{name}"
-
-
 @atrgen.command("build")
-@click.argument("problem", required=False, type=click.Path(exists=True, dir_okay=False, path_type=Path))
+@click.argument("problem", required=False, metavar="[PROBLEM]")
 @click.option("--config", "config_path", type=click.Path(exists=True, dir_okay=False, path_type=Path),
-              help="TOML file: formation fields (N, Ts, q, qf, r, l, delta, v_max, w_max, discretisation, "
-                   "Q, Qf, R) and a [solver] table; with PROBLEM only [solver].")
-@click.option("--name", help="Crate / binary name, lowercase snake_case [default: atr_formation or the file name].")
+              help="TOML file: for atr_formation its fields (N, Ts, q, qf, r, l, delta, v_max, w_max, "
+                   "discretisation, Q, Qf, R) and a [solver] table; for a PROBLEM file only [solver].")
+@click.option("--name", help="Crate / binary name, lowercase snake_case [default: the problem's or the file's name].")
 @click.option("--out", "out_dir", type=click.Path(file_okay=False, path_type=Path),
               help="Crate directory [default: generated/NAME].")
 @click.option("--debug", is_flag=True, help="Build the debug profile instead of release.")
 @click.option("--no-build", is_flag=True, help="Only generate the crate; do not run cargo.")
 @click.option("--vendor", is_flag=True, help="Run `cargo vendor` so the crate builds offline (`cargo build --offline`).")
 @click.option("--target", help="Rust target triple to cross-compile for, e.g. aarch64-unknown-linux-gnu.")
-def build_command(problem: Path | None, config_path: Path | None, name: str | None, out_dir: Path | None,
-                  debug: bool, no_build: bool, vendor: bool, target: str | None) -> None:
+@quiet_option
+def build_command(problem: str | None, config_path: Path | None, name: str | None, out_dir: Path | None,
+                  debug: bool, no_build: bool, vendor: bool, target: str | None, quiet: bool) -> None:
     """Generate a solver crate and build its server binary.
 
-    Without PROBLEM: the built-in two-robot formation problem. PROBLEM may be a Python file
-    whose problem() returns an atrgen Problem or OptimalControlProblem (an optional
-    solver_settings() returns SolverSettings). The server ends up in OUT/bin/NAME-server;
-    an unchanged problem is not rebuilt.
+    PROBLEM is a built-in problem [default: atr_formation, the two-robot formation] or a Python
+    file whose problem() returns an atrgen Problem or OptimalControlProblem (an optional
+    solver_settings() returns SolverSettings). The server ends up in OUT/bin/NAME-server; an
+    unchanged problem is not rebuilt. cargo builds in $CARGO_TARGET_DIR, by default
+    $XDG_CACHE_HOME/atrgen/target (~/.cache/atrgen/target), shared by every crate.
 
     \b
     Examples:
@@ -121,72 +88,28 @@ def build_command(problem: Path | None, config_path: Path | None, name: str | No
       atrgen build --no-build --vendor --out robot/atr_formation   # copy to the robot, build offline
     """
     from atrgen.build import build_crate
-    from atrgen.settings import BuildSettings, SolverSettings
+    from atrgen.problems import problem_source, read_config
+    from atrgen.settings import BuildSettings
 
-    extra: dict[str, Any] = {}
-    if problem is None:
-        from atrgen.formation import FormationConfig, formation_notes, formation_problem
-
-        cfg = FormationConfig.from_toml(config_path) if config_path else FormationConfig()
-        prob: Any = formation_problem(cfg)
-        solver = cfg.solver
-        name = "atr_formation" if name is None else name
-        description = "Two-ATR constant-distance NMPC (thesis approach C)"
-        extra = {"formation": {k: v for k, v in cfg.to_dict().items() if k != "solver"}}
-        notes = formation_notes(cfg)
-    else:
-        prob, solver = _load_problem_file(problem)
-        if config_path:
-            import toml
-
-            try:
-                data = toml.loads(config_path.read_text(encoding="utf-8"))
-            except (toml.TomlDecodeError, UnicodeDecodeError) as err:
-                raise ConfigError(f"--config: {str(config_path)!r} is not valid TOML ({err})") from None
-            unknown = sorted(set(data) - {"solver"})
-            if unknown:
-                raise ConfigError(f"--config: unknown key(s) {unknown} for a PROBLEM file, expected only [solver]")
-            solver = SolverSettings.from_dict(data.get("solver", {}))
-        if solver is not None and not isinstance(solver, SolverSettings):
-            raise ConfigError(f"solver_settings(): got {type(solver).__name__}, expected SolverSettings")
-        name = _default_name(problem) if name is None else name
-        description = f"atrgen solver for {problem.name}"
-        notes = ""
+    console = Console(quiet)
+    spec = problem_source(problem).load(read_config(config_path) if config_path else None)
+    name = spec.default_name if name is None else name
     settings = BuildSettings(name=name, out_dir=out_dir or Path("generated") / name, debug=debug, target=target,
                              vendor=vendor)
-    result = build_crate(prob, settings, solver, no_build=no_build, description=description, extra_manifest=extra,
-                         notes=notes, echo=click.echo)
+    result = build_crate(spec.problem, settings, spec.solver, no_build=no_build, description=spec.description,
+                         extra_manifest=spec.extra_manifest, notes=spec.notes, echo=console.echo,
+                         progress=console.progress)
     if result.binary is not None:
         click.echo(f"server: {result.binary}")
     else:
         click.echo(f"crate: {result.crate_dir} (not built; run `cargo build --release` there)")
 
 
-from atrgen.sim.command import sim_command  # noqa: E402 - registered after the group exists
+from atrgen.bench.command import bench_group  # noqa: E402 - registered after the group exists
+from atrgen.sim.command import sim_command  # noqa: E402
 
 atrgen.add_command(sim_command)
-
-
-@atrgen.command("bench")
-@click.option("--out", "out_dir", type=click.Path(file_okay=False, path_type=Path), default=Path("out/bench"),
-              show_default=True, help="Directory for bench.json, bench.md, bench_times.png and the workload.")
-@click.option("--quick", is_flag=True, help="Every 10th problem of the workload, no cold-cache build timing.")
-@click.option("--no-open", is_flag=True, help="Leave Optimization Engine out (it needs opengen and a cargo build).")
-def bench_command(out_dir: Path, quick: bool, no_open: bool) -> None:
-    """Benchmark the generated two-robot solver against IPOPT, sqpmethod, alpaqa and Optimization Engine.
-
-    Every solver replays the same recorded workload (the case-2 closed loop with noise), warm- and
-    cold-started; the table gives median / p90 / p99 / max solve times, the ratio to atrgen and the
-    accuracy against IPOPT on each instance.
-
-    \b
-    Examples:
-      atrgen bench --quick
-      atrgen bench --out out/bench
-    """
-    from atrgen.bench.harness import run_bench
-
-    run_bench(out_dir, quick=quick, include_open=not no_open, log=click.echo)
+atrgen.add_command(bench_group)
 
 
 @atrgen.command("serve")
@@ -201,7 +124,17 @@ def serve_command(crate: Path, host: str, port: int, log_level: str, max_request
     """Run a built solver server in the foreground until Kill, Ctrl-C or SIGTERM.
 
     CRATE is a crate directory made by `atrgen build` (its bin/NAME-server is run) or a server
-    binary [default: generated/atr_formation]. The protocol is in docs/PROTOCOL.md.
+    binary [default: generated/atr_formation]; `NAME-server --help` lists every server option.
+
+    \b
+    Protocol (one JSON request per line, or one per connection closed for writing):
+      {"Ping":1} -> {"Pong":1}      {"Kill":1} stops the server (exit code 0)
+      {"Run":{"parameter":[...], "initial_guess":[...],
+              "initial_lagrange_multipliers":[...], "initial_penalty":c}}
+        -> {"exit_status":..., "solution":[...], "cost":..., ...}
+      errors: {"type":"Error","code":N,"message":"..."}, N = 1000 invalid request,
+        1600 / 1700 / 3003 wrong length of initial_guess / multipliers / parameter,
+        2000 solver failed. The full reference is docs/PROTOCOL.md in the source tree.
 
     \b
     Examples:

@@ -37,6 +37,7 @@ from atrgen.bench.cargo_env import cargo_target_dir
 from atrgen.bench.formulation import BenchProblem, bench_problem
 from atrgen.bench.records import Results, read_results, write_workload
 from atrgen.bench.workload import load_or_record, subset
+from atrgen.build import default_cargo_target_dir
 from atrgen.errors import BuildError, ConfigError
 
 Log = Callable[[str], None]
@@ -73,7 +74,7 @@ class Run:
 
 
 def _target_dir() -> Path:
-    return Path(os.environ.get("CARGO_TARGET_DIR") or Path.cwd() / "target").resolve()
+    return default_cargo_target_dir().resolve()
 
 
 def bench_target_dir() -> Path:
@@ -290,29 +291,55 @@ def summarize(runs: list[Run], problem: BenchProblem, params: np.ndarray, refere
     return out
 
 
-def format_table(summary: dict[str, Any], skipped: dict[str, str]) -> str:
-    """The Markdown table of the runs (times in µs, ratio = run median / its atrgen baseline's median)."""
-    head = (
-        "| run | median µs | p90 µs | p99 µs | max µs | × atrgen (median) | iterations (median / max) "
-        "| \\|rel. cost gap\\| p99 / max | max dist. violation [mm] | within tol. | not converged |\n"
-        "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|\n"
-    )
+#: Column headers of the results table (Markdown escapes the pipes in `|rel. cost gap|` itself).
+TABLE_COLUMNS = (
+    "run", "median µs", "p90 µs", "p99 µs", "max µs", "× atrgen (median)", "iterations (median / max)",
+    "|rel. cost gap| p99 / max", "max dist. violation [mm] (< 0: inside the band by)", "within tol.",
+    "not converged",
+)
+
+
+def _table_rows(summary: dict[str, Any], skipped: dict[str, str]) -> list[list[str]]:
+    """One row of cells per run (times in µs, ratio = run median / its atrgen baseline's median)."""
     rows = []
     for name, s in summary.items():
         w, a, it = s["wall"], s["accuracy"], s["iterations"]
         ratio = s["ratio_to_baseline_median"]
         ratio_txt = "—" if name == s["baseline"] else f"{ratio:.1f} (vs {s['baseline']})"
         not_conv = sum(v for k, v in s["exit_status"].items() if k != "Converged")
-        rows.append(
-            f"| {name} | {w['median_us']:.1f} | {w['p90_us']:.1f} | {w['p99_us']:.1f} | {w['max_us']:.1f} "
-            f"| {ratio_txt} | {it['median']:.0f} / {it['max']:.0f} "
-            f"| {a['p99_abs_rel_cost_gap']:.1e} / {a['max_abs_rel_cost_gap']:.1e} "
-            f"| {1e3 * a['max_distance_violation_m']:+.4f} | {a['solves_within_tolerance']}/{a['solves']} "
-            f"| {not_conv} |"
-        )
+        rows.append([
+            name, f"{w['median_us']:.1f}", f"{w['p90_us']:.1f}", f"{w['p99_us']:.1f}", f"{w['max_us']:.1f}",
+            ratio_txt, f"{it['median']:.0f} / {it['max']:.0f}",
+            f"{a['p99_abs_rel_cost_gap']:.1e} / {a['max_abs_rel_cost_gap']:.1e}",
+            f"{1e3 * a['max_distance_violation_m']:+.4f}", f"{a['solves_within_tolerance']}/{a['solves']}",
+            str(not_conv),
+        ])
     for name, why in skipped.items():
-        rows.append(f"| {name} | skipped: {why} | | | | | | | | | |")
+        rows.append([name, f"skipped: {why}"] + [""] * (len(TABLE_COLUMNS) - 2))
+    return rows
+
+
+def format_table(summary: dict[str, Any], skipped: dict[str, str]) -> str:
+    """The Markdown table of the runs (bench.md, docs/BENCHMARKS.md)."""
+    head = "| " + " | ".join(c.replace("|", "\\|") for c in TABLE_COLUMNS) + " |\n"
+    head += "|---|" + "---:|" * (len(TABLE_COLUMNS) - 1) + "\n"
+    rows = ["| " + " | ".join(row) + " |" for row in _table_rows(summary, skipped)]
     return head + "\n".join(rows) + "\n"
+
+
+def format_text_table(summary: dict[str, Any], skipped: dict[str, str]) -> str:
+    """The same table for a terminal: columns aligned, numbers right-aligned, no Markdown."""
+    rows = _table_rows(summary, skipped)
+    cells = [list(TABLE_COLUMNS)] + rows
+    widths = [max(len(row[i]) for row in cells if not row[1].startswith("skipped") or i == 0)
+              for i in range(len(TABLE_COLUMNS))]
+
+    def line(row: list[str]) -> str:
+        if row[1].startswith("skipped"):
+            return f"{row[0]:<{widths[0]}}  {row[1]}"
+        return "  ".join(c.ljust(widths[0]) if i == 0 else c.rjust(widths[i]) for i, c in enumerate(row)).rstrip()
+
+    return "\n".join([line(cells[0]), "  ".join("-" * w for w in widths)] + [line(r) for r in rows]) + "\n"
 
 
 def plot(summary_runs: list[Run], path: Path) -> None:
@@ -377,8 +404,11 @@ def run_bench(
     measure_builds: bool = True,
     params: np.ndarray | None = None,
     log: Log = print,
+    table_out: Log | None = None,
 ) -> dict[str, Any]:
     """Run every solver over the workload; writes DIR/bench.json, DIR/bench.md and DIR/bench_times.png.
+
+    `log` gets the progress lines; `table_out` the results table for a terminal (default: `log`).
 
     The workload is the recorded case-2 closed loop (recorded into `out_dir` on first use) unless
     `params` (n_problems, 112) is given; `quick` keeps every 10th problem, `limit` the first `limit`.
@@ -411,7 +441,7 @@ def run_bench(
     skipped: dict[str, str] = {}
     extra: dict[str, Any] = {}
 
-    log("building the atrgen solver (`atrgen build`, skipped when up to date) ...")
+    log(f"building the atrgen solver in {crate_dir} (`atrgen build`, skipped when up to date) ...")
     built = build_atrgen(Path(crate_dir), log)
     extra["atrgen_build"] = {"build_s": built["build_s"], "skipped": built["skipped"]}
     tight = f"tol {TIGHT_TOLERANCE:g}"
@@ -431,7 +461,7 @@ def run_bench(
     elif not opengen_peer.available():
         skipped["OpEn"] = "opengen not installed (pip install 'atrgen[bench]')"
     else:
-        log("building the Optimization Engine solver (opengen; skipped when up to date) ...")
+        log(f"building the Optimization Engine solver in {open_dir} (opengen; skipped when up to date) ...")
         from atrgen.formation import FormationConfig
 
         settings = FormationConfig().solver.to_dict()
@@ -509,7 +539,7 @@ def run_bench(
     }
     (out_dir / "bench.json").write_text(json.dumps(doc, indent=2) + "\n")
     (out_dir / "bench.md").write_text(table)
-    log(table)
+    (table_out or log)(format_text_table(summary, skipped))
     log(_extras_text(doc))
     shutil.rmtree(work, ignore_errors=True)
     return doc

@@ -21,6 +21,7 @@ import casadi as ca
 import numpy as np
 from numpy.typing import NDArray
 
+from atrgen.interrupt import sigint_after_call
 from atrgen.formation import (
     NU,
     NX,
@@ -147,7 +148,8 @@ class IpoptController:
             guess = np.concatenate([self._previous[NU:], self._previous[-NU:]])
         guess = np.clip(guess, self._lbx, self._ubx)
         t0 = time.perf_counter()
-        sol = self._solver(x0=guess, p=p, lbx=self._lbx, ubx=self._ubx, lbg=self._lbg, ubg=self._ubg)
+        with sigint_after_call():  # IPOPT would swallow Ctrl-C
+            sol = self._solver(x0=guess, p=p, lbx=self._lbx, ubx=self._ubx, lbg=self._lbg, ubg=self._ubg)
         elapsed_ms = 1e3 * (time.perf_counter() - t0)
         stats = self._solver.stats()
         u = np.asarray(sol["x"], dtype=float).reshape(-1)

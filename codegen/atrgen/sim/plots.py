@@ -19,27 +19,37 @@ _ROBOT_COLOURS = ("tab:blue", "tab:orange")
 _REF_COLOURS = ("navy", "goldenrod")
 
 
+def _run_title(result: RunResult) -> str:
+    """`S-curve: tcp, noise, seed 0`: which run a figure shows."""
+    noise = "noise" if result.noise else "no noise"
+    return f"{result.trajectory.name}: {result.controller}, {noise}, seed {result.seed}"
+
+
 def plot_paths(result: RunResult, path: Path, n_snapshots: int = 7) -> Path:
-    """Both robots' paths over their references, with the ring l ± delta around robot 1 where robot 2 may be."""
+    """Both robots' paths with their references on top, and circles of radius l around robot 1.
+
+    The band l ± delta (± 5 mm at metres of path) would be two indistinguishable circles here, so one
+    circle at l is drawn and the band itself is in error_distance.png.
+    """
     traj = result.trajectory
     x = result.states
     fig, ax = plt.subplots(figsize=(8, 7))
     for j in (0, 1):
-        ax.plot(traj.X[:, j], traj.Y[:, j], "--", color=_REF_COLOURS[j], lw=1.0, label=f"reference T{j + 1}")
-        ax.plot(x[:, 3 * j], x[:, 3 * j + 1], "-", color=_ROBOT_COLOURS[j], lw=1.5, label=f"ATR{j + 1}")
+        ax.plot(x[:, 3 * j], x[:, 3 * j + 1], "-", color=_ROBOT_COLOURS[j], lw=2.5, alpha=0.6, zorder=2,
+                label=f"ATR{j + 1}")
+    # The references last and thin, so the paths that follow them closely do not hide them.
+    for j in (0, 1):
+        ax.plot(traj.X[:, j], traj.Y[:, j], "--", color=_REF_COLOURS[j], lw=1.0, zorder=4,
+                label=f"reference T{j + 1}")
     theta = np.linspace(0.0, 2.0 * np.pi, 200)
     snaps = np.unique(np.linspace(0, x.shape[0] - 1, n_snapshots).astype(int))
     for n, k in enumerate(snaps):
-        for radius in (result.distance - result.delta, result.distance + result.delta):
-            ax.plot(
-                x[k, 0] + radius * np.cos(theta),
-                x[k, 1] + radius * np.sin(theta),
-                "k-",
-                lw=0.6,
-                label="allowed distance l ± δ" if n == 0 and radius > result.distance else None,
-            )
+        ax.plot(x[k, 0] + result.distance * np.cos(theta), x[k, 1] + result.distance * np.sin(theta), ":",
+                color="grey", lw=0.8, zorder=1,
+                label=f"distance l = {result.distance} m from ATR1 (± {1e3 * result.delta:g} mm: "
+                      "error_distance.png)" if n == 0 else None)
         for j in (0, 1):
-            ax.plot(*_triangle(x[k, 3 * j : 3 * j + 3], 0.06), color=_ROBOT_COLOURS[j], lw=1.0)
+            ax.plot(*_triangle(x[k, 3 * j : 3 * j + 3], 0.06), color=_ROBOT_COLOURS[j], lw=1.0, zorder=3)
             r = min(k, traj.n_steps - 1)
             ax.plot(
                 traj.X[r, j],
@@ -47,12 +57,13 @@ def plot_paths(result: RunResult, path: Path, n_snapshots: int = 7) -> Path:
                 "o",
                 color="tab:green",
                 ms=3,
+                zorder=5,
                 label="trajectory point" if n == 0 and j == 0 else None,
             )
     ax.set_aspect("equal", adjustable="datalim")
     ax.set_xlabel("X [m]")
     ax.set_ylabel("Y [m]")
-    ax.set_title(f"{traj.name}: {result.controller}, {'noise' if result.noise else 'no noise'}, seed {result.seed}")
+    ax.set_title(_run_title(result))
     ax.grid(True, lw=0.3)
     ax.legend(loc="best", fontsize=8)
     return _save(fig, path)
@@ -67,26 +78,27 @@ def _triangle(pose: np.ndarray, size: float) -> tuple[np.ndarray, np.ndarray]:
 
 
 def plot_errors(result: RunResult, out_dir: Path) -> list[Path]:
-    """The four error-versus-time plots: trajectory point, distance, path angle, path."""
+    """The four error-versus-time plots: trajectory point, distance, path angle, path (lengths in mm)."""
     e = result.errors
     t = np.arange(result.states.shape[0]) * result.ts
     written = []
     specs = [
-        ("error_trajectory.png", "position error w.r.t. trajectory point [m]", e["traj"], None),
-        ("error_distance.png", "error in relative distance |d - l| [m]", e["distance"][:, None], result.delta),
-        ("error_angle.png", "angle error w.r.t. reference path angle [rad]", e["angle"], None),
-        ("error_path.png", "position error w.r.t. reference path [m]", e["path"], None),
+        ("error_trajectory.png", "error from the trajectory point", "[mm]", 1e3 * e["traj"], None),
+        ("error_distance.png", "distance error |d - l|", "[mm]", 1e3 * e["distance"][:, None], 1e3 * result.delta),
+        ("error_angle.png", "angle error from the reference path", "[rad]", e["angle"], None),
+        ("error_path.png", "error from the reference path", "[mm]", 1e3 * e["path"], None),
     ]
-    for name, label, data, limit in specs:
+    for name, what, unit, data, limit in specs:
         fig, ax = plt.subplots(figsize=(8, 3.5))
         for j in range(data.shape[1]):
             ax.plot(
                 t, data[:, j], lw=0.8, color=_ROBOT_COLOURS[j], label=f"ATR{j + 1}" if data.shape[1] > 1 else "|d - l|"
             )
         if limit is not None:
-            ax.axhline(limit, color="red", ls="--", lw=0.8, label=f"δ = {limit} m")
+            ax.axhline(limit, color="red", ls="--", lw=0.8, label=f"δ = {limit:g} mm")
+        ax.set_title(f"{what}; {_run_title(result)}", fontsize=10)
         ax.set_xlabel("time [s]")
-        ax.set_ylabel(label, fontsize=8)
+        ax.set_ylabel(f"{what} {unit}", fontsize=8)
         ax.grid(True, lw=0.3)
         ax.legend(fontsize=8)
         written.append(_save(fig, out_dir / name))

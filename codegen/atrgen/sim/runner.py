@@ -249,15 +249,22 @@ def simulate_runs(
     runs: int = 1,
     noise: bool = True,
     on_step: Callable[[int], None] | None = None,
+    on_run: Callable[[int, RunResult], None] | None = None,
     **kwargs: Any,
 ) -> list[RunResult]:
-    """`runs` closed-loop runs; run i uses seed ``seed + i`` (so any one run can be repeated alone)."""
+    """`runs` closed-loop runs; run i uses seed ``seed + i`` (so any one run can be repeated alone).
+
+    `on_run(i, result)` is called as each run ends (the command line's per-run lines).
+    """
     if isinstance(runs, bool) or not isinstance(runs, int) or runs < 1:
         raise ConfigError(f"runs: got {runs!r}, expected an integer >= 1")
-    return [
-        simulate(trajectory, controller, config, seed=seed + i, noise=noise, on_step=on_step, **kwargs)
-        for i in range(runs)
-    ]
+    results = []
+    for i in range(runs):
+        result = simulate(trajectory, controller, config, seed=seed + i, noise=noise, on_step=on_step, **kwargs)
+        results.append(result)
+        if on_run is not None:
+            on_run(i, result)
+    return results
 
 
 def aggregate(results: list[RunResult]) -> dict[str, Any]:
