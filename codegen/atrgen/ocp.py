@@ -336,8 +336,8 @@ class OptimalControlProblem:
 
         prob = Problem(u, p, cost)
         if self.input_lower is not None or self.input_upper is not None:
-            lo = None if self.input_lower is None else [v for row in self.input_lower for v in row]
-            hi = None if self.input_upper is None else [v for row in self.input_upper for v in row]
+            lo = None if self.input_lower is None else tuple(v for row in self.input_lower for v in row)
+            hi = None if self.input_upper is None else tuple(v for row in self.input_upper for v in row)
             all_free = all(v == -math.inf for v in (lo or [-math.inf])) and all(
                 v == math.inf for v in (hi or [math.inf])
             )

@@ -9,11 +9,12 @@ from __future__ import annotations
 import hashlib
 import json
 import re
+import sys
 from dataclasses import dataclass
 from importlib import resources
-try:
+if sys.version_info >= (3, 11):
     from importlib.resources.abc import Traversable
-except ImportError:  # Python 3.10
+else:  # Python 3.10
     from importlib.abc import Traversable
 from pathlib import Path
 from typing import Any
