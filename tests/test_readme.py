@@ -14,6 +14,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 from click.testing import CliRunner
 
@@ -71,10 +72,12 @@ def test_client_snippet_runs_against_the_built_server(readme_dir: Path) -> None:
     snippet = _block_with("python", "SolverServer(")
     run = subprocess.run([sys.executable, "-c", snippet], cwd=readme_dir, capture_output=True, text=True, timeout=120)
     assert run.returncode == 0, run.stderr
-    words = run.stdout.split()
-    # Both robots already where the reference wants them: converged, inputs ~0.
-    assert words[0] == "Converged", run.stdout
-    assert int(words[1]) >= 0 and words[-1] == "ms"
+    status, rest = run.stdout.split(" ", 1)
+    assert status == "Converged", run.stdout
+    # On the reference with consistent reference inputs, the optimum is u = uref (zero cost), a closed form.
+    first_input = np.array(rest[rest.index("[") + 1 : rest.index("]")].split(), dtype=float)
+    np.testing.assert_allclose(first_input, [0.2, 0.0, 0.2, 0.0], atol=1e-3)
+    assert rest.rstrip().endswith(" ms")
 
 
 def test_server_line_and_latency_command_run_as_written(readme_dir: Path) -> None:
