@@ -13,11 +13,11 @@ from pathlib import Path
 
 import pytest
 
+from atrgen import render as render_mod
 from atrgen.build import build_crate, server_binary_path
 from atrgen.client import SolverServer
 from atrgen.errors import SolverError
 from atrgen.formation import FormationConfig, formation_problem
-from atrgen import render as render_mod
 from atrgen.render import read_manifest, render_crate
 from atrgen.settings import BuildSettings
 

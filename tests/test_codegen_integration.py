@@ -386,7 +386,7 @@ def test_two_solvers_link_into_one_binary(rosen_crate: Path, alm_crate: Path, tm
         ra = one_shot(port, {"Run": {"parameter": [1.0, 100.0], "initial_guess": [0.5, 0.25]}})
     with running(alm_crate / "bin" / "itest_alm-server") as port:
         rb = one_shot(port, {"Run": {"parameter": [1.5, 1.0, -0.5]}})
-    for line, reply in zip(lines[:2], (ra, rb)):
+    for line, reply in zip(lines[:2], (ra, rb), strict=True):
         got = [float(v) for v in line.split()[1:]]
         np.testing.assert_allclose(got, [reply["cost"], *reply["solution"]], rtol=1e-12, atol=1e-15)
     syms = subprocess.run(["nm", exe], check=True, capture_output=True, text=True).stdout

@@ -15,10 +15,10 @@ from collections.abc import Callable
 from pathlib import Path
 
 import pytest
+from test_codegen_integration import scratch_binary
 
 from atrgen import constraints as C
 from atrgen.errors import ConfigError
-from test_codegen_integration import scratch_binary
 
 pytestmark = pytest.mark.cargo
 

@@ -15,10 +15,10 @@ from pathlib import Path
 from typing import Any
 
 import pytest
+from test_codegen_integration import scratch_binary
 
 from atrgen.errors import ConfigError
 from atrgen.settings import SolverSettings
-from test_codegen_integration import scratch_binary
 
 pytestmark = pytest.mark.cargo
 
@@ -110,7 +110,7 @@ def test_python_and_rust_accept_the_same_settings(tmp_path: Path, repo_root: Pat
     # Python is stricter in one documented place only: a max_duration under 1 ns (Rust rounds it to
     # 0 or 1 ns, depending on how close it is to 0.5 ns), which Python rejects outright.
     sub_ns = [0.0 < c["max_duration"] < 1e-9 for c in cases]
-    disagree = [(c, v) for c, v, s in zip(cases, verdicts, sub_ns)
+    disagree = [(c, v) for c, v, s in zip(cases, verdicts, sub_ns, strict=True)
                 if _python_accepts(c) != (v == "ok") and not (s and not _python_accepts(c))]
     assert not disagree, "\n".join(f"python {'accepts' if _python_accepts(c) else 'rejects'}, rust {v}: {c}"
                                    for c, v in disagree[:10])

@@ -28,7 +28,6 @@ from atrgen.ocp import OptimalControlProblem
 from atrgen.problem import Problem
 from atrgen.settings import BuildSettings, SolverSettings
 
-
 _X = ca.SX.sym("x", 2)
 _M = ca.MX.sym("m", 2)
 
@@ -372,7 +371,7 @@ def test_formation_dimensions_and_layout() -> None:
     np.testing.assert_array_equal(p[6:12], xref[0])
     np.testing.assert_array_equal(p[72:76], uref[0])
     back = unpack_parameters(p, 10)
-    for a, b in zip(back, (x0, xref, uref)):
+    for a, b in zip(back, (x0, xref, uref), strict=True):
         np.testing.assert_array_equal(a, b)
 
 

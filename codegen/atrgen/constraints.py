@@ -177,7 +177,7 @@ class Rectangle(Constraint):
                 raise ConfigError(
                     f"Rectangle.xmax: got {len(xmax)} values, expected {len(xmin)} (the length of xmin)"
                 )
-            for i, (lo, hi) in enumerate(zip(xmin, xmax)):
+            for i, (lo, hi) in enumerate(zip(xmin, xmax, strict=True)):
                 if lo > hi:
                     raise ConfigError(f"Rectangle.xmin[{i}]: got {lo}, expected <= xmax[{i}] = {hi}")
         for i, lo in enumerate(xmin or ()):
@@ -407,8 +407,8 @@ def _first_dependent_row(rows: tuple[tuple[float, ...], ...]) -> int | None:
         row_norm = math.sqrt(_seq_sum(v * v for v in qi))
         for _pass in range(2):
             for qj in q[:i]:
-                r = _seq_sum(x * y for x, y in zip(qi, qj))
-                qi[:] = [x - r * y for x, y in zip(qi, qj)]
+                r = _seq_sum(x * y for x, y in zip(qi, qj, strict=True))
+                qi[:] = [x - r * y for x, y in zip(qi, qj, strict=True)]
         nu = math.sqrt(_seq_sum(v * v for v in qi))
         if nu <= 1e-10 * row_norm:
             return i
@@ -433,7 +433,7 @@ class CartesianProduct(Constraint):
                 f"CartesianProduct.sets: got {len(sets)} sets, expected {len(segs)} (one per segment)"
             )
         prev = 0
-        for k, (end, s) in enumerate(zip(segs, sets)):
+        for k, (end, s) in enumerate(zip(segs, sets, strict=True)):
             if not isinstance(end, int) or isinstance(end, bool) or end <= prev:
                 raise ConfigError(
                     f"CartesianProduct.segments[{k}]: got {end!r}, expected an integer > {prev} (strictly increasing)"
@@ -455,5 +455,5 @@ class CartesianProduct(Constraint):
         return all(s.is_bounded() for s in self.sets)
 
     def render_rust(self) -> str:
-        parts = "".join(f".add({end}, {s.render_rust()})?" for end, s in zip(self.segments, self.sets))
+        parts = "".join(f".add({end}, {s.render_rust()})?" for end, s in zip(self.segments, self.sets, strict=True))
         return f"Box::new({_RT}::CartesianProduct::new(){parts})"

@@ -13,7 +13,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
-from typing import Any, Union
+from typing import Any
 
 import casadi as ca
 import numpy as np
@@ -181,7 +181,7 @@ class OptimalControlProblem:
     horizon: int
     ts: float
     dynamics: Dynamics | None = None
-    discretisation: Union[str, Step] = "rk4"
+    discretisation: str | Step = "rk4"
     n_params: int = 0
     stage_cost: Callable[..., Any] | None = None
     terminal_cost: Callable[..., Any] | None = None
@@ -247,8 +247,8 @@ class OptimalControlProblem:
         lo = None if lower is None else self._stage_bounds("input lower bound", lower)
         hi = None if upper is None else self._stage_bounds("input upper bound", upper)
         if lo is not None and hi is not None:
-            for i, (a, b) in enumerate(zip(lo, hi)):
-                for j, (x, y) in enumerate(zip(a, b)):
+            for i, (a, b) in enumerate(zip(lo, hi, strict=True)):
+                for j, (x, y) in enumerate(zip(a, b, strict=True)):
                     if x > y:
                         raise ConfigError(f"input lower bound[{i}][{j}]: got {x}, expected <= upper bound {y}")
         return replace(self, input_lower=lo, input_upper=hi)

@@ -12,6 +12,7 @@ import re
 import sys
 from dataclasses import dataclass
 from importlib import resources
+
 if sys.version_info >= (3, 11):
     from importlib.resources.abc import Traversable
 else:  # Python 3.10
@@ -115,9 +116,9 @@ def runtime_copy(rel: str, data: bytes, name: str, build_metadata: str = "") -> 
         return runtime_manifest(text, name, build_metadata).encode("utf-8")
     note = f"copy of atrgen_runtime's {rel}"
     if rel.endswith(".rs"):
-        return f"{generated_banner('//')}: {note}\n{text}".encode("utf-8")
+        return f"{generated_banner('//')}: {note}\n{text}".encode()
     if rel.endswith(".md"):
-        return f"<!-- {generated_banner('').strip()}: {note} -->\n{text}".encode("utf-8")
+        return f"<!-- {generated_banner('').strip()}: {note} -->\n{text}".encode()
     raise CodegenError(f"runtime file {rel}: no comment syntax known for its generated-file banner")
 
 

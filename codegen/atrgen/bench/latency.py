@@ -8,7 +8,7 @@ so the persistent connection benefits from the server's warm start exactly as th
 from __future__ import annotations
 
 import time
-from typing import Callable
+from collections.abc import Callable
 
 import numpy as np
 from numpy.typing import NDArray

@@ -11,8 +11,9 @@ import math
 import re
 import socket
 import time
+from collections.abc import Mapping
 from types import TracebackType
-from typing import Any, Mapping
+from typing import Any
 
 from numpy.typing import ArrayLike
 
@@ -54,7 +55,7 @@ def _recv_before(sock: socket.socket, deadline: float) -> bytes:
     """One recv that gives up (socket.timeout) at `deadline` (time.monotonic()); leaves the timeout changed."""
     remaining = deadline - time.monotonic()
     if remaining <= 0:
-        raise socket.timeout("deadline passed")
+        raise TimeoutError("deadline passed")
     sock.settimeout(remaining)
     return sock.recv(1 << 16)
 
@@ -81,7 +82,7 @@ def _one_shot(host: str, port: int, data: bytes, timeout: float) -> Any:
                 size += len(chunk)
                 if size > MAX_REPLY_BYTES:
                     raise AtrgenError(f"reply from {host}:{port} exceeds {MAX_REPLY_BYTES} bytes")
-        except socket.timeout as exc:
+        except TimeoutError as exc:
             raise AtrgenError(f"no reply from the solver server at {host}:{port} within {timeout} s") from exc
         except OSError as exc:
             raise AtrgenError(f"connection to the solver server at {host}:{port} failed: {exc}") from exc
@@ -243,7 +244,7 @@ class SolverClient:
             try:
                 chunk = _recv_before(self._sock, deadline)
                 self._sock.settimeout(self.timeout)
-            except socket.timeout as exc:
+            except TimeoutError as exc:
                 raise self._fail(f"no reply within {self.timeout} s", exc) from exc
             except OSError as exc:
                 raise self._fail(f"receiving the reply failed: {exc}", exc) from exc

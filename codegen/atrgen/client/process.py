@@ -14,9 +14,10 @@ import queue
 import subprocess
 import threading
 import time
+from collections.abc import Sequence
 from pathlib import Path
 from types import TracebackType
-from typing import Any, Sequence
+from typing import Any
 
 from atrgen.client.connection import SolverClient, request_one_shot
 from atrgen.client.protocol import check_dimensions, parse_listening_line

@@ -5,8 +5,9 @@ from __future__ import annotations
 import contextlib
 import re
 import tempfile
+from collections.abc import Iterator
 from pathlib import Path
-from typing import TYPE_CHECKING, Iterator
+from typing import TYPE_CHECKING
 
 import click
 
@@ -15,8 +16,8 @@ from atrgen.errors import ConfigError
 from atrgen.problems import DEFAULT_PROBLEM, formation_spec, read_config
 
 if TYPE_CHECKING:  # imported where used: `atrgen --help` does not load CasADi
-    from atrgen.formation import FormationConfig
     from atrgen.client import SolverClient
+    from atrgen.formation import FormationConfig
     from atrgen.sim.controllers import Controller
     from atrgen.sim.runner import RunResult
 
