@@ -89,7 +89,7 @@ def test_problem_file_errors_exit_2_naming_the_problem(tmp_path: Path) -> None:
         "import_raise.py": ("x = 1\ny = {}['missing']\n", "KeyError: 'missing' (at import_raise.py:2, in <module>"),
         "ocp_raise.py": (GOOD_FILE.replace("x[0] ** 2 + u[0] ** 2", "1 / 0"),
                          "lowering the optimal-control problem failed in a user function (dynamics, cost or "
-                         "constraint): ZeroDivisionError"),
+                         "constraint): ZeroDivisionError: division by zero (at ocp_raise.py:10, in <lambda>: "),
         "settings_raise.py": (GOOD_FILE.replace("return SolverSettings(lbfgs_memory=3)", "raise ValueError('nope')"),
                               "solver_settings() in"),
     }

@@ -62,8 +62,10 @@ def as_problem(obj: Any, where: str = "problem") -> Problem:
         except AtrgenError:
             raise
         except Exception as err:  # the dynamics and costs are user callbacks; they may raise anything
+            from atrgen.problems import describe_user_error
+
             raise ConfigError(f"{where}: lowering the optimal-control problem failed in a user function "
-                              f"(dynamics, cost or constraint): {type(err).__name__}: {err}") from None
+                              f"(dynamics, cost or constraint): {describe_user_error(err)}") from None
     if isinstance(obj, Problem):
         return obj
     raise ConfigError(f"{where}: got {type(obj).__name__}, expected an atrgen Problem or OptimalControlProblem")

@@ -31,6 +31,7 @@ __all__ = [
     "ProblemSource",
     "ProblemSpec",
     "builtin_problems",
+    "describe_user_error",
     "formation_spec",
     "problem_source",
     "read_config",
@@ -201,15 +202,34 @@ class ProblemFile:
             raise ConfigError(f"PROBLEM: solver_settings() in {str(path)!r} failed: {self._where(err)}") from None
 
     def _where(self, err: BaseException) -> str:
-        """`TypeError: ... (at rosen.py:12, in problem)`: the user's own line that raised, when in the trace."""
-        text = f"{type(err).__name__}: {err}"
-        if isinstance(err, SyntaxError) and err.lineno is not None:
-            return f"{text} (at {self.path.name}:{err.lineno})"
-        mine = [f for f in traceback.extract_tb(err.__traceback__) if Path(f.filename).resolve() == self.path.resolve()]
-        if not mine:
-            return text
-        frame = mine[-1]
-        return f"{text} (at {self.path.name}:{frame.lineno}, in {frame.name}: {(frame.line or '').strip()})"
+        return describe_user_error(err, self.path)
+
+
+#: atrgen's own source directory: frames in it are not the user's.
+_PACKAGE_DIR = Path(__file__).resolve().parent
+
+
+def describe_user_error(err: BaseException, user_file: Path | None = None) -> str:
+    """`ValueError: ... (at rosen.py:12, in problem: <the line>)`: an exception from user code, with its place.
+
+    The place is the last frame of the traceback in `user_file`, or (without one) the last frame outside
+    atrgen and installed packages, i.e. the user's own line that raised.
+    """
+    text = f"{type(err).__name__}: {err}"
+    if isinstance(err, SyntaxError) and err.lineno is not None and err.filename:
+        return f"{text} (at {Path(err.filename).name}:{err.lineno})"
+
+    def is_users(filename: str) -> bool:
+        path = Path(filename).resolve()
+        if user_file is not None:
+            return path == user_file.resolve()
+        return _PACKAGE_DIR not in path.parents and "site-packages" not in path.parts and path.is_file()
+
+    mine = [frame for frame in traceback.extract_tb(err.__traceback__) if is_users(frame.filename)]
+    if not mine:
+        return text
+    frame = mine[-1]
+    return f"{text} (at {Path(frame.filename).name}:{frame.lineno}, in {frame.name}: {(frame.line or '').strip()})"
 
 
 def problem_source(problem: str | None) -> BuiltinProblem | ProblemFile:
