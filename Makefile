@@ -11,11 +11,11 @@ export CARGO_TARGET_DIR ?= $(CURDIR)/target
 
 setup: $(VENV)/.installed
 
+# setuptools notes at length that an editable install with a package-dir mapping finds modules through a
+# path finder; that is intended here, so that one warning is silenced (any other still shows).
 $(VENV)/.installed: pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
-	# setuptools notes at length that an editable install with a package-dir mapping finds modules through a
-	# path finder; that is intended here, so the one warning is silenced (any other still shows).
 	PYTHONWARNINGS="ignore:Editable installation" $(PY) -m pip install --quiet -e '.[test]'
 	touch $@
 
