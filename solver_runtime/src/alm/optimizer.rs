@@ -3,7 +3,7 @@
 use super::augmented::{AlmCache, AugmentedCost};
 use crate::constraints::Constraint;
 use crate::panoc::cache::PanocCache;
-use crate::panoc::engine::{minimise, InnerStatus};
+use crate::panoc::engine::{minimise, InnerStatus, PanocIterate};
 use crate::{Dimensions, ExitStatus, ProblemFunctions, Settings, SolverError, SolverStatus};
 use std::time::Instant;
 
@@ -130,6 +130,20 @@ impl<P: ProblemFunctions> Optimizer<P> {
         y0: Option<&[f64]>,
         c0: Option<f64>,
     ) -> Result<SolverStatus, SolverError> {
+        self.solve_observed(p, u, y0, c0, |_| {})
+    }
+
+    /// [`solve`](Self::solve), showing every PANOC iterate to `observer` (for tests that check
+    /// the iteration itself, e.g. the decrease of the forward-backward envelope). `solve` is
+    /// this with a no-op observer, which the compiler removes.
+    pub fn solve_observed<F: FnMut(&PanocIterate<'_>)>(
+        &mut self,
+        p: &[f64],
+        u: &mut [f64],
+        y0: Option<&[f64]>,
+        c0: Option<f64>,
+        mut observer: F,
+    ) -> Result<SolverStatus, SolverError> {
         let start = Instant::now();
         let dims = self.dims;
         check_len("parameter", dims.n_p, p.len())?;
@@ -229,6 +243,13 @@ impl<P: ProblemFunctions> Optimizer<P> {
                 s.max_inner_iterations,
                 deadline,
                 resume,
+                &mut |it: &PanocIterate<'_>| {
+                    observer(&PanocIterate {
+                        outer_iteration: outer,
+                        penalty: c,
+                        ..*it
+                    })
+                },
             )?;
             converged_at = inner.last_evaluated.then_some(c);
             // Constraint values at the inner solution; w1 becomes y + c(F1 − Π_C(F1 + y/c)).

@@ -48,6 +48,32 @@ pub(crate) struct InnerOutcome {
     pub(crate) last_evaluated: bool,
 }
 
+/// One PANOC iterate, as [`crate::Optimizer::solve_observed`] shows it to its observer: u_k,
+/// the forward-backward point ū_k and the step γ_k = 0.95/L_k after the backtracking on L,
+/// with the two halves of the stopping criterion the iteration computed there. It lets tests
+/// check the iteration against the paper's formulas (the FBE's decrease, AKKT) from outside.
+#[derive(Clone, Copy, Debug)]
+pub struct PanocIterate<'a> {
+    /// Index of the outer (penalty / ALM) iteration, from 0.
+    pub outer_iteration: usize,
+    /// Penalty parameter c of ψ in this outer iteration.
+    pub penalty: f64,
+    /// Index of the PANOC iteration within this inner solve, from 0.
+    pub iteration: usize,
+    /// The iterate u_k.
+    pub u: &'a [f64],
+    /// ū_k = Π_U(u_k − γ_k ∇ψ(u_k)).
+    pub u_bar: &'a [f64],
+    /// The step γ_k.
+    pub gamma: f64,
+    /// The Lipschitz estimate L_k.
+    pub lipschitz: f64,
+    /// ‖R_k‖∞, R_k = (u_k − ū_k)/γ_k.
+    pub fpr_norm: f64,
+    /// ‖R_k − ∇ψ(u_k) + ∇ψ(ū_k)‖∞.
+    pub akkt: f64,
+}
+
 /// Evaluates ψ and ∇ψ, turning NaN or infinity into an error.
 fn eval_checked<O: Oracle>(
     oracle: &mut O,
@@ -123,7 +149,11 @@ fn estimate_lipschitz<O: Oracle>(
 /// on from where it stopped: `cache.psi` and `cache.grad` already hold ψ and ∇ψ at `cache.u`,
 /// and its L, γ and L-BFGS pairs (all valid for this ψ) are kept, as if one run had simply
 /// been given the tighter tolerance.
-pub(crate) fn minimise<O: Oracle>(
+///
+/// `observe` sees every iterate once its step is fixed (a no-op closure in `solve`, compiled
+/// away). Its `outer_iteration` and `penalty` are 0 and NaN here: the outer loop fills them in.
+#[allow(clippy::too_many_arguments)] // the observer is the eighth; grouping them buys nothing
+pub(crate) fn minimise<O: Oracle, F: FnMut(&PanocIterate<'_>)>(
     cache: &mut PanocCache,
     oracle: &mut O,
     u_set: &dyn Constraint,
@@ -131,6 +161,7 @@ pub(crate) fn minimise<O: Oracle>(
     max_iterations: usize,
     deadline: Option<Instant>,
     resume: bool,
+    observe: &mut F,
 ) -> Result<InnerOutcome, SolverError> {
     let c = cache;
     let mut psi = if resume {
@@ -185,6 +216,17 @@ pub(crate) fn minimise<O: Oracle>(
             akkt = akkt.max((ri - gi + gbi).abs());
         }
         let criterion = fpr_inf.max(akkt);
+        observe(&PanocIterate {
+            outer_iteration: 0,
+            penalty: f64::NAN,
+            iteration: k,
+            u: &c.u,
+            u_bar: &c.u_bar,
+            gamma,
+            lipschitz: lip,
+            fpr_norm: fpr_inf,
+            akkt,
+        });
         if criterion < best.0 {
             best = (criterion, fpr_inf, f_bar);
             c.best_u.copy_from_slice(&c.u_bar);
