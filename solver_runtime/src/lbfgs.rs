@@ -247,4 +247,25 @@ mod tests {
         assert!(!lb.update(&[0.0, 1.0], &[0.0, 0.0], &[0.0, -1.0], &[0.0, 0.0], 1.0));
         assert!(!lb.is_empty());
     }
+
+    /// Each condition of the update's guard rejects a pair on its own: ⟨s, y⟩ at the floor
+    /// MIN_SY, ⟨s, y⟩ = 0 (the cautious test cannot reject it when ‖R‖ = 0), and a positive
+    /// but too small ⟨s, y⟩/‖s‖² (the cautious test alone).
+    #[test]
+    fn every_condition_of_the_guard_rejects_on_its_own() {
+        let mut lb = Lbfgs::new(2, 3);
+        let zero = [0.0, 0.0];
+        // ⟨s, y⟩ = MIN_SY exactly (s = e0, y = MIN_SY e0): not above the floor.
+        assert!(!lb.update(&[1.0, 0.0], &zero, &[MIN_SY, 0.0], &zero, 0.0));
+        // s ⟂ y: no curvature along s, whatever ‖s‖ and ‖y‖.
+        assert!(!lb.update(&[1.0, 0.0], &zero, &[0.0, 1.0], &zero, 0.0));
+        // ⟨s, y⟩/‖s‖² = 1e-9 < ε ‖R‖ = 1e-8: rejected by the cautious test only.
+        assert!(!lb.update(&[1.0, 0.0], &zero, &[1e-9, 0.0], &zero, 1.0));
+        assert!(lb.is_empty());
+        // The same pair with ‖R‖ small enough passes.
+        assert!(lb.update(&[1.0, 0.0], &zero, &[1e-9, 0.0], &zero, 0.01));
+        // Non-finite curvature is never stored.
+        assert!(!lb.update(&[1.0, 0.0], &zero, &[f64::INFINITY, 0.0], &zero, 0.0));
+        assert!(!lb.update(&[1e300, 0.0], &zero, &[1e300, 1e300], &zero, 0.0));
+    }
 }
