@@ -313,3 +313,27 @@ def test_bench_json_has_every_solver(
     assert data["server_memory_bytes"]["VmRSS"] > 0
     assert (tmp_path / "out" / "bench_times.png").stat().st_size > 0
     assert "skipped: opengen not installed" in (tmp_path / "out" / "bench.md").read_text()
+
+
+def test_accuracy_count_is_exactly_cost_gap_at_most_the_tolerance_and_band_held_to_its_tolerance() -> None:
+    """Each solve below sits on one side of one of the two limits; the count must take exactly the passing ones."""
+    ref = np.ones(8)
+    length, delta, dist_tol = 0.5, 0.005, 1e-4
+    held, over = length + delta + 0.9e-4, length + delta + 1.1e-4  # violation 0.09 mm / 0.11 mm
+    cases = [  # (cost, distance, passes)
+        (1.0 + 0.9e-3, held, True),  # 0.09 % above IPOPT, band within 0.1 mm
+        (1.0 + 1.1e-3, held, False),  # 0.11 % above IPOPT
+        (0.95, held, True),  # cheaper by 5 %, band within 0.1 mm
+        (0.95, over, False),  # cheaper, but 0.11 mm outside the band: not counted
+        (1.0, over, False),  # IPOPT's cost, 0.11 mm outside the band
+        (1.0, length - delta - 0.9e-4, True),  # the inner edge of the band, 0.09 mm inside the limit
+        (1.0, length - delta - 1.1e-4, False),
+        (1.0 + 0.9e-3, length, True),
+    ]
+    cost = np.array([c for c, _, _ in cases])
+    dist = np.array([[length, d] for _, d, _ in cases])  # the worst of the horizon's stages counts
+    a = stats.accuracy_summary(cost, ref, dist, length, delta, cost_tolerance=1e-3, distance_tolerance=dist_tol)
+    assert a["solves_within_tolerance"] == sum(p for _, _, p in cases) == 4
+    for i, (c, d, passes) in enumerate(cases):
+        one = stats.accuracy_summary(cost[i : i + 1], ref[:1], dist[i : i + 1], length, delta, 1e-3, dist_tol)
+        assert one["solves_within_tolerance"] == int(passes), (i, c, d)

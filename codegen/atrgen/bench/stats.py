@@ -92,13 +92,14 @@ def accuracy_summary(
 ) -> dict[str, float]:
     """Cost gap to the reference and distance-band violation over a run, and how many solves pass both.
 
-    A solve passes when |relative cost gap| <= cost_tolerance or it is cheaper than the reference while
-    holding the band, and its violation <= distance_tolerance.
+    `solves_within_tolerance` counts exactly the solves whose relative cost gap is <= cost_tolerance (at
+    most that much above the reference's cost; any amount cheaper also passes) and whose band violation
+    is <= distance_tolerance (metres outside l ± delta). A solve cheaper than the reference because it
+    leaves the band by more than distance_tolerance does not pass.
     """
     gap = relative_cost_gap(cost, reference_cost)
     viol = distance_violation(distances, length, delta)
-    held = viol <= distance_tolerance
-    ok = held & ((np.abs(gap) <= cost_tolerance) | (gap < 0))
+    ok = (gap <= cost_tolerance) & (viol <= distance_tolerance)
     return {
         "max_abs_rel_cost_gap": float(np.max(np.abs(gap))),
         "median_rel_cost_gap": float(np.median(gap)),
