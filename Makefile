@@ -7,7 +7,7 @@ ATRGEN    := $(VENV)/bin/atrgen
 # serde & co. are compiled once per machine, not once per crate.
 export CARGO_TARGET_DIR ?= $(CURDIR)/target
 
-.PHONY: setup test test-rust test-python demo bench clean
+.PHONY: setup test test-rust test-python demo bench clean mutants
 
 setup: $(VENV)/.installed
 
@@ -31,10 +31,24 @@ demo: setup
 	$(ATRGEN) build
 	$(ATRGEN) sim --case 2 --out out/demo
 
-# Optimization Engine (opengen) is a benchmark-only dependency.
+# The bench extra (opengen) is also in the test extra: tests/test_server.py uses OpEn's TCP client.
 bench: setup
 	$(PY) -m pip install --quiet -e '.[test,bench]'
 	$(ATRGEN) bench --out out/bench
+
+# Mutation testing of the optimizer (docs/TESTING.md): not part of `make test`, it takes
+# about an hour on two cores. cargo-mutants copies the crate and builds each copy in its own
+# target directory, so the shared CARGO_TARGET_DIR is unset for it (mutated builds must not
+# land there). Doctests are left out (`--tests`): they only restate the README example; so is
+# debug info (CARGO_PROFILE_DEV_DEBUG=0), which only slows down linking the test binaries.
+MUTANTS_VERSION := 27.1.0
+MUTANTS_JOBS    ?= 2
+mutants:
+	command -v cargo-mutants >/dev/null || cargo install cargo-mutants --locked --version $(MUTANTS_VERSION)
+	mkdir -p out
+	cd solver_runtime && env -u CARGO_TARGET_DIR CARGO_PROFILE_DEV_DEBUG=0 cargo mutants --jobs $(MUTANTS_JOBS) \
+		-f 'src/panoc/*' -f 'src/alm/*' -f src/lbfgs.rs -f 'src/constraints/*' \
+		--output ../out $(MUTANTS_ARGS) -- --tests
 
 clean:
 	rm -rf $(VENV) target generated/*/ out

@@ -568,8 +568,8 @@ def test_atrgen_serve_runs_the_built_server_in_the_foreground(crate: Path) -> No
 def test_optimization_engine_python_client_works_unchanged(
     crate: Path, server: SolverServer, dims: dict, params: np.ndarray, cold: tuple
 ) -> None:
-    """opengen's own TCP client (one-shot form) against an atrgen server."""
-    tcp = pytest.importorskip("opengen.tcp.optimizer_tcp_manager")
+    """opengen's own TCP client (one-shot form) against an atrgen server (opengen is a test dependency)."""
+    from opengen.tcp import optimizer_tcp_manager as tcp
     manager = tcp.OptimizerTcpManager(ip="127.0.0.1", port=server.port)
     assert manager.ping() == {"Pong": 1}
     response = manager.call(params[0].tolist())
