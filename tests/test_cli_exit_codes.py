@@ -106,7 +106,9 @@ class StandStillServer:
         self.listener.close()
 
 
-def test_a_simulation_that_does_not_reach_its_goal_exits_1(tmp_path: Path) -> None:
+def test_a_simulation_that_does_not_reach_its_goal_exits_1(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    # The plots are not under test here, and drawing them would take most of the time.
+    monkeypatch.setattr("atrgen.sim.plots.write_plots", lambda results, target: [])
     # A 60-step straight-line reference (two robots 0.5 m apart, driving at 0.1 m/s).
     rows = ["X1,Y1,phi1,v1,omega1,X2,Y2,phi2,v2,omega2"]
     for k in range(60):
