@@ -262,8 +262,10 @@ mod tests {
         // ⟨s, y⟩/‖s‖² = 1e-9 < ε ‖R‖ = 1e-8: rejected by the cautious test only.
         assert!(!lb.update(&[1.0, 0.0], &zero, &[1e-9, 0.0], &zero, 1.0));
         assert!(lb.is_empty());
-        // The same pair with ‖R‖ small enough passes.
+        // The same pair with ‖R‖ small enough passes, and so does ⟨s, y⟩/‖s‖² = ε ‖R‖ exactly
+        // (the cautious test asks for ≥).
         assert!(lb.update(&[1.0, 0.0], &zero, &[1e-9, 0.0], &zero, 0.01));
+        assert!(lb.update(&[1.0, 0.0], &zero, &[CBFGS_EPSILON, 0.0], &zero, 1.0));
         // Non-finite curvature is never stored.
         assert!(!lb.update(&[1.0, 0.0], &zero, &[f64::INFINITY, 0.0], &zero, 0.0));
         assert!(!lb.update(&[1e300, 0.0], &zero, &[1e300, 1e300], &zero, 0.0));
