@@ -270,4 +270,21 @@ mod tests {
         assert!(!lb.update(&[1.0, 0.0], &zero, &[f64::INFINITY, 0.0], &zero, 0.0));
         assert!(!lb.update(&[1e300, 0.0], &zero, &[1e300, 1e300], &zero, 0.0));
     }
+
+    /// With no pairs stored, H is h0·I: the identity before any pair, and after a reset the
+    /// scaling ⟨s, y⟩/⟨y, y⟩ of the last pair stored (the engine only applies a non-empty memory,
+    /// so this is the function's own contract).
+    #[test]
+    fn empty_memory_applies_the_initial_scaling() {
+        let mut lb = Lbfgs::new(2, 2);
+        let mut q = [3.0, -1.0];
+        lb.apply(&mut q);
+        assert_eq!(q, [3.0, -1.0]);
+        // s = (2, 0), y = (1, 0): h0 = 2.
+        assert!(lb.update(&[2.0, 0.0], &[0.0, 0.0], &[1.0, 0.0], &[0.0, 0.0], 1.0));
+        lb.reset();
+        let mut q = [3.0, -1.0];
+        lb.apply(&mut q);
+        assert_eq!(q, [6.0, -2.0]);
+    }
 }
