@@ -287,4 +287,76 @@ mod tests {
         lb.apply(&mut q);
         assert_eq!(q, [6.0, -2.0]);
     }
+
+    /// The two-loop recursion equals the dense BFGS recursion over the stored pairs, oldest first:
+    /// H ← (I − ρ s yᵀ) H (I − ρ y sᵀ) + ρ s sᵀ from H = h0·I, h0 of the newest pair. Memory 3
+    /// with 5 pairs, so the ring buffer has wrapped and the two oldest pairs must be gone.
+    #[test]
+    fn two_loop_recursion_equals_the_dense_bfgs_recursion() {
+        const N: usize = 4;
+        let a = [
+            [5.0, 1.0, 0.5, 0.0],
+            [1.0, 4.0, 0.3, 0.2],
+            [0.5, 0.3, 3.0, 0.1],
+            [0.0, 0.2, 0.1, 1.0],
+        ];
+        let mul = |v: &[f64]| -> Vec<f64> { (0..N).map(|i| dot(&a[i], v)).collect() };
+        let points = [
+            [0.0, 0.0, 0.0, 0.0],
+            [1.0, 0.2, 0.0, -0.3],
+            [0.4, 1.1, 0.5, 0.0],
+            [-0.2, 0.3, 1.4, 0.6],
+            [0.9, -0.5, 0.2, 1.3],
+            [0.1, 0.7, -0.8, 0.4],
+        ];
+        let mut lb = Lbfgs::new(N, 3);
+        let mut pairs = Vec::new();
+        for w in points.windows(2) {
+            let (r0, r1) = (mul(&w[0]), mul(&w[1]));
+            assert!(lb.update(&w[1], &w[0], &r1, &r0, 1.0));
+            let s: Vec<f64> = (0..N).map(|i| w[1][i] - w[0][i]).collect();
+            let y: Vec<f64> = (0..N).map(|i| r1[i] - r0[i]).collect();
+            pairs.push((s, y));
+        }
+        let kept = &pairs[pairs.len() - 3..];
+        let (s_new, y_new) = kept.last().unwrap();
+        let h0 = dot(s_new, y_new) / dot(y_new, y_new);
+        let mut h = [[0.0; N]; N];
+        for (i, row) in h.iter_mut().enumerate() {
+            row[i] = h0;
+        }
+        for (s, y) in kept {
+            let rho = 1.0 / dot(s, y);
+            // V = I − ρ y sᵀ; H ← Vᵀ H V + ρ s sᵀ.
+            let v = |i: usize, j: usize| f64::from(u8::from(i == j)) - rho * y[i] * s[j];
+            let mut next = [[0.0; N]; N];
+            for (i, row) in next.iter_mut().enumerate() {
+                for (j, x) in row.iter_mut().enumerate() {
+                    let mut acc = rho * s[i] * s[j];
+                    for (k, h_row) in h.iter().enumerate() {
+                        for (l, &h_kl) in h_row.iter().enumerate() {
+                            acc += v(k, i) * h_kl * v(l, j);
+                        }
+                    }
+                    *x = acc;
+                }
+            }
+            h = next;
+        }
+        for q0 in [
+            [1.0, 0.0, 0.0, 0.0],
+            [0.3, -1.2, 2.0, 0.5],
+            [-1.0, 1.0, 1.0, -2.0],
+        ] {
+            let mut q = q0.to_vec();
+            lb.apply(&mut q);
+            for (qi, h_row) in q.iter().zip(&h) {
+                let expected = dot(h_row, &q0);
+                assert!(
+                    (qi - expected).abs() < 1e-12 * (1.0 + expected.abs()),
+                    "{q:?}"
+                );
+            }
+        }
+    }
 }
