@@ -87,7 +87,7 @@ def test_noise_is_seeded():
     assert not np.array_equal(a.estimates, c.estimates)
     # Feed-forward ignores the estimate, so the true paths agree; only the estimate carries noise.
     np.testing.assert_array_equal(a.states, c.states)
-    assert 0 < a.metrics()["max_estimate_error_m"][0] < 0.02
+    assert 0 < a.metrics()["max_estimate_error_m"][0] < 2.5e-3  # measured 8.4e-4 m (seed 5)
 
 
 def test_ipopt_keeps_the_distance_on_a_short_s_curve(ipopt):
@@ -95,7 +95,7 @@ def test_ipopt_keeps_the_distance_on_a_short_s_curve(ipopt):
     results = simulate_runs(traj, ipopt, runs=2, seed=0)
     agg = aggregate(results)
     assert agg["runs"] == 2 and agg["reached_goal"]
-    assert agg["max_distance_error_m"] < 0.005
+    assert agg["max_distance_error_m"] < 2.5e-3  # measured 8.5e-4 m (seeds 0, 1)
     assert [r.seed for r in results] == [0, 1]
     assert agg["steps"] == sum(r.steps for r in results)
     assert set(METRIC_KEYS) <= set(agg)
@@ -149,7 +149,8 @@ def test_cli_sim_with_ipopt_on_a_trajectory_file(tmp_path):
     doc = json.loads((out / "metrics.json").read_text())
     assert METRIC_KEYS <= set(doc) and doc["seed"] == 3 and doc["controller"] == "ipopt" and doc["noise"] is False
     assert len(doc["per_run"]) == 1 and METRIC_KEYS <= set(doc["per_run"][0])
-    assert doc["max_distance_error_m"] < 0.001 and doc["not_converged"] == 0
+    # Measured 5.4e-13 m: without noise both robots get the same inputs up to IPOPT's rounding.
+    assert doc["max_distance_error_m"] < 1e-9 and doc["not_converged"] == 0
     for png in (
         "paths.png",
         "error_trajectory.png",

@@ -45,25 +45,32 @@ def check_thesis_goal(result, distance_limit: float) -> None:
     assert m["exit_status"] == {"Converged": m["steps"]}
 
 
+# Bounds are the figures measured with seed 0 (2026-12-15) times about 3, so a several-fold regression fails.
+
+
 def test_case_1_with_noise_keeps_the_object(case1_tcp):
-    check_thesis_goal(case1_tcp, 0.005)
+    check_thesis_goal(case1_tcp, 2e-4)  # measured 6.7e-5 m (the thesis's PANOC: 1.4e-3 m)
 
 
 def test_case_2_with_noise_keeps_the_object(tcp):
-    check_thesis_goal(simulate(thesis_case(2), tcp, seed=0, noise=True), 0.005)
+    check_thesis_goal(simulate(thesis_case(2), tcp, seed=0, noise=True), 4.5e-3)  # measured 1.5e-3 m
 
 
 @pytest.mark.parametrize("case", [1, 2])
-def test_without_noise_the_distance_error_is_below_a_millimetre(tcp, case):
-    check_thesis_goal(simulate(thesis_case(case), tcp, seed=0, noise=False), 0.001)
+def test_without_noise_the_distance_error_is_at_rounding_level(tcp, case):
+    # Measured 1.1e-16 m (case 1) and 3.8e-15 m (case 2): both robots get the same inputs; 1e-9 is far
+    # above rounding and far below any real error.
+    check_thesis_goal(simulate(thesis_case(case), tcp, seed=0, noise=False), 1e-9)
 
 
 def test_ipopt_baseline_runs_case_1_into_the_same_table(case1_tcp):
     ipopt = simulate(thesis_case(1), IpoptController(), seed=0, noise=True)
     m = ipopt.metrics()
     assert m["reached_goal"] and max(m["final_goal_error_m"]) <= 0.01
-    # Same noise (same seed) and the same cost: both controllers keep the robots on their paths.
-    assert max(m["max_path_error_m"]) < 0.02 and max(case1_tcp.metrics()["max_path_error_m"]) < 0.02
+    # Same noise (same seed) and the same cost: both controllers keep the robots on their paths
+    # (measured 7.06e-4 m for IPOPT, 7.13e-4 m for atrgen; the thesis's PANOC 1.0e-3 m).
+    assert max(m["max_path_error_m"]) < 2e-3 and max(case1_tcp.metrics()["max_path_error_m"]) < 2e-3
+    assert m["max_distance_error_m"] < 2e-4  # measured 6.6e-5 m
     table = format_table([("atrgen tcp", aggregate([case1_tcp])), ("atrgen ipopt", aggregate([ipopt]))], 1)
     header = table.splitlines()[0]
     for column in ("atrgen tcp", "atrgen ipopt", "thesis C (PANOC) c1", "thesis B (IPOPT) c1"):
@@ -82,5 +89,5 @@ def test_cli_sim_over_a_running_server(server, tmp_path):
     doc = json.loads((out / "metrics.json").read_text())
     assert doc["runs"] == 2 and [r["seed"] for r in doc["per_run"]] == [0, 1]
     assert doc["max_distance_error_m"] == max(r["max_distance_error_m"] for r in doc["per_run"])
-    assert doc["not_converged"] == 0 and doc["max_distance_error_m"] < 0.005
+    assert doc["not_converged"] == 0 and doc["max_distance_error_m"] < 3e-4  # measured 8.7e-5 m (seeds 0, 1)
     assert (out / "paths.png").is_file() and (out / "solve_time_hist.png").is_file()
