@@ -19,8 +19,8 @@
 
 use atrgen_runtime::constraints::{NoConstraints, Rectangle};
 use atrgen_runtime::{
-    Constraint, Dimensions, ExitStatus, Optimizer, PanocIterate, ProblemFunctions, Settings,
-    SolverError, SolverStatus,
+    AlmSets, Constraint, Dimensions, ExitStatus, Optimizer, PanocIterate, ProblemFunctions,
+    Settings, SolverError, SolverStatus,
 };
 
 /// A smooth cost on ℝⁿ: writes ∇f into the slice and returns f.
@@ -658,4 +658,236 @@ fn grids_of_starts_on_rosenbrock_and_a_rotated_pseudo_huber() {
             }
         }
     }
+}
+
+/// One observed iterate with its outer-loop fields.
+#[derive(Clone, Debug)]
+struct OuterIterate {
+    outer: usize,
+    c: f64,
+    k: usize,
+    u: Vec<f64>,
+    u_bar: Vec<f64>,
+    gamma: f64,
+    fpr: f64,
+    akkt: f64,
+}
+
+fn observe_outer<P: ProblemFunctions>(
+    opt: &mut Optimizer<P>,
+    u: &mut [f64],
+) -> (SolverStatus, Vec<OuterIterate>) {
+    let mut seen = Vec::new();
+    let status = opt
+        .solve_observed(&[], u, None, None, |it: &PanocIterate<'_>| {
+            seen.push(OuterIterate {
+                outer: it.outer_iteration,
+                c: it.penalty,
+                k: it.iteration,
+                u: it.u.to_vec(),
+                u_bar: it.u_bar.to_vec(),
+                gamma: it.gamma,
+                fpr: it.fpr_norm,
+                akkt: it.akkt,
+            })
+        })
+        .unwrap();
+    (status, seen)
+}
+
+/// The outer loop's fields of the observed iterates: outer indices 0, 1, … each starting at
+/// k = 0, the penalty as the status reports it at the end.
+fn check_outer_fields(status: &SolverStatus, seen: &[OuterIterate], initial_penalty: f64) {
+    assert_eq!(seen[0].outer, 0);
+    assert_eq!(seen[0].c, initial_penalty);
+    for w in seen.windows(2) {
+        if w[1].outer == w[0].outer {
+            assert_eq!(w[1].k, w[0].k + 1);
+            assert_eq!(w[1].c, w[0].c);
+        } else {
+            assert_eq!((w[1].outer, w[1].k), (w[0].outer + 1, 0));
+            assert!(w[1].c >= w[0].c);
+        }
+    }
+    let last = seen.last().unwrap();
+    assert_eq!(last.outer + 1, status.num_outer_iterations);
+    assert_eq!(last.c, status.penalty);
+}
+
+/// Penalty method on min ‖u‖² s.t. a·u = b (F2): ψ_c = ‖u‖² + (c/2)(a·u − b)². Every ū is
+/// checked against ψ_c with the reported c; a large initial c holds ‖F2‖ within tolerance from
+/// the start, so c never grows and each inner solve resumes the previous one (same ψ): its first
+/// iterate is the previous solution with the previous step γ.
+#[test]
+fn penalty_outer_loop_reports_its_iterates_and_resumes_when_psi_is_unchanged() {
+    const A: [f64; 3] = [1.0, 2.0, -1.0];
+    const B: f64 = 3.0;
+    struct Penalised;
+    impl ProblemFunctions for Penalised {
+        fn dimensions(&self) -> Dimensions {
+            Dimensions {
+                n_u: 3,
+                n_p: 0,
+                n_f1: 0,
+                n_f2: 1,
+            }
+        }
+        fn constraints(
+            &mut self,
+            u: &[f64],
+            _: &[f64],
+            _: &mut [f64],
+            f2: &mut [f64],
+        ) -> Result<(), SolverError> {
+            f2[0] = A.iter().zip(u).map(|(a, x)| a * x).sum::<f64>() - B;
+            Ok(())
+        }
+        fn cost_gradient(
+            &mut self,
+            u: &[f64],
+            _: &[f64],
+            _: &[f64],
+            w2: &[f64],
+            g: &mut [f64],
+        ) -> Result<f64, SolverError> {
+            for ((gi, &ui), &ai) in g.iter_mut().zip(u).zip(&A) {
+                *gi = 2.0 * ui + ai * w2[0];
+            }
+            Ok(u.iter().map(|x| x * x).sum())
+        }
+    }
+    let grad_psi = |u: &[f64], c: f64| -> Vec<f64> {
+        let f2 = A.iter().zip(u).map(|(a, x)| a * x).sum::<f64>() - B;
+        (0..3).map(|i| 2.0 * u[i] + c * A[i] * f2).collect()
+    };
+    let s = Settings {
+        initial_penalty: 1e6,
+        initial_tolerance: 1e-2,
+        tolerance: 1e-8,
+        max_outer_iterations: 20,
+        ..Settings::default()
+    };
+    let mut opt = Optimizer::new(Penalised, Box::new(NoConstraints::new()), None, s).unwrap();
+    let mut u = [0.0; 3];
+    let (status, seen) = observe_outer(&mut opt, &mut u);
+    assert_eq!(status.exit_status, ExitStatus::Converged);
+    check_outer_fields(&status, &seen, 1e6);
+    for it in &seen {
+        let g = grad_psi(&it.u, it.c);
+        for ((&bar, &ui), gi) in it.u_bar.iter().zip(&it.u).zip(g) {
+            let expected = ui - it.gamma * gi;
+            assert!((bar - expected).abs() <= 1e-12 * expected.abs().max(1.0));
+        }
+    }
+    let mut resumed = 0;
+    for w in seen.windows(2) {
+        if w[1].outer != w[0].outer && w[1].c == w[0].c {
+            assert_eq!(
+                w[1].u, w[0].u_bar,
+                "outer {}: resumes at the solution",
+                w[1].outer
+            );
+            assert_eq!(
+                w[1].gamma, w[0].gamma,
+                "outer {}: with the same step",
+                w[1].outer
+            );
+            resumed += 1;
+        }
+    }
+    // Tolerance 1e-2 → 1e-8 in factors of 0.1: seven inner solves, the last six resumed.
+    assert_eq!(status.num_outer_iterations, 7);
+    assert_eq!(resumed, 6);
+    // u* = b a/‖a‖² = (0.5, 1, −0.5), off by |F2|/‖a‖ ≈ b/(c‖a‖²) for the quadratic penalty.
+    assert!(max_abs_diff(&u, &[0.5, 1.0, -0.5]) < 1e-5, "{u:?}");
+}
+
+/// Augmented Lagrangian on min ½‖u − z‖² s.t. u0 + u1 ≤ 1 (F1 = u0 + u1 ∈ C = (−∞, 1]),
+/// z = (2, 2): u* = (0.5, 0.5), y* = 1.5. The test runs the multiplier update itself from the
+/// reported inner solutions, y⁺ = Π_Y(c (t − Π_C t)), t = F1(u) + y/c, and checks every ū against
+/// ψ(u) = f(u) + (c/2) dist²_C(F1(u) + y/c) with that y: ψ changes with y, so no inner solve may
+/// carry the previous one's ψ or gradient over.
+#[test]
+fn alm_outer_loop_iterates_follow_the_multiplier_update() {
+    const Z: [f64; 2] = [2.0, 2.0];
+    struct Projection;
+    impl ProblemFunctions for Projection {
+        fn dimensions(&self) -> Dimensions {
+            Dimensions {
+                n_u: 2,
+                n_p: 0,
+                n_f1: 1,
+                n_f2: 0,
+            }
+        }
+        fn constraints(
+            &mut self,
+            u: &[f64],
+            _: &[f64],
+            f1: &mut [f64],
+            _: &mut [f64],
+        ) -> Result<(), SolverError> {
+            f1[0] = u[0] + u[1];
+            Ok(())
+        }
+        fn cost_gradient(
+            &mut self,
+            u: &[f64],
+            _: &[f64],
+            w1: &[f64],
+            _: &[f64],
+            g: &mut [f64],
+        ) -> Result<f64, SolverError> {
+            g[0] = u[0] - Z[0] + w1[0];
+            g[1] = u[1] - Z[1] + w1[0];
+            Ok(0.5 * ((u[0] - Z[0]).powi(2) + (u[1] - Z[1]).powi(2)))
+        }
+    }
+    // w1 = c (t − Π_C t), t = F1(u) + y/c, C = (−∞, 1].
+    let weight = |u: &[f64], y: f64, c: f64| {
+        let t = u[0] + u[1] + y / c;
+        c * (t - t.min(1.0))
+    };
+    let sets = AlmSets {
+        c: Box::new(Rectangle::new(None, Some(vec![1.0])).unwrap()),
+        y: Box::new(Rectangle::new(Some(vec![-100.0]), Some(vec![100.0])).unwrap()),
+    };
+    let s = Settings {
+        initial_tolerance: 1e-3,
+        tolerance: 1e-8,
+        delta_tolerance: 1e-7,
+        max_outer_iterations: 30,
+        ..Settings::default()
+    };
+    let mut opt =
+        Optimizer::new(Projection, Box::new(NoConstraints::new()), Some(sets), s).unwrap();
+    let mut u = [0.0; 2];
+    let (status, seen) = observe_outer(&mut opt, &mut u);
+    assert_eq!(status.exit_status, ExitStatus::Converged, "{status:?}");
+    check_outer_fields(&status, &seen, 1.0);
+    let mut y = 0.0;
+    for (j, it) in seen.iter().enumerate() {
+        let w1 = weight(&it.u, y, it.c);
+        for (i, &zi) in Z.iter().enumerate() {
+            let expected = it.u[i] - it.gamma * (it.u[i] - zi + w1);
+            assert!(
+                (it.u_bar[i] - expected).abs() <= 1e-12 * expected.abs().max(1.0),
+                "outer {} iterate {}: ū {:?}, expected component {i} = {expected}",
+                it.outer,
+                it.k,
+                it.u_bar
+            );
+        }
+        // The inner solution (ū of the last iterate of an outer iteration) updates y.
+        if seen.get(j + 1).map_or(true, |next| next.outer != it.outer) {
+            assert!(it.fpr.max(it.akkt) <= 1e-3, "outer {} converged", it.outer);
+            y = weight(&it.u_bar, y, it.c).clamp(-100.0, 100.0);
+        }
+    }
+    assert!(status.num_outer_iterations > 2);
+    assert!(
+        (y - 1.5).abs() < 1e-6 && (opt.multipliers()[0] - y).abs() < 1e-12,
+        "{y}"
+    );
+    assert!(max_abs_diff(&u, &[0.5, 0.5]) < 1e-6, "{u:?}");
 }
