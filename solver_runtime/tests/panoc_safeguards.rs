@@ -22,6 +22,7 @@ use atrgen_runtime::{
     AlmSets, Constraint, Dimensions, ExitStatus, Optimizer, PanocIterate, ProblemFunctions,
     Settings, SolverError, SolverStatus,
 };
+use std::time::Duration;
 
 /// A smooth cost on ℝⁿ: writes ∇f into the slice and returns f.
 type Cost = fn(&[f64], &mut [f64]) -> f64;
@@ -153,8 +154,12 @@ struct Run {
     fbe_margin: f64,
 }
 
+/// No time budget in effect: a loaded machine must not turn a result into `NotConvergedOutOfTime`.
+const NO_DEADLINE: Duration = Duration::from_secs(3600);
+
 fn settings(tolerance: f64, max_inner: usize) -> Settings {
     Settings {
+        max_duration: NO_DEADLINE,
         tolerance,
         initial_tolerance: tolerance,
         max_inner_iterations: max_inner,
@@ -761,6 +766,7 @@ fn penalty_outer_loop_reports_its_iterates_and_resumes_when_psi_is_unchanged() {
         (0..3).map(|i| 2.0 * u[i] + c * A[i] * f2).collect()
     };
     let s = Settings {
+        max_duration: NO_DEADLINE,
         initial_penalty: 1e6,
         initial_tolerance: 1e-2,
         tolerance: 1e-8,
@@ -853,6 +859,7 @@ fn alm_outer_loop_iterates_follow_the_multiplier_update() {
         y: Box::new(Rectangle::new(Some(vec![-100.0]), Some(vec![100.0])).unwrap()),
     };
     let s = Settings {
+        max_duration: NO_DEADLINE,
         initial_tolerance: 1e-3,
         tolerance: 1e-8,
         delta_tolerance: 1e-7,
@@ -865,7 +872,7 @@ fn alm_outer_loop_iterates_follow_the_multiplier_update() {
     let (status, seen) = observe_outer(&mut opt, &mut u);
     assert_eq!(status.exit_status, ExitStatus::Converged, "{status:?}");
     check_outer_fields(&status, &seen, 1.0);
-    let mut y = 0.0;
+    let (mut y, mut prev_dy, mut raised) = (0.0, 0.0, 0);
     for (j, it) in seen.iter().enumerate() {
         let w1 = weight(&it.u, y, it.c);
         for (i, &zi) in Z.iter().enumerate() {
@@ -878,13 +885,28 @@ fn alm_outer_loop_iterates_follow_the_multiplier_update() {
                 it.u_bar
             );
         }
-        // The inner solution (ū of the last iterate of an outer iteration) updates y.
+        // The inner solution (ū of the last iterate of an outer iteration) updates y, and c grows
+        // by the factor 1.75 exactly when ‖Δy‖/c is above tolerance and ‖Δy‖ did not shrink by
+        // the sufficient-decrease factor 0.1 (no F2 here).
         if seen.get(j + 1).map_or(true, |next| next.outer != it.outer) {
             assert!(it.fpr.max(it.akkt) <= 1e-3, "outer {} converged", it.outer);
-            y = weight(&it.u_bar, y, it.c).clamp(-100.0, 100.0);
+            let w = weight(&it.u_bar, y, it.c);
+            let dy = (w - y).abs();
+            y = w.clamp(-100.0, 100.0);
+            if let Some(next) = seen.get(j + 1) {
+                let stalled = dy / it.c > 1e-7 && dy > 0.1 * prev_dy;
+                let expected = if stalled { it.c * 1.75 } else { it.c };
+                assert_eq!(next.c, expected, "outer {}: ‖Δy‖ = {dy}", next.outer);
+                raised += usize::from(stalled);
+            }
+            prev_dy = dy;
         }
     }
     assert!(status.num_outer_iterations > 2);
+    println!(
+        "ALM: {} outer iterations, c raised {raised} times",
+        status.num_outer_iterations
+    );
     assert!(
         (y - 1.5).abs() < 1e-6 && (opt.multipliers()[0] - y).abs() < 1e-12,
         "{y}"

@@ -131,6 +131,9 @@ fn optimizer_with_the_set_as_c_returns_the_projection_and_its_multiplier() {
                 y: Box::new(BallInf::new(None, 1e6).unwrap()),
             };
             let s = Settings {
+                // Ball2 as C takes ~8000 inner iterations: in a debug build on a loaded machine
+                // that passed the default 5 s budget (NotConvergedOutOfTime). No budget here.
+                max_duration: std::time::Duration::from_secs(3600),
                 tolerance: 1e-9,
                 initial_tolerance: 1e-5,
                 delta_tolerance: 1e-8,
