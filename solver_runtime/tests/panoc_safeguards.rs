@@ -774,6 +774,7 @@ fn penalty_outer_loop_reports_its_iterates_and_resumes_when_psi_is_unchanged() {
         ..Settings::default()
     };
     let mut opt = Optimizer::new(Penalised, Box::new(NoConstraints::new()), None, s).unwrap();
+    assert_eq!(opt.settings(), &s);
     let mut u = [0.0; 3];
     let (status, seen) = observe_outer(&mut opt, &mut u);
     assert_eq!(status.exit_status, ExitStatus::Converged);
