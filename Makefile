@@ -19,10 +19,11 @@ $(VENV)/.installed: pyproject.toml
 
 test: setup test-rust test-python
 
+# solver_runtime/ is a workspace: the optimizer (atrgen_runtime) and the server crate (server/).
 test-rust:
-	cd solver_runtime && cargo fmt --check
-	cd solver_runtime && cargo clippy --all-targets --quiet -- -D warnings
-	cd solver_runtime && cargo test --quiet
+	cd solver_runtime && cargo fmt --all --check
+	cd solver_runtime && cargo clippy --workspace --all-targets --quiet -- -D warnings
+	cd solver_runtime && cargo test --workspace --quiet
 
 test-python: setup
 	$(PY) -m pytest -q

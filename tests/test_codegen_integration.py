@@ -344,8 +344,8 @@ def test_two_solvers_link_into_one_binary(rosen_crate: Path, alm_crate: Path, tm
     solvers running in four threads at once agree bit for bit with one thread (reentrant C)."""
     main_rs = textwrap.dedent("""\
         fn main() {
-            let mut a = itest_rosen::Solver::new().expect("rosenbrock solver");
-            let mut b = itest_alm::Solver::new().expect("alm solver");
+            let mut a = itest_rosen::new_solver().expect("rosenbrock solver");
+            let mut b = itest_alm::new_solver().expect("alm solver");
             let mut ua = vec![0.5, 0.25];
             let sa = a.solve(&[1.0, 100.0], &mut ua, None, None).expect("rosenbrock solve");
             let mut ub = vec![0.0; itest_alm::NUM_DECISION_VARIABLES];
@@ -355,8 +355,8 @@ def test_two_solvers_link_into_one_binary(rosen_crate: Path, alm_crate: Path, tm
             println!("{} {} {}", sb.exit_status, sb.cost, show(&ub));
             // Reentrancy: solvers in four threads at once give bit-identical results to one thread.
             let run = || {
-                let mut s = itest_alm::Solver::new().expect("alm solver");
-                let mut r = itest_rosen::Solver::new().expect("rosenbrock solver");
+                let mut s = itest_alm::new_solver().expect("alm solver");
+                let mut r = itest_rosen::new_solver().expect("rosenbrock solver");
                 let mut out = Vec::new();
                 for i in 0..200 {
                     let mut u = vec![0.0; 3];
@@ -430,7 +430,7 @@ fn show(r: Result<itest_alm::runtime::SolverStatus, itest_alm::runtime::SolverEr
 }
 
 fn main() {
-    let mut s = itest_alm::Solver::new().expect("alm solver");
+    let mut s = itest_alm::new_solver().expect("alm solver");
     let n = itest_alm::NUM_DECISION_VARIABLES;
     let good = [1.5, 1.0, -0.5];
     let cases: Vec<(&str, Vec<f64>, Vec<f64>, Option<Vec<f64>>, Option<f64>)> = vec![
@@ -496,12 +496,9 @@ def test_generated_crate_is_clippy_clean(alm_crate: Path) -> None:
     out = subprocess.run(["cargo", "clippy", "--release", "--all-targets", "--", "-D", "warnings"], cwd=alm_crate,
                          capture_output=True, text=True)
     assert out.returncode == 0, out.stderr[-4000:]
-    # rustfmt-clean as generated: the files this generator writes (server.rs/bench.rs are tested by their owners)
-    fmt = subprocess.run(["cargo", "fmt", "--check"], cwd=alm_crate, capture_output=True, text=True)
-    ours = ("/src/lib.rs", "/build.rs", "/src/bin/server.rs")
-    files = [m.group(1) for m in re.finditer(r"^Diff in (.+?):\d+:", fmt.stdout, re.MULTILINE)]
-    diffs = [f for f in files if f.endswith(ours)]
-    assert not diffs, fmt.stdout[-4000:]
+    # rustfmt-clean as generated, every file (the runtime and server copies included)
+    fmt = subprocess.run(["cargo", "fmt", "--all", "--check"], cwd=alm_crate, capture_output=True, text=True)
+    assert fmt.returncode == 0, fmt.stdout[-4000:] + fmt.stderr[-2000:]
 
 
 def test_no_build_in_between_does_not_leave_a_stale_binary(rosen_crate: Path, tmp_path: Path) -> None:

@@ -1,8 +1,8 @@
 """Golden tests: the crate files atrgen writes for a tiny problem, compared with committed copies.
 
 Refresh on purpose with `ATRGEN_UPDATE_GOLDEN=1 pytest tests/test_golden.py` and review the diff.
-The runtime sources and the server/bench templates belong to other parts and have their own
-tests, so only the files this generator composes are pinned here.
+The runtime and server crates (solver_runtime/, copied into runtime/ and server/) are checked by
+their own cargo tests, so exactly the templated files are pinned here.
 """
 
 from __future__ import annotations
@@ -23,7 +23,7 @@ from atrgen.settings import BuildSettings, SolverSettings
 
 GOLDEN = Path(__file__).parent / "golden" / "tiny"
 UPDATE = os.environ.get("ATRGEN_UPDATE_GOLDEN") == "1"
-PINNED = ["Cargo.toml", "build.rs", "README.md", "src/lib.rs", "src/bin/server.rs"]
+PINNED = ["Cargo.toml", "build.rs", "README.md", "src/lib.rs", "src/bin/server.rs", "src/bin/bench.rs"]
 PINNED_C = ["c/tiny_functions.c", "c/tiny_functions.h"]  # depend on the CasADi version as well
 
 
@@ -108,7 +108,8 @@ def test_crate_is_self_contained() -> None:
     assert 'atrgen_runtime = { path = "runtime", package = "tiny_runtime" }' in cargo
     runtime_toml = files["runtime/Cargo.toml"].decode()
     assert 'name = "tiny_runtime"' in runtime_toml and '[lib]\nname = "atrgen_runtime"' in runtime_toml
-    assert "runtime/Cargo.toml" in files
+    assert "runtime/Cargo.toml" in files and "[workspace]" not in runtime_toml
+    assert 'atrgen_server = { path = "server", package = "tiny_server" }' in cargo
     repo = str(Path(__file__).resolve().parents[1])
     for rel, data in files.items():
         assert repo.encode() not in data, rel
@@ -120,5 +121,8 @@ def test_names_flow_into_every_symbol(name: str) -> None:
     lib = files["src/lib.rs"].decode()
     assert f'#[link_name = "{name}_cost_grad"]' in lib and f'#[link_name = "{name}_constraints"]' in lib
     assert f'name = "{name}-server"' in files["Cargo.toml"].decode()
-    assert f"{name}::server::run_main({name}::Solver::new)" in files["src/bin/server.rs"].decode()
+    assert f"use {name}::{{new_solver, server}};" in files["src/bin/server.rs"].decode()
+    server_toml = files["server/Cargo.toml"].decode()
+    assert f'name = "{name}_server"' in server_toml
+    assert f'atrgen_runtime = {{ path = "../runtime", package = "{name}_runtime" }}' in server_toml
     assert f"int {name}_cost_grad(" in files[f"c/{name}_functions.h"].decode()

@@ -38,7 +38,7 @@ REFERENCE_MAIN = textwrap.dedent(
         let stdin = io::stdin();
         let stdout = io::stdout();
         let mut out = io::BufWriter::new(stdout.lock());
-        let mut solver = {crate}::Solver::new().expect("solver");
+        let mut solver = {crate}::new_solver().expect("solver");
         let mut u = vec![0.0; {crate}::NUM_DECISION_VARIABLES];
         let mut y: Vec<f64> = Vec::new();
         let mut c: Option<f64> = None;
@@ -54,7 +54,7 @@ REFERENCE_MAIN = textwrap.dedent(
                 .map(|w| f64::from_bits(u64::from_str_radix(w, 16).expect("hex")))
                 .collect();
             if !warm {
-                solver = {crate}::Solver::new().expect("solver");
+                solver = {crate}::new_solver().expect("solver");
                 u.iter_mut().for_each(|x| *x = 0.0);
             }
             let y0 = if warm { Some(&y[..]) } else { None };

@@ -27,7 +27,7 @@ from atrgen.problem import Problem
 from atrgen.settings import BuildSettings, SolverSettings
 
 __all__ = ["RenderedCrate", "render_crate", "write_crate", "MANIFEST", "read_manifest", "template_files", "runtime_files",
-           "runtime_copy"]
+           "server_files", "runtime_copy", "server_copy"]
 
 MANIFEST = "atrgen.json"
 #: The generated crate's version; `render_crate` appends `+<IDENTITY_HEX hex digits of its files' hash>`.
@@ -73,16 +73,25 @@ def template_files() -> list[tuple[str, str]]:
     return [(rel, e.read_text(encoding="utf-8")) for rel, e in _walk(root) if rel.endswith(".jinja")]
 
 
-def runtime_files() -> list[tuple[str, bytes]]:
-    """(relative path, bytes) of the runtime crate sources shipped as `atrgen.runtime`."""
-    root = _package_root("atrgen.runtime", "solver_runtime")
+def _crate_sources(root: Traversable, what: str) -> list[tuple[str, bytes]]:
+    """(relative path, bytes) of a crate's Cargo.toml, README.md (if any) and src/**/*.rs below `root`."""
     files = []
     for rel, e in _walk(root):
         if rel == "Cargo.toml" or rel == "README.md" or (rel.startswith("src/") and rel.endswith(".rs")):
             files.append((rel, e.read_bytes()))
     if not any(rel == "Cargo.toml" for rel, _ in files):
-        raise CodegenError("the runtime sources are missing from the atrgen package (atrgen.runtime/Cargo.toml)")
+        raise CodegenError(f"the {what} sources are missing from the atrgen package ({what}/Cargo.toml)")
     return files
+
+
+def runtime_files() -> list[tuple[str, bytes]]:
+    """(relative path, bytes) of the runtime crate sources shipped as `atrgen.runtime`."""
+    return _crate_sources(_package_root("atrgen.runtime", "solver_runtime"), "atrgen.runtime")
+
+
+def server_files() -> list[tuple[str, bytes]]:
+    """(relative path, bytes) of the server crate (`atrgen_server`), shipped as `atrgen.runtime`'s server/."""
+    return _crate_sources(_package_root("atrgen.runtime", "solver_runtime") / "server", "atrgen.runtime/server")
 
 
 def runtime_manifest(text: str, name: str, build_metadata: str = "") -> str:
@@ -94,30 +103,56 @@ def runtime_manifest(text: str, name: str, build_metadata: str = "") -> str:
     name lets several solvers link into one binary, while the code still says `atrgen_runtime`.
     The version tag keeps two different copies with the same package name apart in one target dir.
     """
-    pattern = re.compile(r'^name\s*=\s*"atrgen_runtime"\s*$', re.MULTILINE)
+    return _renamed_manifest(text, "atrgen_runtime", name, build_metadata)
+
+
+def _renamed_manifest(text: str, lib: str, name: str, build_metadata: str) -> str:
+    """A copied crate's Cargo.toml: package `lib` renamed to `NAME_<suffix>` (library still `lib`), the
+    version tagged, the source workspace's `[workspace]` section dropped (the generated crate is the
+    root), and a dependency on `atrgen_runtime = { path = ".." }` pointed at the copy in `../runtime`."""
+    suffix = lib.removeprefix("atrgen_")
+    pattern = re.compile(rf'^name\s*=\s*"{lib}"\s*$', re.MULTILINE)
     version = re.compile(r'^version\s*=\s*"([0-9A-Za-z.\-]+)"\s*$', re.MULTILINE)
     if not pattern.search(text) or not version.search(text) or re.search(r"^\[lib\]", text, re.MULTILINE):
-        raise CodegenError('runtime Cargo.toml: expected name = "atrgen_runtime", a version without build '
+        raise CodegenError(f'{lib} Cargo.toml: expected name = "{lib}", a version without build '
                            'metadata and no [lib] section')
-    renamed = pattern.sub(f'name = "{name}_runtime"', text, count=1)
+    renamed = pattern.sub(f'name = "{name}_{suffix}"', text, count=1)
     if build_metadata:
         renamed = version.sub(lambda m: f'version = "{m.group(1)}+{build_metadata}"', renamed, count=1)
-    header = f"{generated_banner('#')}: copy of atrgen_runtime with the package renamed for {name}\n"
-    return header + renamed.rstrip("\n") + '\n\n[lib]\nname = "atrgen_runtime"\npath = "src/lib.rs"\n'
+    # The [workspace] section (with the comment lines just above it) runs to the next section or the end.
+    renamed = re.sub(r'(?:^#[^\n]*\n)*^\[workspace\]\n(?:^(?!\[)[^\n]*(?:\n|\Z))*', "", renamed, flags=re.MULTILINE)
+    renamed = re.sub(r'^atrgen_runtime = \{ path = "\.\." \}$',
+                     f'atrgen_runtime = {{ path = "../runtime", package = "{name}_runtime" }}', renamed,
+                     flags=re.MULTILINE)
+    header = f"{generated_banner('#')}: copy of {lib} with the package renamed for {name}\n"
+    return header + renamed.rstrip("\n") + f'\n\n[lib]\nname = "{lib}"\npath = "src/lib.rs"\n'
 
 
-def runtime_copy(rel: str, data: bytes, name: str, build_metadata: str = "") -> bytes:
-    """One runtime source as it goes into the crate: with the generated-file banner (and, for
-    Cargo.toml, the package renamed and the version tagged), so no file of the crate looks like one to edit by hand."""
+def runtime_copy(rel: str, data: bytes, name: str, build_metadata: str = "", lib: str = "atrgen_runtime") -> bytes:
+    """One source of the runtime (or, with `lib="atrgen_server"`, the server crate) as it goes into the
+    crate: with the generated-file banner (and, for Cargo.toml, the package renamed and the version
+    tagged), so no file of the crate looks like one to edit by hand."""
     text = data.decode("utf-8")
     if rel == "Cargo.toml":
-        return runtime_manifest(text, name, build_metadata).encode("utf-8")
-    note = f"copy of atrgen_runtime's {rel}"
+        return _renamed_manifest(text, lib, name, build_metadata).encode("utf-8")
+    note = f"copy of {lib}'s {rel}"
     if rel.endswith(".rs"):
         return f"{generated_banner('//')}: {note}\n{text}".encode("utf-8")
     if rel.endswith(".md"):
         return f"<!-- {generated_banner('').strip()}: {note} -->\n{text}".encode("utf-8")
-    raise CodegenError(f"runtime file {rel}: no comment syntax known for its generated-file banner")
+    raise CodegenError(f"{lib} file {rel}: no comment syntax known for its generated-file banner")
+
+
+def server_copy(rel: str, data: bytes, name: str, build_metadata: str = "") -> bytes:
+    """One source of the server crate as it goes into the crate (see `runtime_copy`)."""
+    return runtime_copy(rel, data, name, build_metadata, lib="atrgen_server")
+
+
+def _tagged_copies(folder: str, sources: list[tuple[str, bytes]], name: str, lib: str) -> dict[str, bytes]:
+    """The copies of one crate below `folder`/, its version tagged with a hash of its own untagged copies."""
+    bare = {f"{folder}/{rel}": runtime_copy(rel, data, name, lib=lib) for rel, data in sources}
+    meta = _files_hash(bare)[:IDENTITY_HEX]
+    return {f"{folder}/{rel}": runtime_copy(rel, data, name, meta, lib=lib) for rel, data in sources}
 
 
 def _jinja_env(sources: dict[str, str]) -> jinja2.Environment:
@@ -215,9 +250,8 @@ def render_crate(
     # own workspace root -- the same for two crates NAME in two directories -- and may then call the
     # second one fresh and hand over the first one's binary in a shared target dir. So each package's
     # version carries (as semver build metadata) a hash of its own files as rendered with the bare version.
-    runtime_bare = {f"runtime/{rel}": runtime_copy(rel, data, build.name) for rel, data in runtime}
-    runtime_meta = _files_hash(runtime_bare)[:IDENTITY_HEX]
-    runtime_tagged = {f"runtime/{rel}": runtime_copy(rel, data, build.name, runtime_meta) for rel, data in runtime}
+    runtime_tagged = {**_tagged_copies("runtime", runtime, build.name, "atrgen_runtime"),
+                      **_tagged_copies("server", server_files(), build.name, "atrgen_server")}
 
     settings_json = json.dumps(
         {"solver": solver.to_dict(), "name": build.name, "debug": build.debug, "target": build.target,

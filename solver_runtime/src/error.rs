@@ -61,6 +61,20 @@ impl fmt::Display for SolverError {
 
 impl std::error::Error for SolverError {}
 
+/// `Ok` when `what` has the `expected` length, else [`SolverError::DimensionMismatch`]: the one
+/// length check of the optimizer, the generated problem functions and the server.
+pub fn check_len(what: &'static str, expected: usize, got: usize) -> Result<(), SolverError> {
+    if expected == got {
+        Ok(())
+    } else {
+        Err(SolverError::DimensionMismatch {
+            what,
+            expected,
+            got,
+        })
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

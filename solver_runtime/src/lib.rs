@@ -56,7 +56,7 @@ mod status;
 
 pub use alm::{AlmSets, Optimizer};
 pub use constraints::Constraint;
-pub use error::SolverError;
+pub use error::{check_len, SolverError};
 pub use problem::{scale_penalty_weights, Dimensions, ProblemFunctions};
 pub use settings::Settings;
 pub use status::{ExitStatus, SolverStatus};

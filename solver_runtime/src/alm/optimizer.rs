@@ -4,7 +4,9 @@ use super::augmented::{AlmCache, AugmentedCost};
 use crate::constraints::Constraint;
 use crate::panoc::cache::PanocCache;
 use crate::panoc::engine::{minimise, InnerStatus};
-use crate::{Dimensions, ExitStatus, ProblemFunctions, Settings, SolverError, SolverStatus};
+use crate::{
+    check_len, Dimensions, ExitStatus, ProblemFunctions, Settings, SolverError, SolverStatus,
+};
 use std::time::Instant;
 
 /// The penalty stops growing here (a warm-start `c0` above it is kept): beyond it ψ is so
@@ -31,18 +33,6 @@ pub struct Optimizer<P: ProblemFunctions> {
     dims: Dimensions,
     panoc: PanocCache,
     alm: AlmCache,
-}
-
-fn check_len(what: &'static str, expected: usize, got: usize) -> Result<(), SolverError> {
-    if expected == got {
-        Ok(())
-    } else {
-        Err(SolverError::DimensionMismatch {
-            what,
-            expected,
-            got,
-        })
-    }
 }
 
 fn check_set_dim(what: &'static str, set: &dyn Constraint, n: usize) -> Result<(), SolverError> {

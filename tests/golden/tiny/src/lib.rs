@@ -5,7 +5,7 @@
 //! [`NUM_PARAMETERS`]), subject to `u ∈ U` (Rectangle), `F1(u, p) ∈ C` ([`NUM_F1`] rows, augmented Lagrangian), `F2(u, p) = 0` ([`NUM_F2`] rows, penalty).
 //!
 //! ```no_run
-//! let mut solver = tiny::Solver::new()?;
+//! let mut solver = tiny::new_solver()?;
 //! let p = vec![0.0; tiny::NUM_PARAMETERS];
 //! let mut u = vec![0.0; tiny::NUM_DECISION_VARIABLES];
 //! let status = solver.solve(&p, &mut u, None, None)?;
@@ -13,19 +13,19 @@
 //! # Ok::<(), tiny::runtime::SolverError>(())
 //! ```
 //!
-//! Each [`Solver`] owns its CasADi work buffers, so solvers in different threads never share state.
+//! A [`Solver`] is the runtime's optimizer over this problem's [`Functions`]; each owns its CasADi work
+//! buffers, so solvers in different threads never share state. The server and the workload replay of
+//! the binaries are `atrgen_server`'s, generic over the problem.
 #![deny(missing_docs)]
 // Bounds and set data are user numbers rendered verbatim; a value that happens to be close to pi must not fail the build.
 #![allow(clippy::approx_constant)]
 
-pub mod server;
-
 pub use atrgen_runtime as runtime;
+pub use atrgen_server as server;
 
 use atrgen_runtime::constraints::Constraint;
 use atrgen_runtime::AlmSets;
-use atrgen_runtime::{Dimensions, Optimizer, ProblemFunctions};
-use atrgen_runtime::{Settings, SolverError, SolverStatus};
+use atrgen_runtime::{check_len, Dimensions, Optimizer, ProblemFunctions, Settings, SolverError};
 
 /// Length of the decision vector `u`.
 pub const NUM_DECISION_VARIABLES: usize = 2;
@@ -116,19 +116,14 @@ fn work_sizes(
     // SAFETY: the `_work` functions only write the four integers they are given pointers to.
     let rc = unsafe { work(&mut arg, &mut res, &mut iw, &mut w) };
     for (got, want) in [arg, res, iw, w].into_iter().zip(expected) {
-        if rc != 0 || usize::try_from(got).ok() != Some(want) {
-            return Err(SolverError::DimensionMismatch {
-                what,
-                expected: want,
-                got: usize::try_from(got).unwrap_or(0),
-            });
-        }
+        let got = if rc == 0 { usize::try_from(got).unwrap_or(0) } else { 0 };
+        check_len(what, want, got)?;
     }
     Ok((expected[2], expected[3]))
 }
 
 /// The problem functions over the generated C code, with their own work buffers.
-struct Functions {
+pub struct Functions {
     cost_grad_iw: Vec<i64>,
     cost_grad_w: Vec<f64>,
     constraints_iw: Vec<i64>,
@@ -156,18 +151,6 @@ impl Functions {
     }
 }
 
-fn check_len(what: &'static str, got: usize, expected: usize) -> Result<(), SolverError> {
-    if got == expected {
-        Ok(())
-    } else {
-        Err(SolverError::DimensionMismatch {
-            what,
-            expected,
-            got,
-        })
-    }
-}
-
 impl ProblemFunctions for Functions {
     fn dimensions(&self) -> Dimensions {
         Dimensions {
@@ -185,10 +168,10 @@ impl ProblemFunctions for Functions {
         f1: &mut [f64],
         f2: &mut [f64],
     ) -> Result<(), SolverError> {
-        check_len("u", u.len(), NUM_DECISION_VARIABLES)?;
-        check_len("parameter", p.len(), NUM_PARAMETERS)?;
-        check_len("F1", f1.len(), NUM_F1)?;
-        check_len("F2", f2.len(), NUM_F2)?;
+        check_len("u", NUM_DECISION_VARIABLES, u.len())?;
+        check_len("parameter", NUM_PARAMETERS, p.len())?;
+        check_len("F1", NUM_F1, f1.len())?;
+        check_len("F2", NUM_F2, f2.len())?;
         let mut arg = [std::ptr::null::<f64>(); ffi::CONSTRAINTS_WORK[0]];
         let mut res = [std::ptr::null_mut::<f64>(); ffi::CONSTRAINTS_WORK[1]];
         arg[0] = u.as_ptr();
@@ -222,11 +205,11 @@ impl ProblemFunctions for Functions {
         w2: &[f64],
         grad: &mut [f64],
     ) -> Result<f64, SolverError> {
-        check_len("u", u.len(), NUM_DECISION_VARIABLES)?;
-        check_len("parameter", p.len(), NUM_PARAMETERS)?;
-        check_len("w1", w1.len(), NUM_F1)?;
-        check_len("w2", w2.len(), NUM_F2)?;
-        check_len("gradient", grad.len(), NUM_DECISION_VARIABLES)?;
+        check_len("u", NUM_DECISION_VARIABLES, u.len())?;
+        check_len("parameter", NUM_PARAMETERS, p.len())?;
+        check_len("w1", NUM_F1, w1.len())?;
+        check_len("w2", NUM_F2, w2.len())?;
+        check_len("gradient", NUM_DECISION_VARIABLES, grad.len())?;
         let mut cost = 0.0_f64;
         let mut arg = [std::ptr::null::<f64>(); ffi::COST_GRAD_WORK[0]];
         let mut res = [std::ptr::null_mut::<f64>(); ffi::COST_GRAD_WORK[1]];
@@ -270,71 +253,16 @@ fn alm_sets() -> Result<Option<AlmSets>, SolverError> {
     }))
 }
 
-/// A ready-to-use solver: problem functions, sets and a cache allocated once.
-pub struct Solver {
-    optimizer: Optimizer<Functions>,
+/// This problem's solver: problem functions, sets and a cache allocated once; `solve` allocates nothing.
+pub type Solver = Optimizer<Functions>;
+
+/// A solver with [`default_settings`].
+pub fn new_solver() -> Result<Solver, SolverError> {
+    solver_with_settings(default_settings())
 }
 
-impl Solver {
-    /// A solver with [`default_settings`].
-    pub fn new() -> Result<Solver, SolverError> {
-        Solver::with_settings(default_settings())
-    }
-
-    /// A solver with the given settings (validated here, not during a solve).
-    pub fn with_settings(settings: Settings) -> Result<Solver, SolverError> {
-        let alm = alm_sets()?;
-        let optimizer = Optimizer::new(Functions::new()?, u_set()?, alm, settings)?;
-        Ok(Solver { optimizer })
-    }
-
-    /// Solves for parameter `p`: `u` is the initial guess on entry and the solution on return;
-    /// `y0` and `c0` warm-start the multipliers (length [`NUM_F1`]) and the penalty. Allocates nothing.
-    pub fn solve(
-        &mut self,
-        p: &[f64],
-        u: &mut [f64],
-        y0: Option<&[f64]>,
-        c0: Option<f64>,
-    ) -> Result<SolverStatus, SolverError> {
-        self.optimizer.solve(p, u, y0, c0)
-    }
-
-    /// The Lagrange multipliers after the last solve (length [`NUM_F1`]).
-    pub fn multipliers(&self) -> &[f64] {
-        self.optimizer.multipliers()
-    }
-
-    /// Number of f64 in the solver's cache, allocated once at construction (reported by `NAME-bench`).
-    pub fn cache_size_floats(&self) -> usize {
-        self.optimizer.cache_size_floats()
-    }
-}
-
-impl server::ServerSolver for Solver {
-    fn num_decision_variables(&self) -> usize {
-        NUM_DECISION_VARIABLES
-    }
-
-    fn num_parameters(&self) -> usize {
-        NUM_PARAMETERS
-    }
-
-    fn num_multipliers(&self) -> usize {
-        NUM_F1
-    }
-
-    fn solve(
-        &mut self,
-        p: &[f64],
-        u: &mut [f64],
-        y0: Option<&[f64]>,
-        c0: Option<f64>,
-    ) -> Result<SolverStatus, SolverError> {
-        Solver::solve(self, p, u, y0, c0)
-    }
-
-    fn multipliers(&self) -> &[f64] {
-        Solver::multipliers(self)
-    }
+/// A solver with the given settings (validated here, not during a solve).
+pub fn solver_with_settings(settings: Settings) -> Result<Solver, SolverError> {
+    let alm = alm_sets()?;
+    Optimizer::new(Functions::new()?, u_set()?, alm, settings)
 }
