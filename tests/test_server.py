@@ -295,6 +295,8 @@ def test_every_error_in_line_mode_then_a_valid_run(
     server: SolverServer, dims: dict, params: np.ndarray, cold: tuple
 ) -> None:
     for data, code, message in _bad_requests(dims, params[0]):
+        if data == b'{"Run":{"parameter":[1,2':
+            continue  # in line mode a document may span lines: this one waits for its next line (#18)
         conn = Line(server.port)
         try:
             _check_error(conn.ask(data + b"\n"), code, message)
@@ -535,7 +537,9 @@ def test_port_in_use_is_a_clear_startup_error(crate: Path, server: SolverServer)
 
 
 def test_server_module_unit_tests_pass(crate: Path, require_cargo: str) -> None:
-    done = subprocess.run([require_cargo, "test", "--release", "--quiet", "--lib", "server::"], cwd=crate,
+    # The copy of atrgen_server inside the generated crate, with its own unit tests.
+    name = json.loads((crate / "atrgen.json").read_text())["name"]
+    done = subprocess.run([require_cargo, "test", "--release", "--quiet", "-p", f"{name}_server"], cwd=crate,
                           capture_output=True, text=True, timeout=590)
     assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
     assert "test result: ok" in done.stdout
@@ -588,7 +592,10 @@ def test_optimization_engine_python_client_works_unchanged(
 
 
 def test_mutated_requests_always_get_a_json_reply(server: SolverServer, params: np.ndarray, cold: tuple) -> None:
-    """Random byte mutations of a valid Run (seeded): every one is answered, with a known code or a solution."""
+    """Random byte mutations of a valid Run (seeded): every one is answered, with a known code or a solution.
+
+    One-shot, since a mutation that leaves a document open (an extra `[`) would, in line mode, wait for
+    the lines that complete it."""
     rng = np.random.default_rng(2024)
     valid = _run_line(params[0]).rstrip(b"\n")
     conn = Line(server.port)
@@ -605,11 +612,14 @@ def test_mutated_requests_always_get_a_json_reply(server: SolverServer, params: 
                 else:
                     data.insert(at, int(rng.choice(list(b'{}[],:"0-.eE\\ \xff\xc3'))))
             data = data.replace(b"\n", b" ")
-            reply = conn.ask(bytes(data) + b"\n")
-            if reply.get("type") == "Error":
-                assert reply["code"] in (1000, 1600, 1700, 2000, 3003) and reply["message"], (i, bytes(data))
-            else:
-                assert len(reply["solution"]) == len(_bits(cold[2])), (i, bytes(data))
+            # One reply per document: a stray bracket after a complete one is a second (erroneous) document.
+            replies = [json.loads(line) for line in _one_shot_raw(server.port, bytes(data)).splitlines()]
+            assert replies, (i, bytes(data))
+            for reply in replies:
+                if reply.get("type") == "Error":
+                    assert reply["code"] in (1000, 1600, 1700, 2000, 3003) and reply["message"], (i, bytes(data))
+                else:
+                    assert len(reply["solution"]) == len(_bits(cold[2])), (i, bytes(data))
         assert conn.ask(b'{"Ping":1}\n') == {"Pong": 1}
     finally:
         conn.close()

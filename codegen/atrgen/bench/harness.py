@@ -221,17 +221,25 @@ def replay_tcp_persistent(server_binary: Path, params: np.ndarray, n_u: int) -> 
 
 def replay_tcp_one_shot(port: int, params: np.ndarray, n_u: int) -> Results:
     """A new connection per solve (OpEn's form), the previous solution sent as `initial_guess`."""
+    return replay_tcp_one_shot_interleaved([port], params, n_u)[0]
+
+
+def replay_tcp_one_shot_interleaved(ports: list[int], params: np.ndarray, n_u: int) -> list[Results]:
+    """`replay_tcp_one_shot` against several servers at once, request by request in turn, so that the
+    machine's load drifts the same way for all of them (one Results per port, in order)."""
     from atrgen.client import solve_one_shot
 
-    replies, wall = [], []
-    guess = None
+    replies: list[list[Any]] = [[] for _ in ports]
+    wall: list[list[float]] = [[] for _ in ports]
+    guesses: list[Any] = [None for _ in ports]
     for p in params:
-        t0 = time.perf_counter()
-        r = solve_one_shot("127.0.0.1", port, p, initial_guess=guess, timeout=10.0)
-        wall.append(time.perf_counter() - t0)
-        replies.append(r)
-        guess = r.solution
-    return _results_from_replies(replies, wall, n_u)
+        for i, port in enumerate(ports):
+            t0 = time.perf_counter()
+            r = solve_one_shot("127.0.0.1", port, p, initial_guess=guesses[i], timeout=10.0)
+            wall[i].append(time.perf_counter() - t0)
+            replies[i].append(r)
+            guesses[i] = r.solution
+    return [_results_from_replies(replies[i], wall[i], n_u) for i in range(len(ports))]
 
 
 def measure_build_times(work: Path, cold: bool, log: Log) -> dict[str, Any]:
@@ -467,16 +475,19 @@ def run_bench(
     extra["server_memory_bytes"] = memory
     from atrgen.client import SolverServer
 
+    # The two one-shot rows are measured interleaved, request by request, so they share the load.
     with SolverServer(built["server_binary"]) as server:
-        res = replay_tcp_one_shot(server.port, params, problem.n_u)
+        if ob is not None:
+            with opengen_peer.tcp_server(ob["tcp_binary"]) as (port, pid):
+                res, open_res = replay_tcp_one_shot_interleaved([server.port, port], params, problem.n_u)
+                extra["open_server_memory_bytes"] = vm_status(pid)
+        else:
+            res, open_res = replay_tcp_one_shot(server.port, params, problem.n_u), None
     runs.append(Run("atrgen TCP one-shot", "atrgen", "tcp-one-shot", "warm", res, "atrgen TCP one-shot",
-                    "new connection per solve, previous solution as initial_guess"))
-    if ob is not None:
-        with opengen_peer.tcp_server(ob["tcp_binary"]) as (port, pid):
-            res = replay_tcp_one_shot(port, params, problem.n_u)
-            extra["open_server_memory_bytes"] = vm_status(pid)
-        runs.append(Run("OpEn TCP one-shot", "OpEn", "tcp-one-shot", "warm", res, "atrgen TCP one-shot",
-                        "its only form; previous solution as initial_guess"))
+                    "new connection per solve, previous solution as initial_guess; interleaved with OpEn's"))
+    if open_res is not None:
+        runs.append(Run("OpEn TCP one-shot", "OpEn", "tcp-one-shot", "warm", open_res, "atrgen TCP one-shot",
+                        "its only form; previous solution as initial_guess; interleaved with atrgen's"))
 
     for peer in casadi_peers.PEERS:
         for mode in ("warm", "cold"):

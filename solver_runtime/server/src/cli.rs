@@ -3,7 +3,7 @@
 
 use std::time::Duration;
 
-use crate::config::{ServerConfig, DEFAULT_POLL_US, MAX_POLL_US};
+use crate::config::{ServerConfig, DEFAULT_MAX_CONNECTIONS_PER_PEER, DEFAULT_POLL_US, MAX_POLL_US};
 use crate::log::LogLevel;
 
 /// What the command line asked for.
@@ -20,14 +20,17 @@ pub fn usage(program: &str) -> String {
     format!(
         "usage: {program} [--host HOST] [--port PORT] [--max-request-bytes N] [--idle-timeout-s S]\n\
          \x20      [--request-timeout-s S] [--max-connections N] [--log-level error|warn|info|debug]\n\
-         \x20      [--poll-us US]\n\
+         \x20      [--poll-us US] [--max-connections-per-peer N] [--no-kill] [--allow-remote-kill]\n\
          \n\
          TCP/JSON solver server (Optimization Engine protocol, one-shot and line mode on one port).\n\
          The first line on stdout is `listening on HOST:PORT` once the port is bound.\n\
          \n\
          defaults: --host 127.0.0.1 --port 8333 (0 picks a free port) --max-request-bytes 1048576\n\
          \x20         --idle-timeout-s 300 --request-timeout-s 10 --max-connections 64 --log-level info\n\
-         \x20         --poll-us {DEFAULT_POLL_US} (after a reply, spin this long for the next request; 0: never)\n"
+         \x20         --poll-us {DEFAULT_POLL_US} (after a reply, spin this long for the next request; 0: never)\n\
+         \x20         --max-connections-per-peer {DEFAULT_MAX_CONNECTIONS_PER_PEER} (connections from one address)\n\
+         \x20         Kill stops the server unless --no-kill; bound to a non-loopback address, only loopback\n\
+         \x20         peers may send it unless --allow-remote-kill\n"
     )
 }
 
@@ -58,11 +61,20 @@ impl ServerConfig {
             if arg == "-h" || arg == "--help" {
                 return Ok(CliAction::Help);
             }
+            // The two switches take no value.
+            if arg == "--no-kill" {
+                config.allow_kill = false;
+                continue;
+            }
+            if arg == "--allow-remote-kill" {
+                config.allow_remote_kill = true;
+                continue;
+            }
             let (flag, inline) = match arg.split_once('=') {
                 Some((f, v)) if f.starts_with("--") => (f.to_string(), Some(v.to_string())),
                 _ => (arg.clone(), None),
             };
-            const FLAGS: [&str; 8] = [
+            const FLAGS: [&str; 11] = [
                 "--host",
                 "--port",
                 "--max-request-bytes",
@@ -71,6 +83,9 @@ impl ServerConfig {
                 "--max-connections",
                 "--log-level",
                 "--poll-us",
+                "--max-connections-per-peer",
+                "--no-kill",
+                "--allow-remote-kill",
             ];
             if !FLAGS.contains(&flag.as_str()) {
                 return Err(format!(
@@ -102,6 +117,12 @@ impl ServerConfig {
                 "--idle-timeout-s" => config.idle_timeout = parse_seconds(&flag, &value)?,
                 "--request-timeout-s" => config.request_timeout = parse_seconds(&flag, &value)?,
                 "--max-connections" => config.max_connections = parse_count(&flag, &value, 1)?,
+                "--max-connections-per-peer" => {
+                    config.max_connections_per_peer = parse_count(&flag, &value, 1)?
+                }
+                "--no-kill" | "--allow-remote-kill" => {
+                    return Err(format!("{flag} takes no value (got '{value}')"))
+                }
                 "--poll-us" => match value.parse::<u64>() {
                     Ok(us) if us <= MAX_POLL_US => config.poll = Duration::from_micros(us),
                     _ => {
@@ -137,12 +158,18 @@ mod tests {
             "--idle-timeout-s",
             "0.5",
             "--poll-us=0",
+            "--no-kill",
+            "--max-connections-per-peer",
+            "3",
+            "--allow-remote-kill",
         ])) {
             Ok(CliAction::Serve(c)) => {
                 assert_eq!(c.port, 0);
                 assert_eq!(c.log_level, LogLevel::Debug);
                 assert_eq!(c.idle_timeout, Duration::from_millis(500));
                 assert_eq!(c.poll, Duration::ZERO);
+                assert!(!c.allow_kill && c.allow_remote_kill);
+                assert_eq!(c.max_connections_per_peer, 3);
             }
             other => panic!("unexpected {other:?}"),
         }
@@ -153,6 +180,8 @@ mod tests {
             &["--log-level", "loud"],
             &["--poll-us", "-1"],
             &["--poll-us", "100001"],
+            &["--max-connections-per-peer", "0"],
+            &["--no-kill=1"],
         ] {
             assert!(ServerConfig::from_args(args(bad)).is_err(), "{bad:?}");
         }

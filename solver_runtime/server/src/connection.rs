@@ -8,7 +8,7 @@
 //!   order, and the connection stays open.
 
 use std::io::{self, Read, Write};
-use std::net::{Shutdown, SocketAddr, TcpStream};
+use std::net::{IpAddr, Ipv4Addr, Shutdown, SocketAddr, TcpStream};
 use std::panic::{catch_unwind, AssertUnwindSafe};
 use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 use std::time::{Duration, Instant};
@@ -16,12 +16,14 @@ use std::time::{Duration, Instant};
 use atrgen_runtime::ProblemFunctions;
 
 use crate::config::ServerConfig;
-use crate::limits::Slot;
+use crate::framing::{Framer, Step};
+use crate::limits::{Slot, Slots};
 use crate::log::LogLevel;
 use crate::protocol::{
-    error_reply, parse_request, solver_failed, write_error, Request, ERROR_INVALID_REQUEST,
+    certain_error, error_reply, parse_request, solver_failed, write_error, Request,
+    ERROR_INVALID_REQUEST,
 };
-use crate::session::{MakeSolver, Session};
+use crate::session::{Session, Solvers};
 
 /// At most this many "server busy" replies are drained at once.
 pub(crate) const MAX_REJECTING: usize = 16;
@@ -29,13 +31,15 @@ pub(crate) const MAX_REJECTING: usize = 16;
 /// State shared by the accept loop and the connection threads.
 pub(crate) struct Shared<P: ProblemFunctions> {
     pub(crate) config: ServerConfig,
-    pub(crate) make_solver: Box<MakeSolver<P>>,
+    pub(crate) solvers: Solvers<P>,
     pub(crate) stop: AtomicBool,
-    pub(crate) active_connections: AtomicUsize,
+    pub(crate) slots: Slots,
     pub(crate) busy_requests: AtomicUsize,
     /// Threads answering "server busy" at the moment.
     pub(crate) rejecting: AtomicUsize,
     pub(crate) wake_addr: SocketAddr,
+    /// The address the server listens on (Kill from remote peers depends on it).
+    pub(crate) bound_ip: IpAddr,
 }
 
 impl<P: ProblemFunctions> Shared<P> {
@@ -51,6 +55,8 @@ impl<P: ProblemFunctions> Shared<P> {
 #[derive(PartialEq)]
 enum After {
     Continue,
+    /// The request could not be parsed: the rest of its line is dropped.
+    Refused,
     Stop,
 }
 
@@ -60,6 +66,7 @@ fn answer<P: ProblemFunctions>(
     session: &mut Session<P>,
     shared: &Shared<P>,
     peer: &str,
+    peer_ip: IpAddr,
     out: &mut Vec<u8>,
 ) -> After {
     let started = Instant::now();
@@ -73,7 +80,7 @@ fn answer<P: ProblemFunctions>(
                 error.message
             );
             write_error(out, &error);
-            return After::Continue;
+            return After::Refused;
         }
     };
     match request {
@@ -81,15 +88,20 @@ fn answer<P: ProblemFunctions>(
             out.extend_from_slice(b"{\"Pong\":1}");
             After::Continue
         }
-        Request::Kill => {
-            log!(LogLevel::Info, "{peer}: Kill received, stopping");
-            After::Stop
-        }
+        Request::Kill => match shared.config.kill_allowed(shared.bound_ip, peer_ip) {
+            Ok(()) => {
+                log!(LogLevel::Info, "{peer}: Kill received, stopping");
+                After::Stop
+            }
+            Err(message) => {
+                log!(LogLevel::Warn, "{peer}: {message}");
+                write_error(out, &crate::protocol::invalid(message));
+                After::Continue
+            }
+        },
         Request::Run(run) => {
             let mark = out.len();
-            let result = catch_unwind(AssertUnwindSafe(|| {
-                session.run(&run, shared.make_solver.as_ref(), out)
-            }));
+            let result = catch_unwind(AssertUnwindSafe(|| session.run(&run, &shared.solvers, out)));
             match result {
                 Ok(Ok(())) => {
                     log!(
@@ -128,10 +140,6 @@ fn answer<P: ProblemFunctions>(
             After::Continue
         }
     }
-}
-
-fn is_blank(bytes: &[u8]) -> bool {
-    bytes.iter().all(|b| b.is_ascii_whitespace())
 }
 
 /// Sends a final reply, half-closes, and drains what the client still sends (bounded) so the kernel
@@ -192,10 +200,47 @@ pub(crate) fn serve_connection<P: ProblemFunctions>(
     shared: &Shared<P>,
     slot: &mut Slot<'_>,
 ) {
-    serve_requests(&mut stream, shared, slot);
+    let mut session: Session<P> = Session::new();
+    serve_requests(&mut stream, shared, slot, &mut session);
+    session.close(&shared.solvers);
     slot.release();
     drop(stream);
 }
+
+/// Where the request timeout and the idle timeout stand.
+struct Clock {
+    /// First byte of the request being received (whitespace beyond a document's line counts).
+    pending_since: Option<Instant>,
+    /// Last reply (or the connection's start): the idle timeout runs from here, not from the last byte.
+    idle_since: Instant,
+}
+
+impl Clock {
+    fn timeout(&self, config: &ServerConfig) -> Duration {
+        let left = match self.pending_since {
+            Some(since) => config.request_timeout.saturating_sub(since.elapsed()),
+            None => config
+                .idle_timeout
+                .saturating_sub(self.idle_since.elapsed()),
+        };
+        // Whole milliseconds, so the socket's timeout is not reset on every read.
+        Duration::from_millis(left.as_millis().clamp(1, u64::MAX as u128) as u64)
+    }
+}
+
+/// Empties the document buffer, giving back the memory of a large one: a connection that sent one
+/// large request should not keep its megabyte while it idles.
+fn reset_document(doc: &mut Vec<u8>) {
+    if doc.capacity() > EARLY_CHECK_BYTES {
+        *doc = Vec::with_capacity(4 * 1024);
+    } else {
+        doc.clear();
+    }
+}
+
+/// A document this long or longer is checked for a certain error each time it doubles, so a large
+/// malformed request is refused (and dropped) early instead of buffered to the limit.
+const EARLY_CHECK_BYTES: usize = 64 * 1024;
 
 /// The requests of one connection. Every way out frees the connection's slot before the socket is
 /// closed: a client that has seen the close may connect again at once and must find the slot free.
@@ -203,107 +248,43 @@ fn serve_requests<P: ProblemFunctions>(
     stream: &mut TcpStream,
     shared: &Shared<P>,
     slot: &mut Slot<'_>,
+    session: &mut Session<P>,
 ) {
-    let peer = stream
-        .peer_addr()
-        .map(|a| a.to_string())
-        .unwrap_or_else(|_| "unknown peer".to_string());
+    let peer_addr = stream.peer_addr().ok();
+    let peer = peer_addr.map_or_else(|| "unknown peer".to_string(), |a| a.to_string());
+    // An unknown peer counts as remote for Kill.
+    let peer_ip = peer_addr.map_or(IpAddr::V4(Ipv4Addr::UNSPECIFIED), |a| a.ip());
     log!(LogLevel::Info, "{peer}: connected");
     let config = &shared.config;
     let _ = stream.set_nodelay(true);
     // A client that stops reading must not hold its thread forever.
     let _ = stream.set_write_timeout(Some(config.request_timeout));
-    let mut session: Session<P> = Session::new();
-    let mut buf: Vec<u8> = Vec::with_capacity(16 * 1024);
-    let mut chunk = vec![0u8; 64 * 1024];
+    let mut framer = Framer::default();
+    let mut doc: Vec<u8> = Vec::with_capacity(4 * 1024);
+    let mut chunk = vec![0u8; 16 * 1024];
     let mut reply: Vec<u8> = Vec::with_capacity(16 * 1024);
-    let mut scanned = 0usize; // bytes of `buf` known to hold no '\n'
-    let mut pending_since: Option<Instant> = None;
+    // A reply is held until the byte after its document shows the form: a newline (line mode, the
+    // reply gets one), more data (sent with a newline), or the end of the stream (one-shot, sent as is).
+    let mut held = false;
+    let mut checked = 0usize;
+    let mut clock = Clock {
+        pending_since: None,
+        idle_since: Instant::now(),
+    };
     let mut current_timeout: Option<Duration> = None;
     let mut answered = false;
     loop {
-        // Answer every complete line, in order.
-        let mut start = 0usize;
-        while let Some(pos) = buf[scanned..].iter().position(|&b| b == b'\n') {
-            let end = scanned + pos;
-            let line = &buf[start..end];
-            scanned = end + 1;
-            start = end + 1;
-            if line.len() > config.max_request_bytes {
-                let message = format!(
-                    "request too large: {} bytes, the limit is {} bytes",
-                    line.len(),
-                    config.max_request_bytes
-                );
-                log!(LogLevel::Warn, "{peer}: {message}");
-                let mut out = error_reply(ERROR_INVALID_REQUEST, message);
-                out.push(b'\n');
-                slot.release();
-                close_with(stream, &out);
-                return;
-            }
-            if is_blank(line) {
-                continue;
-            }
-            reply.clear();
-            shared.busy_requests.fetch_add(1, Ordering::SeqCst);
-            let after = answer(line, &mut session, shared, &peer, &mut reply);
-            shared.busy_requests.fetch_sub(1, Ordering::SeqCst);
-            match after {
-                After::Continue => {}
-                After::Stop => {
-                    shared.request_stop();
-                    let _ = stream.shutdown(Shutdown::Both);
-                    return;
-                }
-            }
-            reply.push(b'\n');
-            answered = true;
-            if let Err(e) = stream.write_all(&reply) {
-                log!(
-                    LogLevel::Info,
-                    "{peer}: could not send the reply ({e}); closing"
-                );
-                return;
-            }
-        }
-        if start > 0 {
-            buf.drain(..start);
-        }
-        // The rest of `buf` holds no newline.
-        scanned = buf.len();
-        if buf.len() > config.max_request_bytes {
-            let message = format!(
-                "request too large: at least {} bytes received without a newline or end of stream, \
-                 the limit is {} bytes",
-                buf.len(),
-                config.max_request_bytes
-            );
-            log!(LogLevel::Warn, "{peer}: {message}");
-            slot.release();
-            close_with(stream, &error_reply(ERROR_INVALID_REQUEST, message));
-            return;
-        }
         if shared.stop.load(Ordering::SeqCst) {
             return;
         }
-        // A pending partial request must complete within request_timeout of its first byte.
-        let timeout = if is_blank(&buf) {
-            pending_since = None;
-            config.idle_timeout
-        } else {
-            let since = *pending_since.get_or_insert_with(Instant::now);
-            config
-                .request_timeout
-                .saturating_sub(since.elapsed())
-                .max(Duration::from_millis(1))
-        };
+        let timeout = clock.timeout(config);
         if current_timeout != Some(timeout) {
             let _ = stream.set_read_timeout(Some(timeout));
             current_timeout = Some(timeout);
         }
         // Right after a reply the next request of a closed loop is usually microseconds away.
-        let polled = if answered && is_blank(&buf) && !config.poll.is_zero() {
+        let polled = if answered && !held && clock.pending_since.is_none() && !config.poll.is_zero()
+        {
             poll_read(stream, &mut chunk, config.poll)
         } else {
             None
@@ -313,37 +294,51 @@ fn serve_requests<P: ProblemFunctions>(
             Some(result) => result,
             None => stream.read(&mut chunk),
         };
-        match received {
+        let n = match received {
             Ok(0) => {
-                if !is_blank(&buf) {
-                    // One-shot form: a document without newline, then half-close. The slot is freed
-                    // before the reply goes out: the client's next connection may follow its read.
+                // End of stream: the one-shot form. A document cut short is answered as it is.
+                if framer.in_document() && !doc.is_empty() {
                     reply.clear();
                     shared.busy_requests.fetch_add(1, Ordering::SeqCst);
-                    let after = answer(&buf, &mut session, shared, &peer, &mut reply);
+                    let after = answer(&doc, session, shared, &peer, peer_ip, &mut reply);
                     shared.busy_requests.fetch_sub(1, Ordering::SeqCst);
-                    slot.release();
                     if after == After::Stop {
                         shared.request_stop();
-                    } else {
-                        let _ = stream.write_all(&reply);
-                        let _ = stream.flush();
+                        return;
                     }
+                    held = true;
                 }
+                // The solver and the slot are freed before the reply goes out: the client's next
+                // connection may follow its read.
+                session.close(&shared.solvers);
                 slot.release();
+                if held {
+                    let _ = stream.write_all(&reply);
+                    let _ = stream.flush();
+                }
                 let _ = stream.shutdown(Shutdown::Both);
                 log!(LogLevel::Info, "{peer}: closed");
                 return;
             }
-            Ok(n) => buf.extend_from_slice(&chunk[..n]),
-            Err(e) if e.kind() == io::ErrorKind::Interrupted => {}
+            Ok(n) => n,
+            Err(e) if e.kind() == io::ErrorKind::Interrupted => continue,
             Err(e)
                 if matches!(
                     e.kind(),
                     io::ErrorKind::WouldBlock | io::ErrorKind::TimedOut
                 ) =>
             {
-                if is_blank(&buf) {
+                if held {
+                    // A document without newline, and the stream stays open: answer it as a line.
+                    reply.push(b'\n');
+                    held = false;
+                    if stream.write_all(&reply).is_err() {
+                        return;
+                    }
+                    clock.idle_since = Instant::now();
+                    continue;
+                }
+                if clock.pending_since.is_none() {
                     log!(
                         LogLevel::Info,
                         "{peer}: idle for {:.1} s; closing",
@@ -356,7 +351,7 @@ fn serve_requests<P: ProblemFunctions>(
                         "request timed out: {} bytes received without a newline or end of stream \
                          within {:.1} s; end a request with a newline (line mode) or half-close \
                          after it (one-shot)",
-                        buf.len(),
+                        doc.len(),
                         config.request_timeout.as_secs_f64()
                     );
                     log!(LogLevel::Warn, "{peer}: {message}");
@@ -368,6 +363,120 @@ fn serve_requests<P: ProblemFunctions>(
             Err(e) => {
                 log!(LogLevel::Info, "{peer}: connection error ({e}); closing");
                 return;
+            }
+        };
+        for &b in &chunk[..n] {
+            let step = framer.push(b);
+            if held && (step != Step::Dropped || b == b'\n') {
+                // The byte after a document: send its reply as a line.
+                reply.push(b'\n');
+                held = false;
+                answered = true;
+                if let Err(e) = stream.write_all(&reply) {
+                    log!(
+                        LogLevel::Info,
+                        "{peer}: could not send the reply ({e}); closing"
+                    );
+                    return;
+                }
+            }
+            match step {
+                Step::Dropped => {
+                    if framer.skipping() {
+                        clock.pending_since.get_or_insert_with(Instant::now);
+                    } else if b == b'\n' && clock.pending_since.is_some() && doc.is_empty() {
+                        // The end of a skipped line.
+                        clock.pending_since = None;
+                    }
+                    continue;
+                }
+                Step::Waiting => {
+                    clock.pending_since.get_or_insert_with(Instant::now);
+                    continue;
+                }
+                Step::Inside | Step::InsideNewline | Step::Complete => {
+                    clock.pending_since.get_or_insert_with(Instant::now);
+                    doc.push(b);
+                }
+            }
+            if doc.len() > config.max_request_bytes {
+                let message = format!(
+                    "request too large: at least {} bytes of one JSON document, the limit is {} bytes",
+                    doc.len(),
+                    config.max_request_bytes
+                );
+                log!(LogLevel::Warn, "{peer}: {message}");
+                let mut out = error_reply(ERROR_INVALID_REQUEST, message);
+                out.push(b'\n');
+                slot.release();
+                close_with(stream, &out);
+                return;
+            }
+            let check = match step {
+                Step::InsideNewline => doc.len() < EARLY_CHECK_BYTES || doc.len() >= 2 * checked,
+                Step::Inside => doc.len() >= EARLY_CHECK_BYTES && doc.len() >= 2 * checked,
+                _ => false,
+            };
+            if check {
+                checked = doc.len();
+                if let Some(error) = certain_error(&doc) {
+                    // Already wrong whatever follows: answer now, drop the rest of the line.
+                    log!(
+                        LogLevel::Warn,
+                        "{peer}: rejected request: [{}] {}",
+                        error.code,
+                        error.message
+                    );
+                    reply.clear();
+                    write_error(&mut reply, &error);
+                    reply.push(b'\n');
+                    if stream.write_all(&reply).is_err() {
+                        return;
+                    }
+                    reset_document(&mut doc);
+                    checked = 0;
+                    if b == b'\n' {
+                        framer = Framer::default();
+                        clock.pending_since = None;
+                    } else {
+                        framer.skip_line();
+                    }
+                    clock.idle_since = Instant::now();
+                    answered = true;
+                }
+                continue;
+            }
+            if step != Step::Complete {
+                continue;
+            }
+            reply.clear();
+            shared.busy_requests.fetch_add(1, Ordering::SeqCst);
+            let after = answer(&doc, session, shared, &peer, peer_ip, &mut reply);
+            shared.busy_requests.fetch_sub(1, Ordering::SeqCst);
+            reset_document(&mut doc);
+            checked = 0;
+            clock.pending_since = None;
+            clock.idle_since = Instant::now();
+            match after {
+                After::Stop => {
+                    shared.request_stop();
+                    slot.release();
+                    let _ = stream.shutdown(Shutdown::Both);
+                    return;
+                }
+                // (A document that ended with its line has no rest of the line to drop.)
+                After::Refused if b != b'\n' => framer.skip_line(),
+                After::Refused | After::Continue => {}
+            }
+            if b == b'\n' {
+                // A document that ended with its line (not an object or array): answer the line now.
+                reply.push(b'\n');
+                answered = true;
+                if stream.write_all(&reply).is_err() {
+                    return;
+                }
+            } else {
+                held = true;
             }
         }
     }

@@ -21,14 +21,16 @@ pub mod bench;
 pub mod cli;
 pub mod config;
 mod connection;
+mod framing;
 mod limits;
 pub mod protocol;
 mod server;
 mod session;
 mod signals;
+mod validate;
 
 pub use cli::{usage, CliAction};
-pub use config::{ServerConfig, DEFAULT_POLL_US, MAX_POLL_US};
+pub use config::{ServerConfig, DEFAULT_MAX_CONNECTIONS_PER_PEER, DEFAULT_POLL_US, MAX_POLL_US};
 pub use log::LogLevel;
 pub use protocol::{parse_request, Request, RequestError, RunRequest};
 pub use server::{run_main, serve, serve_fallible, Server};

@@ -6,11 +6,12 @@
 
 use std::fmt::Write as _;
 use std::io;
-use std::sync::{Condvar, Mutex, MutexGuard, PoisonError};
 
 use atrgen_runtime::SolverStatus;
+use serde::de::DeserializeSeed;
 use serde::Deserialize;
-use serde_json::{Map, Value};
+
+use crate::validate::{Faults, RequestSeed};
 
 /// Error code: invalid request (malformed JSON, invalid UTF-8, unknown request, wrong types, too large).
 pub const ERROR_INVALID_REQUEST: u16 = 1000;
@@ -64,7 +65,7 @@ pub enum Request {
 }
 
 /// At most this many key names are listed in an error message.
-const MAX_NAMES_SHOWN: usize = 8;
+pub(crate) const MAX_NAMES_SHOWN: usize = 8;
 /// Longest name echoed in an error message, in characters.
 const MAX_NAME_CHARS: usize = 64;
 
@@ -74,17 +75,6 @@ pub(crate) fn shown(name: &str) -> String {
     match name.char_indices().nth(MAX_NAME_CHARS) {
         Some((cut, _)) => format!("{}...", &name[..cut]),
         None => name.to_string(),
-    }
-}
-
-fn type_name(value: &Value) -> &'static str {
-    match value {
-        Value::Null => "null",
-        Value::Bool(_) => "a boolean",
-        Value::Number(_) => "a number",
-        Value::String(_) => "a string",
-        Value::Array(_) => "an array",
-        Value::Object(_) => "an object",
     }
 }
 
@@ -138,92 +128,6 @@ fn json_error(text: &str, err: &serde_json::Error) -> RequestError {
     invalid(format!("malformed JSON: {description}"))
 }
 
-fn parse_vector(name: &str, value: &Value) -> Result<Vec<f64>, RequestError> {
-    let items = match value {
-        Value::Array(items) => items,
-        other => {
-            return Err(invalid(format!(
-                "wrong type of '{name}': expected an array of numbers, found {}",
-                type_name(other)
-            )))
-        }
-    };
-    let mut out = Vec::with_capacity(items.len());
-    for (i, item) in items.iter().enumerate() {
-        match item.as_f64() {
-            Some(x) if x.is_finite() => out.push(x),
-            Some(_) => {
-                return Err(invalid(format!(
-                    "non-finite number in '{name}[{i}]': numbers must be finite"
-                )))
-            }
-            None => {
-                return Err(invalid(format!(
-                    "wrong type of '{name}[{i}]': expected a number, found {}",
-                    type_name(item)
-                )))
-            }
-        }
-    }
-    Ok(out)
-}
-
-fn parse_run(value: &Value) -> Result<RunRequest, RequestError> {
-    let fields: &Map<String, Value> = match value {
-        Value::Object(fields) => fields,
-        other => {
-            return Err(invalid(format!(
-                "wrong type of 'Run': expected an object with a 'parameter' array, found {}",
-                type_name(other)
-            )))
-        }
-    };
-    let mut run = RunRequest::default();
-    let mut have_parameter = false;
-    for (key, field) in fields {
-        if field.is_null() {
-            // null means "not given", as serde's Option does in Optimization Engine.
-            continue;
-        }
-        match key.as_str() {
-            "parameter" => {
-                run.parameter = parse_vector("parameter", field)?;
-                have_parameter = true;
-            }
-            "initial_guess" => run.initial_guess = Some(parse_vector("initial_guess", field)?),
-            "initial_lagrange_multipliers" => {
-                run.initial_lagrange_multipliers =
-                    Some(parse_vector("initial_lagrange_multipliers", field)?)
-            }
-            "initial_penalty" => match field.as_f64() {
-                Some(c) if c.is_finite() && c > 0.0 => run.initial_penalty = Some(c),
-                Some(c) => {
-                    return Err(invalid(format!(
-                        "invalid 'initial_penalty': provided {c}, expected a positive finite number"
-                    )))
-                }
-                None => {
-                    return Err(invalid(format!(
-                        "wrong type of 'initial_penalty': expected a number, found {}",
-                        type_name(field)
-                    )))
-                }
-            },
-            other => {
-                return Err(invalid(format!(
-                    "unknown field '{}' in Run: expected parameter, initial_guess, \
-                     initial_lagrange_multipliers or initial_penalty",
-                    shown(other)
-                )))
-            }
-        }
-    }
-    if !have_parameter {
-        return Err(invalid("missing field 'parameter' in Run".to_string()));
-    }
-    Ok(run)
-}
-
 /// The body of a well-formed `Run`, deserialised straight from the text (no JSON tree): a null field
 /// is "not given", as in the tree path.
 #[derive(Deserialize)]
@@ -270,7 +174,7 @@ pub(crate) fn parse_typed_run(text: &str) -> Option<RunRequest> {
 /// Parses one request document (the bytes of a line or of a one-shot request).
 ///
 /// A valid `Run` is deserialised directly into vectors (fast, and 8 bytes per number); anything else,
-/// or a `Run` the fast path rejects, is parsed into a JSON tree to name exactly what is wrong.
+/// or a `Run` the fast path rejects, takes the streaming slow path that names the first fault.
 pub fn parse_request(bytes: &[u8]) -> Result<Request, RequestError> {
     // RFC 8259 lets a parser ignore a leading byte-order mark; some Windows tools write one.
     let bytes = bytes.strip_prefix(b"\xEF\xBB\xBF").unwrap_or(bytes);
@@ -282,93 +186,60 @@ pub fn parse_request(bytes: &[u8]) -> Result<Request, RequestError> {
     })?;
     match parse_typed_run(text) {
         Some(run) => Ok(Request::Run(run)),
-        None => parse_tree(text),
+        None => parse_validating(text).map_err(|refusal| match refusal {
+            Refusal::Json(e) => json_error(text, &e),
+            Refusal::Fault(message) => invalid(message),
+        }),
     }
 }
 
-/// A request longer than this takes a permit before it is parsed into a tree.
-pub(crate) const LARGE_TREE_BYTES: usize = 64 * 1024;
-/// Large trees built at once, process-wide: a JSON tree costs about 15 times its text, so 64 clients
-/// sending large malformed requests cost `TREE_PERMITS` trees, not 64.
-pub(crate) const TREE_PERMITS: usize = 2;
-static TREES_BUILDING: Mutex<usize> = Mutex::new(0);
-static TREE_DONE: Condvar = Condvar::new();
-
-/// The right to build one large tree; given back on drop.
-pub(crate) struct TreePermit;
-
-fn trees_building() -> MutexGuard<'static, usize> {
-    // The counter stays consistent even if a holder panicked: only this module touches it.
-    TREES_BUILDING
-        .lock()
-        .unwrap_or_else(PoisonError::into_inner)
+/// Why the slow path refused a document.
+pub(crate) enum Refusal {
+    /// Not JSON (or nested too deep, or not finished): serde_json's error.
+    Json(serde_json::Error),
+    /// Well-formed JSON that is not a valid request: the first fault, in words.
+    Fault(String),
 }
 
-impl TreePermit {
-    pub(crate) fn acquire() -> TreePermit {
-        let mut building = trees_building();
-        while *building >= TREE_PERMITS {
-            building = TREE_DONE
-                .wait(building)
-                .unwrap_or_else(PoisonError::into_inner);
-        }
-        *building += 1;
-        TreePermit
+/// The slow path: one streaming pass over `text` that builds the request or names its first fault,
+/// without a JSON tree (see `validate`).
+pub(crate) fn parse_validating(text: &str) -> Result<Request, Refusal> {
+    let faults = Faults::default();
+    let mut de = serde_json::Deserializer::from_str(text);
+    let request = RequestSeed(&faults)
+        .deserialize(&mut de)
+        .and_then(|request| de.end().map(|()| request))
+        .map_err(Refusal::Json)?;
+    match (faults.take(), request) {
+        (Some(fault), _) => Err(Refusal::Fault(fault)),
+        (None, Some(request)) => Ok(request),
+        (None, None) => Err(Refusal::Fault("not a request".to_string())),
     }
 }
 
-impl Drop for TreePermit {
-    fn drop(&mut self) {
-        let mut building = trees_building();
-        *building = building.saturating_sub(1);
-        TREE_DONE.notify_one();
-    }
-}
-
-/// The tree path: slower, but it names the first fault of any request precisely.
-pub(crate) fn parse_tree(text: &str) -> Result<Request, RequestError> {
-    // Held until the tree is dropped at the end of this function.
-    let _permit = (text.len() > LARGE_TREE_BYTES).then(TreePermit::acquire);
-    let value: Value = serde_json::from_str(text).map_err(|e| json_error(text, &e))?;
-    let object = match &value {
-        Value::Object(object) => object,
-        other => {
-            return Err(invalid(format!(
-            "wrong type of request: expected an object with one key (Run, Ping or Kill), found {}",
-            type_name(other)
-        )))
-        }
+/// For a document still being received: the error it will get whatever follows, if that is already
+/// certain (a syntax error or a fault before the end of the text so far), else None.
+pub(crate) fn certain_error(bytes: &[u8]) -> Option<RequestError> {
+    let bytes = bytes.strip_prefix(b"\xEF\xBB\xBF").unwrap_or(bytes);
+    // A multi-byte character may be cut at the end: judge only the complete prefix.
+    let text = match std::str::from_utf8(bytes) {
+        Ok(text) => text,
+        Err(e) if e.error_len().is_none() => std::str::from_utf8(&bytes[..e.valid_up_to()]).ok()?,
+        Err(_) => return Some(utf8_error(bytes)),
     };
-    let mut entries = object.iter();
-    let (key, body) = match (entries.next(), entries.next()) {
-        (Some(entry), None) => entry,
-        _ => {
-            let keys: Vec<String> = object
-                .keys()
-                .take(MAX_NAMES_SHOWN)
-                .map(|k| shown(k))
-                .collect();
-            let more = if object.len() > MAX_NAMES_SHOWN {
-                ", ..."
-            } else {
-                ""
-            };
-            return Err(invalid(format!(
-                "a request is an object with exactly one key (Run, Ping or Kill), found {} keys {:?}{more}",
-                object.len(),
-                keys
-            )));
-        }
-    };
-    match key.as_str() {
-        "Ping" => Ok(Request::Ping),
-        "Kill" => Ok(Request::Kill),
-        "Run" => parse_run(body).map(Request::Run),
-        other => Err(invalid(format!(
-            "unknown request '{}': expected Run, Ping or Kill",
-            shown(other)
-        ))),
+    match parse_validating(text) {
+        Err(Refusal::Json(e)) if !e.is_eof() => Some(json_error(text, &e)),
+        _ => None,
     }
+}
+
+fn utf8_error(bytes: &[u8]) -> RequestError {
+    let at = std::str::from_utf8(bytes)
+        .err()
+        .map_or(0, |e| e.valid_up_to());
+    invalid(format!(
+        "request is not valid UTF-8: invalid byte at offset {at}"
+    ))
 }
 
 /// Appends `{"type":"Error","code":N,"message":"..."}` to `out`.
@@ -484,8 +355,6 @@ pub(crate) fn error_reply(code: u16, message: String) -> Vec<u8> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use std::thread;
-    use std::time::Duration;
 
     #[test]
     fn parses_the_three_requests() {
@@ -506,28 +375,67 @@ mod tests {
     }
 
     #[test]
-    fn large_trees_wait_for_a_permit_and_then_name_the_fault() {
-        let body = vec!["0"; LARGE_TREE_BYTES].join(",");
+    fn a_large_request_with_a_fault_at_the_end_is_named_without_a_tree() {
+        let n = 200_000;
+        let body = vec!["0"; n].join(",");
         let text = [r#"{"Run":{"parameter":["#, &body, r#","x"]}}"#].concat();
-        let held: Vec<TreePermit> = (0..TREE_PERMITS).map(|_| TreePermit::acquire()).collect();
-        let parser = thread::spawn(move || parse_request(text.as_bytes()));
-        thread::sleep(Duration::from_millis(100));
-        assert!(
-            !parser.is_finished(),
-            "a large tree was built without a permit"
-        );
-        drop(held);
-        let error = match parser.join() {
-            Ok(Err(error)) => error,
-            other => panic!("expected an error reply, got {other:?}"),
-        };
+        let error = parse_request(text.as_bytes()).expect_err("must be rejected");
         assert_eq!(error.code, ERROR_INVALID_REQUEST);
         assert_eq!(
             error.message,
-            format!(
-                "wrong type of 'parameter[{LARGE_TREE_BYTES}]': expected a number, found a string"
-            )
+            format!("wrong type of 'parameter[{n}]': expected a number, found a string")
         );
+    }
+
+    #[test]
+    fn duplicate_keys_are_refused_by_name() {
+        for (text, message) in [
+            (
+                r#"{"Run":{"parameter":[1,2,3,4,5],"parameter":[1]}}"#,
+                "duplicate key 'parameter' in Run",
+            ),
+            (
+                r#"{"Run":{"parameter":[1],"initial_penalty":-1,"initial_penalty":5}}"#,
+                "invalid 'initial_penalty': provided -1, expected a positive finite number",
+            ),
+            (
+                r#"{"Run":{"parameter":[1],"initial_penalty":5,"initial_penalty":-1}}"#,
+                "duplicate key 'initial_penalty' in Run",
+            ),
+            (
+                r#"{"Run":{"parameter":[1]},"Run":{"parameter":[2]}}"#,
+                "duplicate key 'Run' in the request",
+            ),
+            (
+                r#"{"Ping":1,"Ping":1}"#,
+                "duplicate key 'Ping' in the request",
+            ),
+        ] {
+            let error = parse_request(text.as_bytes()).expect_err(text);
+            assert_eq!(error.code, ERROR_INVALID_REQUEST);
+            assert_eq!(error.message, message, "{text}");
+        }
+    }
+
+    #[test]
+    fn a_document_still_arriving_is_refused_early_only_when_certain() {
+        assert_eq!(certain_error(br#"{"Run":{"parameter":[1,2"#), None);
+        assert_eq!(certain_error(b"{\n  \"Ping\": 1\n"), None);
+        assert_eq!(
+            certain_error("{\"Run\":{\"parameter\":[1,\"é".as_bytes()).map(|e| e.code),
+            None
+        );
+        let cut = "{\"Run\":{\"parameter\":[1],\"é".as_bytes();
+        assert_eq!(certain_error(&cut[..cut.len() - 1]), None);
+        let error = certain_error(b"{oops").expect("certain");
+        assert!(
+            error
+                .message
+                .starts_with("malformed JSON: key must be a string"),
+            "{}",
+            error.message
+        );
+        assert!(certain_error(b"{\"Run\" \"parameter\"").is_some());
     }
 
     #[test]
@@ -541,7 +449,7 @@ mod tests {
         ] {
             let fast = parse_typed_run(text).map(Request::Run);
             assert!(fast.is_some(), "fast path refused {text}");
-            assert_eq!(fast, parse_tree(text).ok(), "{text}");
+            assert_eq!(fast, parse_validating(text).ok(), "{text}");
         }
         // Anything the tree path treats differently (or rejects) is refused by the fast path.
         for text in [
@@ -559,14 +467,6 @@ mod tests {
         ] {
             assert_eq!(parse_typed_run(text), None, "{text}");
         }
-        // Duplicate keys: the last one wins, as before the fast path existed.
-        assert_eq!(
-            parse_request(br#"{"Run":{"parameter":[1],"parameter":[2]}}"#),
-            Ok(Request::Run(RunRequest {
-                parameter: vec![2.0],
-                ..RunRequest::default()
-            }))
-        );
     }
 
     fn code_of(bytes: &[u8]) -> u16 {

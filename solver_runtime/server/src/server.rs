@@ -15,9 +15,10 @@ use atrgen_runtime::{Optimizer, ProblemFunctions, SolverError};
 use crate::cli::{usage, CliAction};
 use crate::config::ServerConfig;
 use crate::connection::{close_with, serve_connection, Shared, MAX_REJECTING};
-use crate::limits::Slot;
+use crate::limits::{Slot, Slots};
 use crate::log::{set_log_level, LogLevel};
 use crate::protocol::{error_reply, ERROR_INVALID_REQUEST};
+use crate::session::Solvers;
 use crate::signals;
 
 /// A bound server, not yet accepting; `local_addr` tells the port when it was 0.
@@ -61,7 +62,7 @@ impl Server {
     /// Accepts connections until `Kill`, SIGINT or SIGTERM.
     pub fn run<P, F>(self, make_solver: F) -> io::Result<()>
     where
-        P: ProblemFunctions + 'static,
+        P: ProblemFunctions + Send + 'static,
         F: Fn() -> Result<Optimizer<P>, SolverError> + Send + Sync + 'static,
     {
         set_log_level(self.config.log_level);
@@ -72,12 +73,16 @@ impl Server {
         };
         let shared = Arc::new(Shared {
             config: self.config.clone(),
-            make_solver: Box::new(make_solver),
+            solvers: Solvers::new(Box::new(make_solver), self.config.max_connections),
             stop: AtomicBool::new(false),
-            active_connections: AtomicUsize::new(0),
+            slots: Slots::new(
+                self.config.max_connections,
+                self.config.max_connections_per_peer,
+            ),
             busy_requests: AtomicUsize::new(0),
             rejecting: AtomicUsize::new(0),
             wake_addr: SocketAddr::new(wake_ip, self.addr.port()),
+            bound_ip: self.addr.ip(),
         });
         if self.config.handle_signals {
             signals::install();
@@ -115,13 +120,10 @@ impl Server {
                     continue;
                 }
             };
-            let open = shared.active_connections.fetch_add(1, Ordering::SeqCst);
-            if open >= shared.config.max_connections {
-                shared.active_connections.fetch_sub(1, Ordering::SeqCst);
-                let message = format!(
-                    "server busy: {open} connections open, the limit is {}",
-                    shared.config.max_connections
-                );
+            let peer = stream
+                .peer_addr()
+                .map_or(IpAddr::V4(Ipv4Addr::UNSPECIFIED), |a| a.ip());
+            if let Err(message) = shared.slots.try_take(peer) {
                 log!(LogLevel::Warn, "{message}");
                 let _ = stream.set_write_timeout(Some(Duration::from_millis(100)));
                 let mut reply = error_reply(ERROR_INVALID_REQUEST, message);
@@ -151,7 +153,7 @@ impl Server {
             let spawned = thread::Builder::new()
                 .name("connection".to_string())
                 .spawn(move || {
-                    let mut slot = Slot::taken(&conn_shared.active_connections);
+                    let mut slot = Slot::taken(&conn_shared.slots, peer);
                     // A panic outside the solver (caught in `answer`) ends only this connection.
                     let _ = catch_unwind(AssertUnwindSafe(|| {
                         serve_connection(stream, &conn_shared, &mut slot)
@@ -159,7 +161,7 @@ impl Server {
                     drop(slot);
                 });
             if let Err(e) = spawned {
-                shared.active_connections.fetch_sub(1, Ordering::SeqCst);
+                shared.slots.give_back(peer);
                 log!(LogLevel::Error, "cannot start a connection thread: {e}");
             }
         }
@@ -201,7 +203,7 @@ fn announce(addr: SocketAddr) {
 }
 
 /// Binds, prints `listening on HOST:PORT` as the first stdout line, and serves until stopped.
-pub fn serve<P: ProblemFunctions + 'static>(
+pub fn serve<P: ProblemFunctions + Send + 'static>(
     config: ServerConfig,
     make_solver: impl Fn() -> Optimizer<P> + Send + Sync + 'static,
 ) -> io::Result<()> {
@@ -211,7 +213,7 @@ pub fn serve<P: ProblemFunctions + 'static>(
 /// As [`serve`], for a solver whose construction can fail (the failure is error 2000 on `Run`).
 pub fn serve_fallible<P, F>(config: ServerConfig, make_solver: F) -> io::Result<()>
 where
-    P: ProblemFunctions + 'static,
+    P: ProblemFunctions + Send + 'static,
     F: Fn() -> Result<Optimizer<P>, SolverError> + Send + Sync + 'static,
 {
     let server = Server::bind(config)?;
@@ -223,7 +225,7 @@ where
 /// built (exit 1 if not), serve until stopped (exit 0).
 pub fn run_main<P, F>(make_solver: F) -> ExitCode
 where
-    P: ProblemFunctions + 'static,
+    P: ProblemFunctions + Send + 'static,
     F: Fn() -> Result<Optimizer<P>, SolverError> + Send + Sync + 'static,
 {
     let mut args = std::env::args();
@@ -407,6 +409,11 @@ mod tests {
             ),
             (r#"{"Run":{"parameter":[1,2,-1]}}"#, 2000),
             ("{oops", 1000),
+            ("42", 1000),
+            (
+                r#"{"Run":{"parameter":[1,2,0]},"Run":{"parameter":[1,2,0]}}"#,
+                1000,
+            ),
         ] {
             let reply = request(&mut line, body);
             assert_eq!(reply["type"], "Error");
@@ -493,6 +500,49 @@ mod tests {
         assert_eq!(
             request(&mut line, r#"{"Ping":1}"#),
             serde_json::json!({"Pong":1})
+        );
+        kill(addr, handle);
+    }
+
+    fn one_shot(addr: SocketAddr, text: &str) -> Value {
+        let mut stream = TcpStream::connect(addr).expect("connect");
+        stream.write_all(text.as_bytes()).expect("send");
+        stream.shutdown(Shutdown::Write).expect("half-close");
+        let mut reply = String::new();
+        stream.read_to_string(&mut reply).expect("receive");
+        serde_json::from_str(&reply).expect("reply is JSON")
+    }
+
+    #[test]
+    fn a_closed_connections_solver_serves_the_next_connection_cold() {
+        static BUILT: AtomicUsize = AtomicUsize::new(0);
+        fn counted() -> Result<Optimizer<Toy>, SolverError> {
+            BUILT.fetch_add(1, Ordering::SeqCst);
+            toy()
+        }
+        let (addr, handle) = start(counted);
+        let run = r#"{"Run":{"parameter":[1,2,0]}}"#;
+        let first = one_shot(addr, run);
+        // A warm connection in between leaves nothing behind in the solver it hands back.
+        let mut line = TcpStream::connect(addr).expect("connect");
+        request(&mut line, r#"{"Run":{"parameter":[3,-1,0]}}"#);
+        request(&mut line, r#"{"Run":{"parameter":[3,-1,0]}}"#);
+        drop(line);
+        thread::sleep(Duration::from_millis(50));
+        let second = one_shot(addr, run);
+        for field in [
+            "num_inner_iterations",
+            "solution",
+            "lagrange_multipliers",
+            "penalty",
+            "cost",
+        ] {
+            assert_eq!(first[field], second[field], "{field}");
+        }
+        assert!(
+            BUILT.load(Ordering::SeqCst) <= 2,
+            "{}",
+            BUILT.load(Ordering::SeqCst)
         );
         kill(addr, handle);
     }

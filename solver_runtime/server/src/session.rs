@@ -1,6 +1,8 @@
 //! One connection's solver, created on its first `Run`, and the warm start carried from one `Run`
 //! to the next.
 
+use std::sync::{Mutex, MutexGuard, PoisonError};
+
 use atrgen_runtime::{check_len, Optimizer, ProblemFunctions, SolverError};
 
 use crate::protocol::{
@@ -8,8 +10,48 @@ use crate::protocol::{
     ERROR_INITIAL_GUESS_LENGTH, ERROR_MULTIPLIERS_LENGTH, ERROR_PARAMETER_LENGTH,
 };
 
-/// How a connection gets its solver: called once per connection, on its first `Run`.
+/// How the server builds a solver (when no spare one is at hand).
 pub type MakeSolver<P> = dyn Fn() -> Result<Optimizer<P>, SolverError> + Send + Sync;
+
+/// Where connections get their solvers. A connection's solver is handed back when it closes and reused
+/// by a later one: a solve depends only on its request and the warm start the connection passes in
+/// (the optimizer resets its own state at the start of every solve), so nothing crosses connections,
+/// and a one-shot connection does not pay for allocating and checking a solver.
+pub(crate) struct Solvers<P: ProblemFunctions> {
+    make: Box<MakeSolver<P>>,
+    spare: Mutex<Vec<Optimizer<P>>>,
+    max_spare: usize,
+}
+
+impl<P: ProblemFunctions> Solvers<P> {
+    pub(crate) fn new(make: Box<MakeSolver<P>>, max_spare: usize) -> Self {
+        Solvers {
+            make,
+            spare: Mutex::new(Vec::new()),
+            max_spare,
+        }
+    }
+
+    fn spare(&self) -> MutexGuard<'_, Vec<Optimizer<P>>> {
+        // A Vec's push and pop leave it consistent even if a holder panicked.
+        self.spare.lock().unwrap_or_else(PoisonError::into_inner)
+    }
+
+    fn take(&self) -> Result<Optimizer<P>, SolverError> {
+        let spare = self.spare().pop();
+        match spare {
+            Some(solver) => Ok(solver),
+            None => (self.make)(),
+        }
+    }
+
+    fn give_back(&self, solver: Optimizer<P>) {
+        let mut spare = self.spare();
+        if spare.len() < self.max_spare {
+            spare.push(solver);
+        }
+    }
+}
 
 /// Error `code` unless the vector `name`, if given, has `expected` entries (the runtime's
 /// [`check_len`], with the protocol's code and wording).
@@ -52,6 +94,13 @@ impl<P: ProblemFunctions> Session<P> {
         }
     }
 
+    /// Hands the solver (if any) back for a later connection.
+    pub(crate) fn close(&mut self, solvers: &Solvers<P>) {
+        if let Some(solver) = self.solver.take() {
+            solvers.give_back(solver);
+        }
+    }
+
     /// Drops the solver (after a panic it may be half-updated); the next `Run` builds a fresh one.
     pub(crate) fn reset(&mut self) {
         self.solver = None;
@@ -63,11 +112,12 @@ impl<P: ProblemFunctions> Session<P> {
     pub(crate) fn run(
         &mut self,
         run: &RunRequest,
-        make_solver: &MakeSolver<P>,
+        solvers: &Solvers<P>,
         out: &mut Vec<u8>,
     ) -> Result<(), RequestError> {
         if self.solver.is_none() {
-            let solver = make_solver()
+            let solver = solvers
+                .take()
                 .map_err(|e| solver_failed(format!("could not create the solver: {e}")))?;
             let dims = solver.dimensions();
             self.warm_u = vec![0.0; dims.n_u];

@@ -1,0 +1,180 @@
+//! Where one request document ends, found in O(new bytes): requests are framed by the JSON value
+//! itself, as Optimization Engine's server reads one document, so a document may span lines, and
+//! consecutive documents on a connection (separated by whitespace or newlines) are answered in order.
+//!
+//! The framer only follows strings and bracket depth; the complete document is then parsed (and
+//! its faults named) by serde_json. A document that does not start with `{` or `[` ends at the end of
+//! its line (it is an error anyway). Whitespace between documents is dropped at once, never buffered.
+
+/// What one byte did.
+#[derive(Debug, PartialEq, Eq)]
+pub(crate) enum Step {
+    /// Whitespace between documents, the rest of the line after a document, or a skipped byte.
+    Dropped,
+    /// Whitespace between documents beyond the line a document ended on: the client is starting
+    /// something, so the request timeout runs from here.
+    Waiting,
+    /// A byte of the current document (appended by the caller).
+    Inside,
+    /// A newline inside an unfinished container document (the caller may check it early).
+    InsideNewline,
+    /// The last byte of the current document (appended by the caller): answer it.
+    Complete,
+}
+
+#[derive(Default)]
+pub(crate) struct Framer {
+    in_document: bool,
+    container: bool,
+    depth: usize,
+    in_string: bool,
+    escaped: bool,
+    /// Just after a document: the rest of its line (spaces, `\r`, the `\n`) belongs to it.
+    after_document: bool,
+    /// After an error: drop everything up to the next newline, then start afresh.
+    skipping: bool,
+}
+
+impl Framer {
+    /// True while a document has started and not ended.
+    pub(crate) fn in_document(&self) -> bool {
+        self.in_document
+    }
+
+    /// Drop the rest of the current line: after an error, resynchronise at the next newline.
+    pub(crate) fn skip_line(&mut self) {
+        *self = Framer {
+            skipping: true,
+            ..Framer::default()
+        };
+    }
+
+    pub(crate) fn skipping(&self) -> bool {
+        self.skipping
+    }
+
+    pub(crate) fn push(&mut self, b: u8) -> Step {
+        if self.skipping {
+            if b == b'\n' {
+                self.skipping = false;
+            }
+            return Step::Dropped;
+        }
+        if !self.in_document {
+            if b.is_ascii_whitespace() {
+                if self.after_document {
+                    if b == b'\n' {
+                        self.after_document = false;
+                    }
+                    return Step::Dropped;
+                }
+                return Step::Waiting;
+            }
+            self.after_document = false;
+            self.in_document = true;
+            self.container = b == b'{' || b == b'[';
+            self.depth = usize::from(self.container);
+            self.in_string = false;
+            self.escaped = false;
+            return Step::Inside;
+        }
+        if !self.container {
+            if b != b'\n' {
+                return Step::Inside;
+            }
+            // The newline ends this document and its line at once.
+            let step = self.end();
+            self.after_document = false;
+            return step;
+        }
+        if self.in_string {
+            if self.escaped {
+                self.escaped = false;
+            } else if b == b'\\' {
+                self.escaped = true;
+            } else if b == b'"' {
+                self.in_string = false;
+            }
+            return if b == b'\n' {
+                Step::InsideNewline
+            } else {
+                Step::Inside
+            };
+        }
+        match b {
+            b'"' => self.in_string = true,
+            b'{' | b'[' => self.depth += 1,
+            b'}' | b']' => {
+                self.depth = self.depth.saturating_sub(1);
+                if self.depth == 0 {
+                    return self.end();
+                }
+            }
+            b'\n' => return Step::InsideNewline,
+            _ => {}
+        }
+        Step::Inside
+    }
+
+    fn end(&mut self) -> Step {
+        self.in_document = false;
+        self.after_document = true;
+        Step::Complete
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The documents `text` is framed into (the complete ones), as strings.
+    fn frames(text: &str) -> Vec<String> {
+        let mut framer = Framer::default();
+        let (mut out, mut current) = (Vec::new(), Vec::new());
+        for &b in text.as_bytes() {
+            match framer.push(b) {
+                Step::Inside | Step::InsideNewline => current.push(b),
+                Step::Complete => {
+                    current.push(b);
+                    out.push(String::from_utf8_lossy(&current).into_owned());
+                    current.clear();
+                }
+                Step::Dropped | Step::Waiting => {}
+            }
+        }
+        out
+    }
+
+    #[test]
+    fn documents_end_with_their_value_not_their_line() {
+        assert_eq!(frames("{\n  \"Ping\": 1\n}"), ["{\n  \"Ping\": 1\n}"]);
+        assert_eq!(
+            frames("{\"Ping\":1}\r\n{\"Ping\":1} {\"Kill\":1}\n"),
+            ["{\"Ping\":1}", "{\"Ping\":1}", "{\"Kill\":1}"]
+        );
+        assert_eq!(
+            frames(r#"{"a":"}{\"]","b":[[]]}[1]"#),
+            [r#"{"a":"}{\"]","b":[[]]}"#, "[1]"]
+        );
+        assert_eq!(frames("42 x\n"), ["42 x\n"]);
+        assert_eq!(
+            frames("{\"Run\":{\"parameter\":[1,2\n"),
+            Vec::<String>::new()
+        );
+    }
+
+    #[test]
+    fn whitespace_after_a_line_waits_and_skipping_stops_at_the_newline() {
+        let mut framer = Framer::default();
+        for &b in b"{}  \r" {
+            framer.push(b);
+        }
+        assert_eq!(framer.push(b'\n'), Step::Dropped);
+        assert_eq!(framer.push(b' '), Step::Waiting);
+        framer.skip_line();
+        assert_eq!(framer.push(b'{'), Step::Dropped);
+        assert_eq!(framer.push(b'\n'), Step::Dropped);
+        assert_eq!(framer.push(b'{'), Step::Inside);
+        assert!(framer.in_document());
+    }
+}

@@ -1,0 +1,465 @@
+//! The slow path of a request: one streaming pass with serde's visitors that builds the request and
+//! names its first fault (wrong type, unknown or duplicate key, missing field) without building a
+//! JSON tree, so a large malformed request costs its text and no more.
+//!
+//! A fault is recorded and the rest of the document is still read (as `Skip`), so a syntax
+//! error or a nesting beyond 128 anywhere in the text is reported before it, as a parser that first
+//! reads the whole document would.
+
+use std::cell::RefCell;
+use std::fmt;
+
+use serde::de::{self, Deserialize, DeserializeSeed, Deserializer, MapAccess, SeqAccess, Visitor};
+
+use crate::protocol::{shown, Request, RunRequest, MAX_NAMES_SHOWN};
+
+/// The first fault found in a well-formed document, if any.
+#[derive(Default)]
+pub(crate) struct Faults(RefCell<Option<String>>);
+
+impl Faults {
+    fn record(&self, message: String) {
+        let mut first = self.0.borrow_mut();
+        if first.is_none() {
+            *first = Some(message);
+        }
+    }
+
+    fn any(&self) -> bool {
+        self.0.borrow().is_some()
+    }
+
+    pub(crate) fn take(&self) -> Option<String> {
+        self.0.borrow_mut().take()
+    }
+}
+
+/// Any value, read and dropped. Unlike serde's `IgnoredAny` (which serde_json skips without counting
+/// depth) it goes through `deserialize_any`, so serde_json's nesting limit of 128 applies.
+struct Skip;
+
+impl<'de> Deserialize<'de> for Skip {
+    fn deserialize<D: Deserializer<'de>>(de: D) -> Result<Skip, D::Error> {
+        de.deserialize_any(Kind).map(|_| Skip)
+    }
+}
+
+/// What a value turned out to be, in words for an error message.
+struct Found(&'static str);
+
+/// Consumes any value and says what it was (the rest of a faulty value is only read).
+struct Kind;
+
+impl<'de> Visitor<'de> for Kind {
+    type Value = Found;
+    fn expecting(&self, f: &mut fmt::Formatter) -> fmt::Result {
+        f.write_str("any JSON value")
+    }
+    fn visit_bool<E>(self, _: bool) -> Result<Found, E> {
+        Ok(Found("a boolean"))
+    }
+    fn visit_i64<E>(self, _: i64) -> Result<Found, E> {
+        Ok(Found("a number"))
+    }
+    fn visit_u64<E>(self, _: u64) -> Result<Found, E> {
+        Ok(Found("a number"))
+    }
+    fn visit_f64<E>(self, _: f64) -> Result<Found, E> {
+        Ok(Found("a number"))
+    }
+    fn visit_str<E>(self, _: &str) -> Result<Found, E> {
+        Ok(Found("a string"))
+    }
+    fn visit_unit<E>(self) -> Result<Found, E> {
+        Ok(Found("null"))
+    }
+    fn visit_seq<A: SeqAccess<'de>>(self, mut seq: A) -> Result<Found, A::Error> {
+        while seq.next_element::<Skip>()?.is_some() {}
+        Ok(Found("an array"))
+    }
+    fn visit_map<A: MapAccess<'de>>(self, mut map: A) -> Result<Found, A::Error> {
+        while map.next_entry::<Skip, Skip>()?.is_some() {}
+        Ok(Found("an object"))
+    }
+}
+
+/// One number of a vector: `Some(x)`, or `None` with the fault recorded.
+struct Number<'a> {
+    faults: &'a Faults,
+    name: &'a str,
+    index: usize,
+}
+
+impl<'de> DeserializeSeed<'de> for Number<'_> {
+    type Value = Option<f64>;
+    fn deserialize<D: Deserializer<'de>>(self, de: D) -> Result<Option<f64>, D::Error> {
+        de.deserialize_any(self)
+    }
+}
+
+impl<'de> Visitor<'de> for Number<'_> {
+    type Value = Option<f64>;
+    fn expecting(&self, f: &mut fmt::Formatter) -> fmt::Result {
+        f.write_str("a number")
+    }
+    fn visit_i64<E>(self, x: i64) -> Result<Option<f64>, E> {
+        Ok(Some(x as f64))
+    }
+    fn visit_u64<E>(self, x: u64) -> Result<Option<f64>, E> {
+        Ok(Some(x as f64))
+    }
+    fn visit_f64<E>(self, x: f64) -> Result<Option<f64>, E> {
+        Ok(Some(x))
+    }
+    fn visit_bool<E>(self, _: bool) -> Result<Option<f64>, E> {
+        self.wrong("a boolean")
+    }
+    fn visit_str<E>(self, _: &str) -> Result<Option<f64>, E> {
+        self.wrong("a string")
+    }
+    fn visit_unit<E>(self) -> Result<Option<f64>, E> {
+        self.wrong("null")
+    }
+    fn visit_seq<A: SeqAccess<'de>>(self, seq: A) -> Result<Option<f64>, A::Error> {
+        let Found(what) = Kind.visit_seq(seq)?;
+        self.wrong(what)
+    }
+    fn visit_map<A: MapAccess<'de>>(self, map: A) -> Result<Option<f64>, A::Error> {
+        let Found(what) = Kind.visit_map(map)?;
+        self.wrong(what)
+    }
+}
+
+impl Number<'_> {
+    fn wrong<E>(&self, found: &str) -> Result<Option<f64>, E> {
+        self.faults.record(format!(
+            "wrong type of '{}[{}]': expected a number, found {found}",
+            self.name, self.index
+        ));
+        Ok(None)
+    }
+}
+
+/// An array of numbers (or null: not given).
+struct Vector<'a> {
+    faults: &'a Faults,
+    name: &'a str,
+}
+
+impl<'de> DeserializeSeed<'de> for Vector<'_> {
+    type Value = Option<Vec<f64>>;
+    fn deserialize<D: Deserializer<'de>>(self, de: D) -> Result<Self::Value, D::Error> {
+        de.deserialize_any(self)
+    }
+}
+
+impl<'de> Visitor<'de> for Vector<'_> {
+    type Value = Option<Vec<f64>>;
+    fn expecting(&self, f: &mut fmt::Formatter) -> fmt::Result {
+        f.write_str("an array of numbers")
+    }
+    fn visit_unit<E>(self) -> Result<Self::Value, E> {
+        Ok(None)
+    }
+    fn visit_seq<A: SeqAccess<'de>>(self, mut seq: A) -> Result<Self::Value, A::Error> {
+        let mut out = Vec::with_capacity(seq.size_hint().unwrap_or(0).min(1 << 16));
+        let mut index = 0;
+        while let Some(x) = seq.next_element_seed(Number {
+            faults: self.faults,
+            name: self.name,
+            index,
+        })? {
+            if let Some(x) = x {
+                // Memory stays the text's once a fault is known: the request will not be solved.
+                if !self.faults.any() {
+                    out.push(x);
+                }
+            }
+            index += 1;
+        }
+        Ok(Some(out))
+    }
+    fn visit_bool<E>(self, _: bool) -> Result<Self::Value, E> {
+        self.wrong("a boolean")
+    }
+    fn visit_i64<E>(self, _: i64) -> Result<Self::Value, E> {
+        self.wrong("a number")
+    }
+    fn visit_u64<E>(self, _: u64) -> Result<Self::Value, E> {
+        self.wrong("a number")
+    }
+    fn visit_f64<E>(self, _: f64) -> Result<Self::Value, E> {
+        self.wrong("a number")
+    }
+    fn visit_str<E>(self, _: &str) -> Result<Self::Value, E> {
+        self.wrong("a string")
+    }
+    fn visit_map<A: MapAccess<'de>>(self, map: A) -> Result<Self::Value, A::Error> {
+        let Found(what) = Kind.visit_map(map)?;
+        self.wrong(what)
+    }
+}
+
+impl Vector<'_> {
+    fn wrong<E>(&self, found: &str) -> Result<Option<Vec<f64>>, E> {
+        self.faults.record(format!(
+            "wrong type of '{}': expected an array of numbers, found {found}",
+            self.name
+        ));
+        Ok(None)
+    }
+}
+
+/// The body of `Run`.
+struct RunBody<'a>(&'a Faults);
+
+impl<'de> DeserializeSeed<'de> for RunBody<'_> {
+    type Value = RunRequest;
+    fn deserialize<D: Deserializer<'de>>(self, de: D) -> Result<RunRequest, D::Error> {
+        de.deserialize_any(self)
+    }
+}
+
+const RUN_FIELDS: [&str; 4] = [
+    "parameter",
+    "initial_guess",
+    "initial_lagrange_multipliers",
+    "initial_penalty",
+];
+
+impl<'de> Visitor<'de> for RunBody<'_> {
+    type Value = RunRequest;
+    fn expecting(&self, f: &mut fmt::Formatter) -> fmt::Result {
+        f.write_str("an object")
+    }
+    fn visit_map<A: MapAccess<'de>>(self, mut map: A) -> Result<RunRequest, A::Error> {
+        let faults = self.0;
+        let mut run = RunRequest::default();
+        let mut seen = [false; 4];
+        let mut have_parameter = false;
+        while let Some(key) = map.next_key::<std::borrow::Cow<'de, str>>()? {
+            let field = RUN_FIELDS.iter().position(|f| *f == key);
+            let Some(i) = field else {
+                faults.record(format!(
+                    "unknown field '{}' in Run: expected parameter, initial_guess, \
+                     initial_lagrange_multipliers or initial_penalty",
+                    shown(&key)
+                ));
+                map.next_value::<Skip>()?;
+                continue;
+            };
+            if std::mem::replace(&mut seen[i], true) {
+                faults.record(format!("duplicate key '{}' in Run", RUN_FIELDS[i]));
+            }
+            let name = RUN_FIELDS[i];
+            match i {
+                3 => {
+                    // A wrong type is named here; Penalty checks the value of a number.
+                    let c = map.next_value_seed(PenaltyOrType(faults))?;
+                    run.initial_penalty = c;
+                }
+                _ => {
+                    let v = map.next_value_seed(Vector { faults, name })?;
+                    match i {
+                        0 => {
+                            have_parameter |= v.is_some();
+                            run.parameter = v.unwrap_or_default();
+                        }
+                        1 => run.initial_guess = v,
+                        _ => run.initial_lagrange_multipliers = v,
+                    }
+                }
+            }
+        }
+        if !have_parameter {
+            faults.record("missing field 'parameter' in Run".to_string());
+        }
+        Ok(run)
+    }
+    fn visit_seq<A: SeqAccess<'de>>(self, seq: A) -> Result<RunRequest, A::Error> {
+        let Found(what) = Kind.visit_seq(seq)?;
+        self.wrong(what)
+    }
+    fn visit_bool<E>(self, _: bool) -> Result<RunRequest, E> {
+        self.wrong("a boolean")
+    }
+    fn visit_i64<E>(self, _: i64) -> Result<RunRequest, E> {
+        self.wrong("a number")
+    }
+    fn visit_u64<E>(self, _: u64) -> Result<RunRequest, E> {
+        self.wrong("a number")
+    }
+    fn visit_f64<E>(self, _: f64) -> Result<RunRequest, E> {
+        self.wrong("a number")
+    }
+    fn visit_str<E>(self, _: &str) -> Result<RunRequest, E> {
+        self.wrong("a string")
+    }
+    fn visit_unit<E>(self) -> Result<RunRequest, E> {
+        self.wrong("null")
+    }
+}
+
+impl RunBody<'_> {
+    fn wrong<E>(&self, found: &str) -> Result<RunRequest, E> {
+        self.0.record(format!(
+            "wrong type of 'Run': expected an object with a 'parameter' array, found {found}"
+        ));
+        Ok(RunRequest::default())
+    }
+}
+
+/// `initial_penalty`: names a wrong type, then checks the number's value.
+struct PenaltyOrType<'a>(&'a Faults);
+
+impl<'de> DeserializeSeed<'de> for PenaltyOrType<'_> {
+    type Value = Option<f64>;
+    fn deserialize<D: Deserializer<'de>>(self, de: D) -> Result<Option<f64>, D::Error> {
+        de.deserialize_any(self)
+    }
+}
+
+impl<'de> Visitor<'de> for PenaltyOrType<'_> {
+    type Value = Option<f64>;
+    fn expecting(&self, f: &mut fmt::Formatter) -> fmt::Result {
+        f.write_str("a number")
+    }
+    fn visit_unit<E>(self) -> Result<Option<f64>, E> {
+        Ok(None)
+    }
+    fn visit_i64<E>(self, x: i64) -> Result<Option<f64>, E> {
+        self.value(x as f64)
+    }
+    fn visit_u64<E>(self, x: u64) -> Result<Option<f64>, E> {
+        self.value(x as f64)
+    }
+    fn visit_f64<E>(self, x: f64) -> Result<Option<f64>, E> {
+        self.value(x)
+    }
+    fn visit_bool<E>(self, _: bool) -> Result<Option<f64>, E> {
+        self.wrong("a boolean")
+    }
+    fn visit_str<E>(self, _: &str) -> Result<Option<f64>, E> {
+        self.wrong("a string")
+    }
+    fn visit_seq<A: SeqAccess<'de>>(self, seq: A) -> Result<Option<f64>, A::Error> {
+        let Found(what) = Kind.visit_seq(seq)?;
+        self.wrong(what)
+    }
+    fn visit_map<A: MapAccess<'de>>(self, map: A) -> Result<Option<f64>, A::Error> {
+        let Found(what) = Kind.visit_map(map)?;
+        self.wrong(what)
+    }
+}
+
+impl PenaltyOrType<'_> {
+    fn value<E>(&self, c: f64) -> Result<Option<f64>, E> {
+        if c.is_finite() && c > 0.0 {
+            return Ok(Some(c));
+        }
+        self.0.record(format!(
+            "invalid 'initial_penalty': provided {c}, expected a positive finite number"
+        ));
+        Ok(None)
+    }
+    fn wrong<E>(&self, found: &str) -> Result<Option<f64>, E> {
+        self.0.record(format!(
+            "wrong type of 'initial_penalty': expected a number, found {found}"
+        ));
+        Ok(None)
+    }
+}
+
+/// The whole request: an object with exactly one key, Run, Ping or Kill.
+pub(crate) struct RequestSeed<'a>(pub(crate) &'a Faults);
+
+impl<'de> DeserializeSeed<'de> for RequestSeed<'_> {
+    type Value = Option<Request>;
+    fn deserialize<D: Deserializer<'de>>(self, de: D) -> Result<Option<Request>, D::Error> {
+        de.deserialize_any(self)
+    }
+}
+
+impl<'de> Visitor<'de> for RequestSeed<'_> {
+    type Value = Option<Request>;
+    fn expecting(&self, f: &mut fmt::Formatter) -> fmt::Result {
+        f.write_str("an object with one key (Run, Ping or Kill)")
+    }
+    fn visit_map<A: MapAccess<'de>>(self, mut map: A) -> Result<Option<Request>, A::Error> {
+        let faults = self.0;
+        let mut keys: Vec<String> = Vec::new();
+        let mut first = String::new();
+        let mut count = 0usize;
+        let mut request = None;
+        while let Some(key) = map.next_key::<std::borrow::Cow<'de, str>>()? {
+            count += 1;
+            if count == 1 {
+                first = key.to_string();
+                request = match key.as_ref() {
+                    "Ping" => map.next_value::<Skip>().map(|_| Some(Request::Ping))?,
+                    "Kill" => map.next_value::<Skip>().map(|_| Some(Request::Kill))?,
+                    "Run" => Some(Request::Run(map.next_value_seed(RunBody(faults))?)),
+                    other => {
+                        map.next_value::<Skip>()?;
+                        keys.push(shown(other));
+                        None
+                    }
+                };
+                if request.is_some() {
+                    keys.push(shown(&key));
+                }
+                continue;
+            }
+            map.next_value::<Skip>()?;
+            if count == 2 && key == first {
+                faults.record(format!("duplicate key '{}' in the request", shown(&key)));
+            }
+            if keys.len() < MAX_NAMES_SHOWN {
+                keys.push(shown(&key));
+            }
+        }
+        if count != 1 {
+            let more = if count > MAX_NAMES_SHOWN { ", ..." } else { "" };
+            faults.record(format!(
+                "a request is an object with exactly one key (Run, Ping or Kill), found {count} keys {keys:?}{more}"
+            ));
+        } else if request.is_none() {
+            faults.record(format!(
+                "unknown request '{}': expected Run, Ping or Kill",
+                keys[0]
+            ));
+        }
+        Ok(request)
+    }
+    fn visit_seq<A: SeqAccess<'de>>(self, seq: A) -> Result<Option<Request>, A::Error> {
+        let Found(what) = Kind.visit_seq(seq)?;
+        Ok(self.wrong(what))
+    }
+    fn visit_bool<E: de::Error>(self, _: bool) -> Result<Option<Request>, E> {
+        Ok(self.wrong("a boolean"))
+    }
+    fn visit_i64<E: de::Error>(self, _: i64) -> Result<Option<Request>, E> {
+        Ok(self.wrong("a number"))
+    }
+    fn visit_u64<E: de::Error>(self, _: u64) -> Result<Option<Request>, E> {
+        Ok(self.wrong("a number"))
+    }
+    fn visit_f64<E: de::Error>(self, _: f64) -> Result<Option<Request>, E> {
+        Ok(self.wrong("a number"))
+    }
+    fn visit_str<E: de::Error>(self, _: &str) -> Result<Option<Request>, E> {
+        Ok(self.wrong("a string"))
+    }
+    fn visit_unit<E: de::Error>(self) -> Result<Option<Request>, E> {
+        Ok(self.wrong("null"))
+    }
+}
+
+impl RequestSeed<'_> {
+    fn wrong(&self, found: &str) -> Option<Request> {
+        self.0.record(format!(
+            "wrong type of request: expected an object with one key (Run, Ping or Kill), found {found}"
+        ));
+        None
+    }
+}
