@@ -111,6 +111,11 @@ def test_a_trickle_of_whitespace_is_closed_within_the_request_timeout(atr_format
                 finally:
                     sock.setblocking(True)
             elapsed = time.monotonic() - started
+            try:  # the rest of the reply, if the close came between two probes
+                while not reply.endswith(b"\n") and (chunk := sock.recv(65536)):
+                    reply += chunk
+            except OSError:
+                pass
         # Bounded, not timed: closed long before the 4 s of trickle (and the 300 s idle timeout).
         assert elapsed < 4.0, elapsed
         assert json.loads(reply.splitlines()[0])["message"].startswith("request timed out")

@@ -40,6 +40,8 @@ pub(crate) struct Shared<P: ProblemFunctions> {
     pub(crate) wake_addr: SocketAddr,
     /// The address the server listens on (Kill from remote peers depends on it).
     pub(crate) bound_ip: IpAddr,
+    /// Connection threads waiting in `accept`.
+    pub(crate) accepting: AtomicUsize,
 }
 
 impl<P: ProblemFunctions> Shared<P> {

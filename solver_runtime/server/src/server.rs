@@ -2,7 +2,9 @@
 //! entry points `serve` and `run_main` of a server binary.
 
 use std::io::{self, Write};
-use std::net::{IpAddr, Ipv4Addr, Ipv6Addr, Shutdown, SocketAddr, TcpListener, ToSocketAddrs};
+use std::net::{
+    IpAddr, Ipv4Addr, Ipv6Addr, Shutdown, SocketAddr, TcpListener, TcpStream, ToSocketAddrs,
+};
 use std::panic::{catch_unwind, AssertUnwindSafe};
 use std::process::ExitCode;
 use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
@@ -83,6 +85,7 @@ impl Server {
             rejecting: AtomicUsize::new(0),
             wake_addr: SocketAddr::new(wake_ip, self.addr.port()),
             bound_ip: self.addr.ip(),
+            accepting: AtomicUsize::new(0),
         });
         if self.config.handle_signals {
             signals::install();
@@ -107,63 +110,11 @@ impl Server {
             self.config.max_connections,
             self.config.max_request_bytes
         );
-        for incoming in self.listener.incoming() {
-            if shared.stop.load(Ordering::SeqCst) {
-                break;
-            }
-            let mut stream = match incoming {
-                Ok(stream) => stream,
-                Err(e) => {
-                    // E.g. out of file descriptors: back off instead of spinning.
-                    log!(LogLevel::Warn, "accept failed: {e}");
-                    thread::sleep(Duration::from_millis(10));
-                    continue;
-                }
-            };
-            let peer = stream
-                .peer_addr()
-                .map_or(IpAddr::V4(Ipv4Addr::UNSPECIFIED), |a| a.ip());
-            if let Err(message) = shared.slots.try_take(peer) {
-                log!(LogLevel::Warn, "{message}");
-                let _ = stream.set_write_timeout(Some(Duration::from_millis(100)));
-                let mut reply = error_reply(ERROR_INVALID_REQUEST, message);
-                reply.push(b'\n');
-                // Drain what the client sent on a few short-lived threads, so the reply is not lost to
-                // a reset; under a flood beyond that, reply and drop at once.
-                if shared.rejecting.fetch_add(1, Ordering::SeqCst) < MAX_REJECTING {
-                    let reject_shared = Arc::clone(&shared);
-                    let spawned =
-                        thread::Builder::new()
-                            .name("reject".to_string())
-                            .spawn(move || {
-                                close_with(&mut stream, &reply);
-                                reject_shared.rejecting.fetch_sub(1, Ordering::SeqCst);
-                            });
-                    if spawned.is_err() {
-                        shared.rejecting.fetch_sub(1, Ordering::SeqCst);
-                    }
-                } else {
-                    shared.rejecting.fetch_sub(1, Ordering::SeqCst);
-                    let _ = stream.write_all(&reply);
-                    let _ = stream.shutdown(Shutdown::Write);
-                }
-                continue;
-            }
-            let conn_shared = Arc::clone(&shared);
-            let spawned = thread::Builder::new()
-                .name("connection".to_string())
-                .spawn(move || {
-                    let mut slot = Slot::taken(&conn_shared.slots, peer);
-                    // A panic outside the solver (caught in `answer`) ends only this connection.
-                    let _ = catch_unwind(AssertUnwindSafe(|| {
-                        serve_connection(stream, &conn_shared, &mut slot)
-                    }));
-                    drop(slot);
-                });
-            if let Err(e) = spawned {
-                shared.slots.give_back(peer);
-                log!(LogLevel::Error, "cannot start a connection thread: {e}");
-            }
+        let listener = Arc::new(self.listener);
+        spawn_acceptor(&listener, &shared)?;
+        // This thread only waits for the stop; the connection threads accept and serve.
+        while !shared.stop.load(Ordering::SeqCst) {
+            thread::sleep(Duration::from_millis(5));
         }
         // Give requests in flight a moment to finish; idle connections are simply dropped.
         let deadline = Instant::now() + Duration::from_secs(2);
@@ -172,6 +123,96 @@ impl Server {
         }
         log!(LogLevel::Info, "stopped");
         Ok(())
+    }
+}
+
+/// Starts one more connection thread (see [`accept_and_serve`]).
+fn spawn_acceptor<P: ProblemFunctions + Send + 'static>(
+    listener: &Arc<TcpListener>,
+    shared: &Arc<Shared<P>>,
+) -> io::Result<()> {
+    let (listener, shared) = (Arc::clone(listener), Arc::clone(shared));
+    thread::Builder::new()
+        .name("connection".to_string())
+        .spawn(move || accept_and_serve(&listener, &shared))
+        .map(|_| ())
+}
+
+/// A connection thread: waits in `accept` itself, serves the connection it gets, and goes back to
+/// `accept`. Idle threads all wait in `accept` and the kernel wakes one per connection, so a
+/// connection costs one wake-up, as with a single-threaded server, not an accept wake-up plus a
+/// hand-over to another thread (each 50-100 us on a virtual machine). A thread that takes a
+/// connection while no other is waiting starts one more, so accepting never stops; there are at most
+/// about `--max-connections` + 1 of them, as many as were ever busy at once.
+fn accept_and_serve<P: ProblemFunctions + Send + 'static>(
+    listener: &Arc<TcpListener>,
+    shared: &Arc<Shared<P>>,
+) {
+    loop {
+        shared.accepting.fetch_add(1, Ordering::SeqCst);
+        let incoming = listener.accept();
+        let others = shared.accepting.fetch_sub(1, Ordering::SeqCst) - 1;
+        if shared.stop.load(Ordering::SeqCst) {
+            // Pass the stop on to the next thread waiting in accept.
+            if others > 0 {
+                let _ = TcpStream::connect_timeout(&shared.wake_addr, Duration::from_millis(500));
+            }
+            return;
+        }
+        let (stream, peer_addr) = match incoming {
+            Ok(accepted) => accepted,
+            Err(e) => {
+                // E.g. out of file descriptors: back off instead of spinning.
+                log!(LogLevel::Warn, "accept failed: {e}");
+                thread::sleep(Duration::from_millis(10));
+                continue;
+            }
+        };
+        if others == 0 {
+            if let Err(e) = spawn_acceptor(listener, shared) {
+                log!(LogLevel::Error, "cannot start a connection thread: {e}");
+            }
+        }
+        let peer = peer_addr.ip();
+        if let Err(message) = shared.slots.try_take(peer) {
+            reject(shared, stream, message);
+            continue;
+        }
+        let mut slot = Slot::taken(&shared.slots, peer);
+        // A panic outside the solver (caught in `answer`) ends only this connection.
+        let _ = catch_unwind(AssertUnwindSafe(|| {
+            serve_connection(stream, shared, &mut slot)
+        }));
+        drop(slot);
+    }
+}
+
+/// Answers "server busy" and closes. A few short-lived threads drain what the client sent, so the
+/// reply is not lost to a reset; under a flood beyond that, reply and drop at once.
+fn reject<P: ProblemFunctions + Send + 'static>(
+    shared: &Arc<Shared<P>>,
+    mut stream: TcpStream,
+    message: String,
+) {
+    log!(LogLevel::Warn, "{message}");
+    let _ = stream.set_write_timeout(Some(Duration::from_millis(100)));
+    let mut reply = error_reply(ERROR_INVALID_REQUEST, message);
+    reply.push(b'\n');
+    if shared.rejecting.fetch_add(1, Ordering::SeqCst) < MAX_REJECTING {
+        let reject_shared = Arc::clone(shared);
+        let spawned = thread::Builder::new()
+            .name("reject".to_string())
+            .spawn(move || {
+                close_with(&mut stream, &reply);
+                reject_shared.rejecting.fetch_sub(1, Ordering::SeqCst);
+            });
+        if spawned.is_err() {
+            shared.rejecting.fetch_sub(1, Ordering::SeqCst);
+        }
+    } else {
+        shared.rejecting.fetch_sub(1, Ordering::SeqCst);
+        let _ = stream.write_all(&reply);
+        let _ = stream.shutdown(Shutdown::Write);
     }
 }
 
