@@ -111,6 +111,28 @@ def _check_out_dir(path: Path) -> None:
     "0 starts at once as in the thesis (the first solves are then often infeasible).",
 )
 @click.option(
+    "--disturbance",
+    "disturbance_specs",
+    multiple=True,
+    metavar="SPEC",
+    help="Repeatable. push:robot=1|2,size=M,dir=DEG,step=K moves the robot M metres (DEG in its frame: 0 ahead, "
+    "90 left, -90 right) before step K, unseen by the odometry; slip:robot=1|2,wheel=left|right|both,size=M,"
+    "duration=S,step=K[,b=0.3] makes the wheel's encoder count M metres the robot never drove, over S seconds.",
+)
+@click.option(
+    "--estimator",
+    type=click.Choice(["thesis", "robust"]),
+    default="thesis",
+    show_default=True,
+    help="thesis: one linear Kalman filter per robot (the reference); robust: the same with a windowed "
+    "chi-square (GLR) test on the camera residuals that re-estimates a pose jump (push, slip).",
+)
+@click.option(
+    "--truth-to-controller",
+    is_flag=True,
+    help="Give the controller the true state (sensors and filter still run and are reported).",
+)
+@click.option(
     "--out",
     "out_dir",
     default=Path("out") / "sim",
@@ -129,6 +151,9 @@ def sim_command(
     runs: int,
     no_noise: bool,
     localisation_steps: int,
+    disturbance_specs: tuple[str, ...],
+    estimator: str,
+    truth_to_controller: bool,
     out_dir: Path,
 ) -> None:
     """Simulate both robots in closed loop and compare with the thesis.
@@ -142,9 +167,11 @@ def sim_command(
       atrgen sim --case 2 --out out/demo            # builds and starts the default solver
       atrgen sim --case 1 --controller tcp --controller ipopt
       atrgen sim --case my_path.csv --server 127.0.0.1:8333 --runs 20 --seed 1
+      atrgen sim --case 2 --disturbance push:robot=2,size=0.01,dir=-90,step=400 --estimator robust
     """
     from atrgen.formation import FormationConfig
     from atrgen.sim.controllers import IpoptController
+    from atrgen.sim.disturbances import as_disturbances
     from atrgen.sim.plots import write_plots
     from atrgen.sim.report import format_table, metrics_document, write_metrics
     from atrgen.sim.runner import aggregate, simulate_runs
@@ -162,6 +189,12 @@ def sim_command(
     traj = thesis_case(case_number, cfg.Ts, cfg.l) if case_number else load_trajectory(Path(case), ts=cfg.Ts)
     check_formation(traj, cfg.l, cfg.delta, cfg.v_max, cfg.w_max)
     noise = not no_noise
+    disturbances = as_disturbances(disturbance_specs)
+    for d in disturbances:
+        if d.step >= traj.n_steps:
+            raise ConfigError(
+                f"--disturbance {d.describe()!r}: step={d.step}, expected a step < {traj.n_steps} (the trajectory's length)"
+            )
     # Before the runs, so a bad --out costs no simulation time.
     for name in controllers:
         _check_out_dir(out_dir if len(controllers) == 1 else out_dir / name)
@@ -196,6 +229,9 @@ def sim_command(
                     noise=noise,
                     on_step=on_step,
                     localisation_steps=localisation_steps,
+                    disturbances=disturbances,
+                    estimator=estimator,
+                    truth_to_controller=truth_to_controller,
                 )
                 bar.update(traj.n_steps - seen["in_run"])
         target = out_dir if len(controllers) == 1 else out_dir / name
@@ -205,6 +241,8 @@ def sim_command(
             "seed": seed,
             "noise": noise,
             "localisation_steps": localisation_steps if noise else 0,
+            "estimator": estimator,
+            "truth_to_controller": truth_to_controller or not noise,
             "formation": {k: v for k, v in cfg.to_dict().items() if k != "solver"},
         }
         write_metrics(target / "metrics.json", metrics_document(results, meta))
@@ -212,6 +250,8 @@ def sim_command(
         columns.append((f"atrgen {name}", aggregate(results)))
         click.echo(f"{name}: wrote {target / 'metrics.json'} and {len(pngs)} plots in {target}", err=True)
     start = f"{localisation_steps} localisation frames" if noise else "true state to the controller"
+    if noise:
+        start += ", true state to the controller" if truth_to_controller else f", {estimator} estimator"
     click.echo(
         f"\n{traj.name}, {'with' if noise else 'without'} noise ({start}), seed {seed}, {runs} run(s)"
         f"{' (worst over runs)' if runs > 1 else ''}:"

@@ -13,7 +13,7 @@ import numpy as np  # noqa: E402
 
 from atrgen.sim.runner import RunResult  # noqa: E402
 
-__all__ = ["plot_paths", "plot_errors", "plot_solve_times", "write_plots"]
+__all__ = ["plot_paths", "plot_errors", "plot_solve_times", "plot_disturbance", "write_plots"]
 
 _ROBOT_COLOURS = ("tab:blue", "tab:orange")
 _REF_COLOURS = ("navy", "goldenrod")
@@ -121,6 +121,39 @@ def _time_bins(*samples: np.ndarray) -> np.ndarray:
     return np.geomspace(lo / 1.05, hi * 1.05, 61)
 
 
+def plot_disturbance(result: RunResult, index: int, path: Path, before_s: float = 0.5, after_s: float = 3.0) -> Path:
+    """Distance error, speeds and turning rates from `before_s` before disturbance `index` to `after_s` after it."""
+    d = result.disturbances[index]
+    n_states = result.states.shape[0]
+    lo = max(0, d.step - int(round(before_s / result.ts)))
+    hi = min(n_states, d.step + int(round(after_s / result.ts)) + 1)
+    t = (np.arange(lo, hi) - d.step) * result.ts
+    fig, axes = plt.subplots(3, 1, figsize=(8, 7), sharex=True)
+    axes[0].plot(t, 1e3 * result.errors["distance"][lo:hi], lw=0.9, color="k", label="|d - l|")
+    axes[0].axhline(1e3 * result.delta, color="red", ls="--", lw=0.8, label=f"δ = {result.delta} m")
+    axes[0].set_ylabel("distance error [mm]")
+    k_hi = min(hi, result.steps)
+    tu = (np.arange(lo, k_hi) - d.step) * result.ts
+    for j in (0, 1):
+        axes[1].step(tu, result.inputs[lo:k_hi, 2 * j], where="post", lw=0.9, color=_ROBOT_COLOURS[j], label=f"v{j + 1}")
+        axes[2].step(
+            tu, result.inputs[lo:k_hi, 2 * j + 1], where="post", lw=0.9, color=_ROBOT_COLOURS[j], label=f"ω{j + 1}"
+        )
+    axes[1].set_ylabel("v [m/s]")
+    axes[2].set_ylabel("ω [rad/s]")
+    detected = [(k - d.step) * result.ts for k, r in result.detections if lo <= k < hi]
+    for ax in axes:
+        ax.axvline(0.0, color="grey", lw=0.8)
+        for td in detected:
+            ax.axvline(td, color="tab:green", lw=0.6, ls=":")
+        ax.grid(True, lw=0.3)
+        ax.legend(fontsize=8, loc="upper right")
+    axes[2].set_xlabel(f"time after the disturbance [s] (green dotted: estimator detections)")
+    who = "true state" if result.truth_to_controller else f"{result.estimator} estimator"
+    axes[0].set_title(f"{d.describe()} — {result.controller}, {who}, seed {result.seed}", fontsize=9)
+    return _save(fig, path)
+
+
 def write_plots(results: list[RunResult], out_dir: Path) -> list[Path]:
     """All PNGs of a batch (paths and errors of the first run, times of all runs) into `out_dir`."""
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -128,6 +161,8 @@ def write_plots(results: list[RunResult], out_dir: Path) -> list[Path]:
     files = [plot_paths(first, out_dir / "paths.png")]
     files += plot_errors(first, out_dir)
     files.append(plot_solve_times(results, out_dir / "solve_time_hist.png"))
+    for i in range(len(first.disturbances)):
+        files.append(plot_disturbance(first, i, out_dir / f"disturbance_{i + 1}.png"))
     return files
 
 

@@ -47,7 +47,29 @@ _ROWS: list[tuple[str, str, Any]] = [
         ),
     ),
     ("steps not converged", "", lambda a: a["not_converged"]),
+    ("largest input change per step v / w [m/s, rad/s]", "", lambda a: _fmt_change(a["max_input_change"])),
+    ("estimator detections (false)", "", lambda a: f"{a['detections']} ({a['false_detections']})"),
     ("reached the goal (1 cm)", "", lambda a: "yes" if a["reached_goal"] else "NO"),
+]
+
+
+def _fmt_change(du: list[float]) -> str:
+    """Largest step change of the speeds and of the turning rates, over both robots."""
+    return f"{_fmt(max(du[0], du[2]))} / {_fmt(max(du[1], du[3]))}"
+
+
+def _fmt_time(t: Any) -> str:
+    return "never" if t is None else f"{t:.2f}"
+
+
+#: Rows per disturbance, below the run's rows.
+_DISTURBANCE_ROWS: list[tuple[str, Any]] = [
+    ("  max distance error after it [m]", lambda d: _fmt(d["max_distance_error_m"])),
+    ("  back inside l ± delta after [s]", lambda d: _fmt_time(d["back_in_band_s"])),
+    ("  trajectory errors under 1 cm after [s]", lambda d: _fmt_time(d["traj_back_under_1cm_s"])),
+    ("  largest input change v / w", lambda d: _fmt_change(d["max_input_change"])),
+    ("  first detection / estimate halved [s]", lambda d: f"{_fmt_time(d['first_detection_s'])} / {_fmt_time(d['estimate_reflected_s'])}"),
+    ("  steps not converged", lambda d: str(d["not_converged"])),
 ]
 
 
@@ -78,6 +100,10 @@ def format_table(columns: list[tuple[str, dict[str, Any]]], case: int | None) ->
         row = [name] + [_fmt(get(agg)) for _, agg in columns]
         row += [_fmt(t[key]) if key else "-" for t in thesis]
         body.append(row)
+    for i, first in enumerate(columns[0][1].get("disturbances", []) if columns else []):
+        body.append([first["disturbance"]] + [""] * len(columns) + ["-" for _ in thesis])
+        for name, get in _DISTURBANCE_ROWS:
+            body.append([name] + [get(agg["disturbances"][i]) for _, agg in columns] + ["-" for _ in thesis])
     widths = [max(len(r[i]) for r in body + [["", *headers]]) for i in range(len(headers) + 1)]
     line = "-+-".join("-" * w for w in widths)
     out = [" | ".join(h.rjust(w) if i else h.ljust(w) for i, (h, w) in enumerate(zip(["", *headers], widths)))]

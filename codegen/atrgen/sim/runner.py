@@ -15,6 +15,13 @@ the controller at once (``localisation_steps=0``): its P0 then makes the first u
 camera frame, whose ~4.5 mm noise on each robot shows the controller a formation up to a centimetre off,
 which no input can correct within one sampling period. Those first problems are infeasible, so the
 solver reports them as not converged and the robots jerk to correct a distance error that is not there.
+
+Disturbances (`atrgen.sim.disturbances`): a push displaces the true robot after the plant step into its
+`step` (the odometry of that step sees only the driven motion, the camera the new pose); a slip adds its
+phantom motion to the odometry of steps ``step .. step + n - 1``. `estimator` picks the filter: ``"thesis"``
+(`KalmanFilter`, the default and reference) or ``"robust"`` (`InnovationTestFilter`). With
+``truth_to_controller`` the sensors and the filter run and are recorded as usual, but the controller is given
+the true state (to measure the controller's own recovery apart from the estimator's).
 """
 
 from __future__ import annotations
@@ -30,12 +37,24 @@ from atrgen.errors import ConfigError
 from atrgen.formation import FormationConfig, input_bounds
 from atrgen.sim import metrics as m
 from atrgen.sim.controllers import CONVERGED, Controller
+from atrgen.sim.disturbances import Disturbance, Push, Slip, as_disturbances
 from atrgen.sim.kalman import P0, KalmanFilter
 from atrgen.sim.plant import unicycle_step
+from atrgen.sim.robust import InnovationTestFilter
 from atrgen.sim.sensors import Odometry, Photogrammetry
+from atrgen.sim.sensors import wrap_angle
 from atrgen.sim.trajectories import Trajectory, check_formation
 
-__all__ = ["RunResult", "simulate", "simulate_runs", "aggregate", "EXTRA_STEPS", "GOAL_TOLERANCE", "LOCALISATION_STEPS"]
+__all__ = [
+    "RunResult",
+    "simulate",
+    "simulate_runs",
+    "aggregate",
+    "EXTRA_STEPS",
+    "GOAL_TOLERANCE",
+    "LOCALISATION_STEPS",
+    "ESTIMATORS",
+]
 
 #: Default stop rule: both robots this close [m] to the end of their trajectories.
 GOAL_TOLERANCE = 0.01
@@ -43,6 +62,8 @@ GOAL_TOLERANCE = 0.01
 LOCALISATION_STEPS = 100
 #: Steps allowed past the end of the reference before a run is stopped as not having reached the goal.
 EXTRA_STEPS = 1000
+#: The state estimators a run can use (see the module docstring).
+ESTIMATORS = ("thesis", "robust")
 
 
 def _goal_gaps(x: NDArray[np.float64], end: NDArray[np.float64]) -> NDArray[np.float64]:
@@ -72,6 +93,11 @@ class RunResult:
     reached_goal: bool
     localisation_steps: int = 0
     errors: dict[str, NDArray[np.float64]] = field(default_factory=dict)
+    estimator: str = "thesis"
+    truth_to_controller: bool = False
+    filtered: NDArray[np.float64] | None = None  # (steps + 1, 6) the filter's estimate (None without sensors)
+    disturbances: list[Disturbance] = field(default_factory=list)
+    detections: list[tuple[int, int]] = field(default_factory=list)  # (state index, robot 1|2)
 
     @property
     def steps(self) -> int:
@@ -92,8 +118,10 @@ class RunResult:
         e["path"] = np.column_stack(path)
         e["angle"] = np.column_stack(angle)
         e["distance"] = m.distance_errors(x, self.distance)
+        # The filter's error (what the controller saw, unless it was given the truth).
+        est = self.filtered if self.filtered is not None else self.estimates
         e["estimate"] = np.column_stack(
-            [np.hypot(*(self.estimates[:, 3 * j : 3 * j + 2] - x[:, 3 * j : 3 * j + 2]).T) for j in (0, 1)]
+            [np.hypot(*(est[:, 3 * j : 3 * j + 2] - x[:, 3 * j : 3 * j + 2]).T) for j in (0, 1)]
         )
         self.errors = e
 
@@ -128,7 +156,91 @@ class RunResult:
             },
             "exit_status": status["exit_status"],
             "not_converged": status["not_converged"],
+            "estimator": self.estimator,
+            "truth_to_controller": self.truth_to_controller,
+            "max_input_change": _max_input_change(self.inputs, 0, self.steps),
+            "detections": [{"step": k, "robot": j} for k, j in self.detections],
+            "false_detections": len(self.false_detections()),
+            "disturbances": [self.disturbance_metrics(i) for i in range(len(self.disturbances))],
         }
+
+    def _window(self, i: int) -> tuple[int, int, int]:
+        """State indices (start, end of the disturbance, start of the next one or the run's end) of disturbance i."""
+        d = self.disturbances[i]
+        last = self.states.shape[0]
+        start = min(d.step, last - 1)
+        end = min(d.step + (d.steps(self.ts) if isinstance(d, Slip) else 0), last - 1)
+        following = [e.step for e in self.disturbances[i + 1 :] if e.step > d.step]
+        return start, end, min([last] + following)
+
+    def false_detections(self) -> list[tuple[int, int]]:
+        """Detections not within 1 s after the start..end of a disturbance of the same robot."""
+        grace = int(round(1.0 / self.ts))
+        spans = [(self._window(i)[0], self._window(i)[1] + grace, d.robot) for i, d in enumerate(self.disturbances)]
+        return [(k, j) for k, j in self.detections if not any(a <= k <= b and j == r for a, b, r in spans)]
+
+    def disturbance_metrics(self, i: int) -> dict[str, Any]:
+        """Figures of disturbance i, from its step to the next disturbance (or the run's end)."""
+        if not self.errors:
+            self.compute_errors()
+        d = self.disturbances[i]
+        start, end, stop = self._window(i)
+        e = self.errors
+        j = d.robot - 1
+        out: dict[str, Any] = {
+            "disturbance": d.describe(),
+            "kind": d.kind,
+            "robot": d.robot,
+            "step": d.step,
+            "max_distance_error_m": float(np.max(e["distance"][start:stop])),
+            "back_in_band_s": _back_within(e["distance"][start:stop], self.delta, self.ts),
+            "max_traj_error_m": [float(v) for v in np.max(e["traj"][start:stop], axis=0)],
+            "traj_back_under_1cm_s": _back_within(np.max(e["traj"][start:stop], axis=1), 0.01, self.ts),
+            "max_input_change": _max_input_change(self.inputs, start, stop),
+            "max_abs_input": [float(v) for v in np.max(np.abs(self.inputs[start:stop]), axis=0)]
+            if stop > start and start < self.steps
+            else [0.0] * 4,
+            "not_converged": int(sum(s != CONVERGED for s in self.exit_status[start:stop])),
+        }
+        first = [k for k, r in self.detections if r == d.robot and start <= k < stop]
+        out["first_detection_s"] = (first[0] - start) * self.ts if first else None
+        out["estimate_reflected_s"] = None
+        if self.filtered is not None:
+            pos, turn = d.effect()
+            xs, xf = self.states[end:stop, 3 * j : 3 * j + 3], self.filtered[end:stop, 3 * j : 3 * j + 3]
+            err_pos = np.hypot(xf[:, 0] - xs[:, 0], xf[:, 1] - xs[:, 1])
+            err_phi = np.abs(wrap_angle(xf[:, 2] - xs[:, 2]))
+            # Reflected once the disturbance's effect on the estimate has halved and stays so.
+            bad = (err_pos > 0.5 * pos) | ((err_phi > 0.5 * turn) if turn > 0 else False)
+            t = _back_within(bad.astype(float), 0.5, self.ts)
+            out["estimate_reflected_s"] = None if t is None else t + (end - start) * self.ts
+        return out
+
+
+#: A figure is "back" under its limit once it stays there this long [s] (or to the end of the window).
+HOLD_S = 1.0
+
+
+def _back_within(values: NDArray[np.float64], limit: float, ts: float) -> float | None:
+    """Time from the first sample until `values` are <= `limit` for `HOLD_S` (or to the end); None if never."""
+    ok = np.asarray(values) <= limit
+    hold = max(1, int(round(HOLD_S / ts)))
+    n = ok.shape[0]
+    # run[k] = how many samples from k on are within the limit in a row.
+    run = np.zeros(n + 1, dtype=np.int64)
+    for k in range(n - 1, -1, -1):
+        run[k] = run[k + 1] + 1 if ok[k] else 0
+    good = np.flatnonzero((run[:n] >= hold) | ((run[:n] > 0) & (np.arange(n) + run[:n] == n)))
+    return float(good[0] * ts) if good.size else None
+
+
+def _max_input_change(inputs: NDArray[np.float64], start: int, stop: int) -> list[float]:
+    """Largest |u_k - u_(k-1)| per input [v1 w1 v2 w2] for k in [max(start, 1), stop)."""
+    lo, hi = max(start, 1), min(stop, inputs.shape[0])
+    if hi <= lo:
+        return [0.0] * 4
+    du = np.abs(np.diff(inputs[lo - 1 : hi], axis=0))
+    return [float(v) for v in np.max(du, axis=0)]
 
 
 def simulate(
@@ -142,6 +254,9 @@ def simulate(
     max_steps: int | None = None,
     localisation_steps: int = LOCALISATION_STEPS,
     on_step: Callable[[int], None] | None = None,
+    disturbances: Any = (),
+    estimator: str = "thesis",
+    truth_to_controller: bool = False,
 ) -> RunResult:
     """Run the closed loop once along `trajectory` from its first point; see the module docstring."""
     cfg = config or FormationConfig()
@@ -161,12 +276,23 @@ def simulate(
     if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
         # numpy's SeedSequence takes only non-negative integers.
         raise ConfigError(f"seed: got {seed!r}, expected an integer >= 0")
+    if estimator not in ESTIMATORS:
+        raise ConfigError(f"estimator: got {estimator!r}, expected one of {list(ESTIMATORS)}")
+    events = as_disturbances(disturbances)
+    for d in events:
+        if d.step >= cap:
+            raise ConfigError(f"--disturbance {d.describe()!r}: step={d.step}, expected a step < {cap} (the run's cap)")
+    pushes = {d.step: [] for d in events if isinstance(d, Push)}
+    for d in events:
+        if isinstance(d, Push):
+            pushes[d.step].append(d)
+    slips = [d for d in events if isinstance(d, Slip)]
 
     rng = np.random.default_rng(seed)
     odometry = Odometry(rng, noise=noise)
     camera = Photogrammetry(rng, noise=noise)
     x = trajectory.states()[0].copy()
-    kf = KalmanFilter(x.reshape(2, 3), P0)
+    kf = (InnovationTestFilter if estimator == "robust" else KalmanFilter)(x.reshape(2, 3), P0)
     if noise:
         # The robots stand still at the start while the cameras localise them: zero odometry increment
         # (no noise, as nothing moved), one photogrammetry update per period.
@@ -181,7 +307,8 @@ def simulate(
     lower, upper = np.array(box.xmin), np.array(box.xmax)
 
     states = [x.copy()]
-    estimates = [x_hat0]
+    estimates = [x.copy() if truth_to_controller else x_hat0]
+    filtered = [x_hat0]
     inputs: list[NDArray[np.float64]] = []
     statuses: list[str] = []
     iterations: list[int] = []
@@ -202,11 +329,18 @@ def simulate(
         if noise:
             ds = np.abs(u[[0, 2]]) * cfg.Ts
             dx = odometry.measure(x.reshape(2, 3), x_next.reshape(2, 3), ds)
+            for slip in slips:
+                if slip.step <= k < slip.step + slip.steps(cfg.Ts):
+                    dx[slip.robot - 1] += slip.phantom_increment(x[3 * slip.robot - 1], cfg.Ts)
+        for push in pushes.get(k + 1, ()):
+            x_next[3 * push.robot - 3 : 3 * push.robot] += push.displacement(x_next[3 * push.robot - 1])
+        if noise:
             kf.predict(dx)
             kf.update(camera.measure(x_next.reshape(2, 3)))
         x = x_next
         states.append(x.copy())
-        estimates.append(kf.state if noise else x.copy())
+        filtered.append(kf.state if noise else x.copy())
+        estimates.append(x.copy() if truth_to_controller or not noise else filtered[-1])
         inputs.append(u)
         statuses.append(str(info.get("exit_status", CONVERGED)))
         iterations.append(int(info.get("iterations", 0)))
@@ -235,7 +369,14 @@ def simulate(
         total_time_s=total,
         reached_goal=reached,
         localisation_steps=localisation_steps if noise else 0,
+        estimator=estimator,
+        truth_to_controller=bool(truth_to_controller or not noise),
+        filtered=np.array(filtered) if noise else None,
+        disturbances=events,
     )
+    if noise and isinstance(kf, InnovationTestFilter):
+        # Update u >= localisation_steps corrected the state of index u - localisation_steps + 1.
+        result.detections = [(max(0, u - localisation_steps + 1), j + 1) for u, j, _, _ in kf.detections]
     result.compute_errors()
     return result
 
@@ -287,4 +428,33 @@ def aggregate(results: list[RunResult]) -> dict[str, Any]:
         },
         "exit_status": counts["exit_status"],
         "not_converged": counts["not_converged"],
+        "max_input_change": [max(p["max_input_change"][j] for p in per) for j in range(4)],
+        "detections": int(sum(len(p["detections"]) for p in per)),
+        "false_detections": int(sum(p["false_detections"] for p in per)),
+        "disturbances": [_worst_disturbance([p["disturbances"][i] for p in per]) for i in range(len(per[0]["disturbances"]))],
+    }
+
+
+def _worst_disturbance(runs: list[dict[str, Any]]) -> dict[str, Any]:
+    """Worst case over runs of one disturbance's figures (a time is None if any run did not get back)."""
+
+    def worst_time(key: str) -> float | None:
+        times = [r[key] for r in runs]
+        return None if any(t is None for t in times) else max(times)
+
+    first = runs[0]
+    return {
+        "disturbance": first["disturbance"],
+        "kind": first["kind"],
+        "robot": first["robot"],
+        "step": first["step"],
+        "max_distance_error_m": max(r["max_distance_error_m"] for r in runs),
+        "back_in_band_s": worst_time("back_in_band_s"),
+        "max_traj_error_m": [max(r["max_traj_error_m"][j] for r in runs) for j in (0, 1)],
+        "traj_back_under_1cm_s": worst_time("traj_back_under_1cm_s"),
+        "max_input_change": [max(r["max_input_change"][j] for r in runs) for j in range(4)],
+        "max_abs_input": [max(r["max_abs_input"][j] for r in runs) for j in range(4)],
+        "not_converged": int(sum(r["not_converged"] for r in runs)),
+        "first_detection_s": worst_time("first_detection_s"),
+        "estimate_reflected_s": worst_time("estimate_reflected_s"),
     }
