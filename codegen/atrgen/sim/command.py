@@ -133,6 +133,15 @@ def _check_out_dir(path: Path) -> None:
     help="Give the controller the true state (sensors and filter still run and are reported).",
 )
 @click.option(
+    "--solve-penalty",
+    "solve_penalty",
+    type=click.FloatRange(min=0.0, min_open=True),
+    default=None,
+    metavar="C",
+    help="tcp: start every solve's penalty at C (a `initial_penalty` request field) instead of the previous "
+    "solve's final penalty, which the server carries over and which ratchets up while the band cannot be met.",
+)
+@click.option(
     "--out",
     "out_dir",
     default=Path("out") / "sim",
@@ -154,6 +163,7 @@ def sim_command(
     disturbance_specs: tuple[str, ...],
     estimator: str,
     truth_to_controller: bool,
+    solve_penalty: float | None,
     out_dir: Path,
 ) -> None:
     """Simulate both robots in closed loop and compare with the thesis.
@@ -204,6 +214,7 @@ def sim_command(
         with contextlib.ExitStack() as stack:
             if name == "tcp":
                 controller = stack.enter_context(_tcp_controller(ctx, server, config_path, cfg))
+                controller.initial_penalty = solve_penalty
             else:
                 controller = IpoptController(cfg)
             label = f"case {case_number}" if case_number else traj.name
@@ -243,6 +254,7 @@ def sim_command(
             "localisation_steps": localisation_steps if noise else 0,
             "estimator": estimator,
             "truth_to_controller": truth_to_controller or not noise,
+            "solve_penalty": solve_penalty,
             "formation": {k: v for k, v in cfg.to_dict().items() if k != "solver"},
         }
         write_metrics(target / "metrics.json", metrics_document(results, meta))

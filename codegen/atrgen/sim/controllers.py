@@ -61,10 +61,14 @@ class TcpController:
 
     name = "tcp"
 
-    def __init__(self, client: Any, config: FormationConfig | None = None) -> None:
+    def __init__(self, client: Any, config: FormationConfig | None = None, initial_penalty: float | None = None) -> None:
+        """`initial_penalty`, when given, starts every solve's penalty there instead of at the previous
+        solve's final penalty (the server's warm start), so a penalty raised by one infeasible step does not
+        carry over to the next ones."""
         self.client = client
         self.config = config or FormationConfig()
         self.horizon = self.config.N
+        self.initial_penalty = initial_penalty
 
     def reset(self) -> None:
         """Reconnect when the client can, so no warm start leaks from the previous run."""
@@ -76,7 +80,11 @@ class TcpController:
         self, x_hat: NDArray[np.float64], xref: NDArray[np.float64], uref: NDArray[np.float64]
     ) -> tuple[NDArray[np.float64], dict[str, Any]]:
         """Send p = [x_hat | xref | uref] and apply the first stage of the solution."""
-        result = self.client.solve(pack_parameters(x_hat, xref, uref))
+        p = pack_parameters(x_hat, xref, uref)
+        if self.initial_penalty is None:
+            result = self.client.solve(p)
+        else:
+            result = self.client.solve(p, initial_penalty=self.initial_penalty)
         u = np.asarray(result.solution, dtype=float)
         info = {
             "exit_status": str(result.exit_status),
@@ -84,6 +92,7 @@ class TcpController:
             "outer_iterations": int(getattr(result, "num_outer_iterations", 0)),
             "solve_time_ms": float(result.solve_time_ms),
             "cost": float(getattr(result, "cost", math.nan)),
+            "penalty": float(getattr(result, "penalty", math.nan)),
         }
         return u[:NU].copy(), info
 

@@ -222,15 +222,20 @@ HOLD_S = 1.0
 
 
 def _back_within(values: NDArray[np.float64], limit: float, ts: float) -> float | None:
-    """Time from the first sample until `values` are <= `limit` for `HOLD_S` (or to the end); None if never."""
+    """Time from the first sample until `values`, once above `limit`, are back under it for `HOLD_S` (or to the
+    end of the window); 0 if they never went above, None if they never came back."""
     ok = np.asarray(values) <= limit
+    if ok.all():
+        return 0.0
+    first_above = int(np.argmin(ok))
     hold = max(1, int(round(HOLD_S / ts)))
     n = ok.shape[0]
     # run[k] = how many samples from k on are within the limit in a row.
     run = np.zeros(n + 1, dtype=np.int64)
     for k in range(n - 1, -1, -1):
         run[k] = run[k + 1] + 1 if ok[k] else 0
-    good = np.flatnonzero((run[:n] >= hold) | ((run[:n] > 0) & (np.arange(n) + run[:n] == n)))
+    k = np.arange(n)
+    good = np.flatnonzero(((run[:n] >= hold) | ((run[:n] > 0) & (k + run[:n] == n))) & (k > first_above))
     return float(good[0] * ts) if good.size else None
 
 
