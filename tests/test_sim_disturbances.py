@@ -233,3 +233,32 @@ def test_cli_rejects_bad_disturbances(tmp_path, args, message):
     res = CliRunner().invoke(atrgen, ["sim", "--case", "1", "--controller", "ipopt", *args, "--out", str(tmp_path)])
     assert res.exit_code == 2, res.output
     assert message in res.output
+
+
+def test_cli_sim_with_disturbances_writes_their_metrics_rows_and_plots(tmp_path):
+    from atrgen.sim.trajectories import CSV_COLUMNS
+
+    traj = straight_line(n_steps=300)
+    rows = [",".join(CSV_COLUMNS)]
+    for k in range(traj.n_steps):
+        rows.append(",".join(repr(float(getattr(traj, f)[k, j])) for j in (0, 1) for f in ("X", "Y", "phi", "v", "omega")))
+    path = tmp_path / "line.csv"
+    path.write_text("\n".join(rows) + "\n")
+    out = tmp_path / "out"
+    args = ["sim", "--case", str(path), "--controller", "ipopt", "--out", str(out), "--estimator", "robust"]
+    args += ["--disturbance", "push:robot=2,size=0.01,dir=-90,step=150"]
+    args += ["--disturbance", "slip:robot=1,wheel=left,size=0.01,duration=0.1,step=100"]
+    res = CliRunner().invoke(atrgen, args)
+    assert res.exit_code == 0, res.output
+    assert "push:robot=2,size=0.01,dir=-90,step=150" in res.output and "back inside l ± delta after [s]" in res.output
+    import json
+
+    doc = json.loads((out / "metrics.json").read_text())
+    assert doc["estimator"] == "robust"
+    kinds = [d["kind"] for d in doc["disturbances"]]
+    assert kinds == ["slip", "push"]  # sorted by step
+    for d in doc["per_run"][0]["disturbances"]:
+        assert d["first_detection_s"] is not None and d["first_detection_s"] <= 0.2
+    assert doc["false_detections"] == 0
+    for i in (1, 2):
+        assert (out / f"disturbance_{i}.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
