@@ -27,20 +27,10 @@ def parse_server(text: str) -> tuple[str, int]:
     return match.group(1), int(match.group(2))
 
 
-@contextlib.contextmanager
-def _tcp_controller(ctx: click.Context, server: str | None, config_path: Path | None, cfg: Any) -> Iterator[Any]:
-    """A TcpController on --server, or on the default solver built (if needed) and started here."""
-    from atrgen.client import SolverClient, SolverServer
-    from atrgen.sim.controllers import TcpController
-
-    if server is not None:
-        host, port = parse_server(server)
-        with SolverClient(host, port, timeout=10.0) as client:
-            yield TcpController(client, cfg)
-        return
+def _build_default_solver(ctx: click.Context, config_path: Path | None) -> Path:
+    """Exactly what `atrgen build [--config]` does, so an up-to-date crate is not rebuilt; the crate directory."""
     from atrgen.cli import build_command
 
-    # Exactly what `atrgen build [--config]` does, so an up-to-date crate is not rebuilt.
     ctx.invoke(
         build_command,
         problem=None,
@@ -52,8 +42,44 @@ def _tcp_controller(ctx: click.Context, server: str | None, config_path: Path | 
         vendor=False,
         target=None,
     )
-    with SolverServer(DEFAULT_CRATE) as srv, srv.client(timeout=10.0) as client:
+    return DEFAULT_CRATE
+
+
+@contextlib.contextmanager
+def _tcp_controller(ctx: click.Context, server: str | None, config_path: Path | None, cfg: Any) -> Iterator[Any]:
+    """A TcpController on --server, or on the default solver built (if needed) and started here."""
+    from atrgen.client import SolverClient, SolverServer
+    from atrgen.sim.controllers import TcpController
+
+    if server is not None:
+        host, port = parse_server(server)
+        with SolverClient(host, port, timeout=10.0) as client:
+            yield TcpController(client, cfg)
+        return
+    crate = _build_default_solver(ctx, config_path)
+    with SolverServer(crate) as srv, srv.client(timeout=10.0) as client:
         yield TcpController(client, cfg)
+
+
+def _parallel_runs(name: str, specs: list[Any], jobs: int, quiet: bool, label: str) -> list[Any]:
+    """The runs of `specs` in `jobs` worker processes (each with its own solver), in seed order."""
+    from atrgen.sim.parallel import run_specs
+
+    results: list[Any] = [None] * len(specs)
+    with click.progressbar(
+        length=len(specs), label=f"{label}, {name}, {len(specs)} runs on {jobs} workers", file=_bar_file(quiet)
+    ) as bar:
+        for i, result in run_specs(specs, jobs=jobs, full_results=True):
+            results[i] = result
+            bar.update(1)
+    return results
+
+
+def _bar_file(quiet: bool) -> Any:
+    """Where progress bars go: stderr, or nowhere under --quiet."""
+    import io
+
+    return io.StringIO() if quiet else sys.stderr
 
 
 def _check_out_dir(path: Path) -> None:
@@ -102,6 +128,19 @@ def _check_out_dir(path: Path) -> None:
 @click.option("--runs", default=1, show_default=True, type=click.IntRange(min=1), help="Number of runs.")
 @click.option("--no-noise", is_flag=True, help="No sensor noise: the controller sees the true state.")
 @click.option(
+    "--noise-scale",
+    default=1.0,
+    show_default=True,
+    type=click.FloatRange(min=0, min_open=True),
+    help="Multiplies the sensors' noise standard deviations (1 = the thesis's); the Kalman filter keeps its tuning.",
+)
+@click.option(
+    "--jobs",
+    type=click.IntRange(min=1),
+    help="Worker processes for the runs, each with its own solver server [default: the number of cores].",
+)
+@click.option("--quiet", is_flag=True, help="No progress bar.")
+@click.option(
     "--localise-steps",
     "localisation_steps",
     default=100,
@@ -128,6 +167,9 @@ def sim_command(
     seed: int,
     runs: int,
     no_noise: bool,
+    noise_scale: float,
+    jobs: int | None,
+    quiet: bool,
     localisation_steps: int,
     out_dir: Path,
 ) -> None:
@@ -142,12 +184,14 @@ def sim_command(
       atrgen sim --case 2 --out out/demo            # builds and starts the default solver
       atrgen sim --case 1 --controller tcp --controller ipopt
       atrgen sim --case my_path.csv --server 127.0.0.1:8333 --runs 20 --seed 1
+      atrgen sim --case 2 --runs 100 --jobs 2 --noise-scale 2   # also writes OUT/runs.csv
     """
     from atrgen.formation import FormationConfig
-    from atrgen.sim.controllers import IpoptController
+    from atrgen.sim.parallel import RunSpec, SolverSource, default_jobs
     from atrgen.sim.plots import write_plots
     from atrgen.sim.report import format_table, metrics_document, write_metrics
-    from atrgen.sim.runner import aggregate, simulate_runs
+    from atrgen.sim.runner import aggregate
+    from atrgen.sim.table import write_csv
     from atrgen.sim.trajectories import check_formation, load_trajectory, thesis_case
 
     cfg = FormationConfig.from_toml(config_path) if config_path else FormationConfig()
@@ -162,55 +206,54 @@ def sim_command(
     traj = thesis_case(case_number, cfg.Ts, cfg.l) if case_number else load_trajectory(Path(case), ts=cfg.Ts)
     check_formation(traj, cfg.l, cfg.delta, cfg.v_max, cfg.w_max)
     noise = not no_noise
+    # The simulate() keywords of every run, serial or parallel (a new run option is added here once).
+    sim_options = {"localisation_steps": localisation_steps, "noise_scale": noise_scale}
+    jobs = min(jobs or default_jobs(), runs)
     # Before the runs, so a bad --out costs no simulation time.
     for name in controllers:
         _check_out_dir(out_dir if len(controllers) == 1 else out_dir / name)
 
     columns = []
     for name in controllers:
-        with contextlib.ExitStack() as stack:
+        label = f"case {case_number} ({traj.name})" if case_number else traj.name
+        if jobs > 1:
+            source = None
             if name == "tcp":
-                controller = stack.enter_context(_tcp_controller(ctx, server, config_path, cfg))
-            else:
-                controller = IpoptController(cfg)
-            label = f"case {case_number}" if case_number else traj.name
-            with click.progressbar(
-                length=runs * traj.n_steps, label=f"{label}, {name}, {runs} run(s)", file=sys.stderr, show_eta=True
-            ) as bar:
-                seen = {"in_run": 0}  # steps of the current run already on the bar
-
-                def on_step(k: int) -> None:
-                    if k == 0 and seen["in_run"]:  # a new run: the previous one's share is complete
-                        bar.update(traj.n_steps - seen["in_run"])
-                        seen["in_run"] = 0
-                    if seen["in_run"] < traj.n_steps:
-                        bar.update(1)
-                        seen["in_run"] += 1
-
-                results = simulate_runs(
-                    traj,
-                    controller,
-                    cfg,
-                    seed=seed,
-                    runs=runs,
+                crate = None if server is not None else _build_default_solver(ctx, config_path)
+                source = SolverSource(server=parse_server(server)) if server else SolverSource.for_crate(crate)
+            specs = [
+                RunSpec(
+                    case=str(case_number) if case_number else str(Path(case).resolve()),
+                    seed=seed + i,
+                    controller=name,
+                    config=cfg,
                     noise=noise,
-                    on_step=on_step,
-                    localisation_steps=localisation_steps,
+                    sim_options=tuple(sim_options.items()),
+                    solver=source,
                 )
-                bar.update(traj.n_steps - seen["in_run"])
+                for i in range(runs)
+            ]
+            results = _parallel_runs(name, specs, jobs, quiet, label)
+        else:
+            results = _serial_runs(
+                ctx, name, server, config_path, cfg, traj, label, seed, runs, noise, quiet, sim_options
+            )
         target = out_dir if len(controllers) == 1 else out_dir / name
         meta = {
             "case": case_number if case_number else str(case),
             "controller": name,
             "seed": seed,
             "noise": noise,
+            "noise_scale": noise_scale if noise else 0.0,
             "localisation_steps": localisation_steps if noise else 0,
             "formation": {k: v for k, v in cfg.to_dict().items() if k != "solver"},
         }
-        write_metrics(target / "metrics.json", metrics_document(results, meta))
+        doc = metrics_document(results, meta)
+        write_metrics(target / "metrics.json", doc)
+        write_csv(target / "runs.csv", doc["per_run"], first=("seed",))
         pngs = write_plots(results, target)
         columns.append((f"atrgen {name}", aggregate(results)))
-        click.echo(f"{name}: wrote {target / 'metrics.json'} and {len(pngs)} plots in {target}", err=True)
+        click.echo(f"{name}: wrote {target / 'metrics.json'}, runs.csv and {len(pngs)} plots in {target}", err=True)
     start = f"{localisation_steps} localisation frames" if noise else "true state to the controller"
     click.echo(
         f"\n{traj.name}, {'with' if noise else 'without'} noise ({start}), seed {seed}, {runs} run(s)"
@@ -220,3 +263,46 @@ def sim_command(
     failed = [label for label, agg in columns if not agg["reached_goal"]]
     if failed:
         raise click.ClickException(f"{', '.join(failed)}: did not reach the goal within the step cap")
+
+
+def _serial_runs(
+    ctx: click.Context,
+    name: str,
+    server: str | None,
+    config_path: Path | None,
+    cfg: Any,
+    traj: Any,
+    label: str,
+    seed: int,
+    runs: int,
+    noise: bool,
+    quiet: bool,
+    sim_options: dict[str, Any],
+) -> list[Any]:
+    """The runs one after another in this process, with a progress bar over their steps."""
+    from atrgen.sim.controllers import IpoptController
+    from atrgen.sim.runner import simulate_runs
+
+    with contextlib.ExitStack() as stack:
+        if name == "tcp":
+            controller = stack.enter_context(_tcp_controller(ctx, server, config_path, cfg))
+        else:
+            controller = IpoptController(cfg)
+        with click.progressbar(
+            length=runs * traj.n_steps, label=f"{label}, {name}, {runs} run(s)", file=_bar_file(quiet), show_eta=True
+        ) as bar:
+            seen = {"in_run": 0}  # steps of the current run already on the bar
+
+            def on_step(k: int) -> None:
+                if k == 0 and seen["in_run"]:  # a new run: the previous one's share is complete
+                    bar.update(traj.n_steps - seen["in_run"])
+                    seen["in_run"] = 0
+                if seen["in_run"] < traj.n_steps:
+                    bar.update(1)
+                    seen["in_run"] += 1
+
+            results = simulate_runs(
+                traj, controller, cfg, seed=seed, runs=runs, noise=noise, on_step=on_step, **sim_options
+            )
+            bar.update(traj.n_steps - seen["in_run"])
+    return results

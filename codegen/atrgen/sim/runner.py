@@ -32,7 +32,7 @@ from atrgen.sim import metrics as m
 from atrgen.sim.controllers import CONVERGED, Controller
 from atrgen.sim.kalman import P0, KalmanFilter
 from atrgen.sim.plant import unicycle_step
-from atrgen.sim.sensors import Odometry, Photogrammetry
+from atrgen.sim.sensors import Q_ODOM, R_PHOTO, Odometry, Photogrammetry
 from atrgen.sim.trajectories import Trajectory, check_formation
 
 __all__ = ["RunResult", "simulate", "simulate_runs", "aggregate", "EXTRA_STEPS", "GOAL_TOLERANCE", "LOCALISATION_STEPS"]
@@ -71,6 +71,7 @@ class RunResult:
     total_time_s: float
     reached_goal: bool
     localisation_steps: int = 0
+    noise_scale: float = 1.0
     errors: dict[str, NDArray[np.float64]] = field(default_factory=dict)
 
     @property
@@ -108,6 +109,7 @@ class RunResult:
             "seed": self.seed,
             "noise": self.noise,
             "localisation_steps": self.localisation_steps,
+            "noise_scale": self.noise_scale,
             "controller": self.controller,
             "trajectory": self.trajectory.name,
             "reached_goal": bool(self.reached_goal),
@@ -141,9 +143,14 @@ def simulate(
     goal_tolerance: float = GOAL_TOLERANCE,
     max_steps: int | None = None,
     localisation_steps: int = LOCALISATION_STEPS,
+    noise_scale: float = 1.0,
     on_step: Callable[[int], None] | None = None,
 ) -> RunResult:
-    """Run the closed loop once along `trajectory` from its first point; see the module docstring."""
+    """Run the closed loop once along `trajectory` from its first point; see the module docstring.
+
+    `noise_scale` multiplies the standard deviations of both sensors' noise (1 = the thesis's); the Kalman
+    filter keeps the thesis's covariances, as a filter tuned once would when the sensors turn out worse.
+    """
     cfg = config or FormationConfig()
     if controller.horizon != cfg.N:
         raise ConfigError(
@@ -161,10 +168,13 @@ def simulate(
     if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
         # numpy's SeedSequence takes only non-negative integers.
         raise ConfigError(f"seed: got {seed!r}, expected an integer >= 0")
+    if isinstance(noise_scale, bool) or not isinstance(noise_scale, (int, float)) or not 0 < noise_scale < 1e6:
+        raise ConfigError(f"noise_scale: got {noise_scale!r}, expected a number > 0 (1 = the thesis's sensor noise)")
 
     rng = np.random.default_rng(seed)
-    odometry = Odometry(rng, noise=noise)
-    camera = Photogrammetry(rng, noise=noise)
+    variance_scale = float(noise_scale) ** 2  # exactly 1.0 at scale 1: the thesis's matrices bit for bit
+    odometry = Odometry(rng, Q_ODOM * variance_scale, noise=noise)
+    camera = Photogrammetry(rng, R_PHOTO * variance_scale, noise=noise)
     x = trajectory.states()[0].copy()
     kf = KalmanFilter(x.reshape(2, 3), P0)
     if noise:
@@ -235,6 +245,7 @@ def simulate(
         total_time_s=total,
         reached_goal=reached,
         localisation_steps=localisation_steps if noise else 0,
+        noise_scale=float(noise_scale) if noise else 0.0,
     )
     result.compute_errors()
     return result
