@@ -166,6 +166,10 @@ from atrgen.sim.command import sim_command  # noqa: E402 - registered after the 
 
 atrgen.add_command(sim_command)
 
+from atrgen.sim.campaign_command import campaign_command  # noqa: E402
+
+atrgen.add_command(campaign_command)
+
 
 @atrgen.command("bench")
 @click.option("--out", "out_dir", type=click.Path(file_okay=False, path_type=Path), default=Path("out/bench"),

@@ -1,0 +1,373 @@
+"""Monte Carlo campaigns: a TOML file says what varies, every run is recorded once, a rerun resumes.
+
+A campaign file (paths in it are relative to the file)::
+
+    name = "noise sweep"            # optional, for titles
+    seeds = [0, 1, 2, 3]            # or: runs = 4 (and seed = 0): seeds seed .. seed + runs - 1
+
+    [defaults]                      # what every setting starts from (these are the built-in defaults)
+    case = "1"                      # "1", "2" or a trajectory file (.csv/.json)
+    controller = "tcp"              # tcp (the generated solver) or ipopt
+    noise = true
+    noise_scale = 1.0               # multiplies the sensors' noise standard deviations
+    localisation_steps = 100
+    config = ""                     # formation TOML (N, Ts, weights, ...); "" = the built-in one
+    disturbance = []                # texts of `atrgen sim --disturbance` (hook: `disturbance_options`)
+
+    [grid]                          # every combination of these lists ...
+    noise_scale = [0.5, 1.0, 2.0]
+
+    [[settings]]                    # ... for each of these settings (default: one, the defaults)
+    case = "1"
+    [[settings]]
+    case = "short.csv"
+
+Each (setting, seed) is one run with a `RunSpec`; its key (a hash of everything that decides its outcome) is
+written with its metrics as one line of ``OUT/runs.jsonl`` when it finishes, by this process only, in one append.
+A rerun reads the file and runs only the keys not in it, so an interrupted campaign (Ctrl-C, a lost worker, a
+crash) resumes where it stopped and no run is recorded twice; a half-written last line is dropped.
+"""
+
+from __future__ import annotations
+
+import itertools
+import json
+import math
+import os
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Callable, Iterator, Mapping, Sequence
+
+import toml
+
+from atrgen.errors import ConfigError
+from atrgen.formation import FormationConfig
+from atrgen.sim.parallel import RunSpec, SolverSource, run_specs
+
+__all__ = [
+    "AXES",
+    "Campaign",
+    "PlannedRun",
+    "load_campaign",
+    "config_key",
+    "disturbance_options",
+    "plan_runs",
+    "ResultLog",
+    "run_campaign",
+]
+
+#: What a setting may set, with its default.
+AXES: dict[str, Any] = {
+    "case": "1",
+    "controller": "tcp",
+    "noise": True,
+    "noise_scale": 1.0,
+    "localisation_steps": 100,
+    "config": "",
+    "disturbance": [],
+}
+_TOP_KEYS = ("name", "seeds", "runs", "seed", "defaults", "grid", "settings")
+
+
+def disturbance_options(texts: Sequence[str]) -> dict[str, Any]:
+    """The `simulate` keywords for a setting's `disturbance` list.
+
+    The hook for disturbances (issue #15): once `atrgen sim --disturbance TEXT` exists, parse the texts here the
+    way that option does and return ``{"disturbances": ...}``; every run of the setting then gets them, serially,
+    in worker processes and on a cluster alike. Until then a campaign that sets disturbances is refused.
+    """
+    if not texts:
+        return {}
+    raise ConfigError(
+        f"disturbance: got {list(texts)!r}, but this atrgen's simulation has no disturbance model yet "
+        f"(expected an empty list)"
+    )
+
+
+def config_key(cfg: FormationConfig) -> str:
+    """Canonical text of a formation config: equal for configs that build the same solver."""
+    return json.dumps(cfg.to_dict(), sort_keys=True)
+
+
+@dataclass(frozen=True)
+class Campaign:
+    """A parsed campaign file: its settings (each a full dict of `AXES`) and the seeds each is run with."""
+
+    name: str
+    path: Path
+    settings: tuple[tuple[tuple[str, Any], ...], ...]
+    seeds: tuple[int, ...]
+
+    @property
+    def n_runs(self) -> int:
+        """Runs the campaign asks for in all."""
+        return len(self.settings) * len(self.seeds)
+
+
+def _check_value(name: str, value: Any, where: str, base: Path) -> Any:
+    """One axis value checked and normalised (paths made absolute); ConfigError naming it otherwise."""
+    field = f"{where}.{name}"
+    if name == "case":
+        text = str(value).strip() if isinstance(value, (str, int)) and not isinstance(value, bool) else None
+        if text in ("1", "2"):
+            return text
+        if not text or not (base / text).is_file():
+            raise ConfigError(f"{field}: got {value!r}, expected 1, 2 or an existing .csv/.json trajectory file")
+        return str((base / text).resolve())
+    if name == "controller":
+        if value not in ("tcp", "ipopt"):
+            raise ConfigError(f"{field}: got {value!r}, expected tcp or ipopt")
+        return value
+    if name == "noise":
+        if not isinstance(value, bool):
+            raise ConfigError(f"{field}: got {value!r}, expected true or false")
+        return value
+    if name == "noise_scale":
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or not 0 < value < 1e6:
+            raise ConfigError(f"{field}: got {value!r}, expected a number > 0 (1 = the thesis's sensor noise)")
+        return float(value)
+    if name == "localisation_steps":
+        if isinstance(value, bool) or not isinstance(value, int) or value < 0:
+            raise ConfigError(f"{field}: got {value!r}, expected an integer >= 0")
+        return value
+    if name == "config":
+        if value == "":
+            return ""
+        if not isinstance(value, str) or not (base / value).is_file():
+            raise ConfigError(f"{field}: got {value!r}, expected an existing formation TOML file or \"\"")
+        return str((base / value).resolve())
+    if name == "disturbance":
+        if not isinstance(value, list) or not all(isinstance(t, str) for t in value):
+            raise ConfigError(f"{field}: got {value!r}, expected a list of disturbance texts")
+        return tuple(value)
+    raise ConfigError(f"{field}: unknown setting, expected one of {sorted(AXES)}")
+
+
+def _table(data: Mapping[str, Any], key: str) -> dict[str, Any]:
+    value = data.get(key, {})
+    if not isinstance(value, Mapping):
+        raise ConfigError(f"{key}: got {value!r}, expected a table")
+    return dict(value)
+
+
+def _seeds(data: Mapping[str, Any]) -> tuple[int, ...]:
+    if "seeds" in data:
+        if "runs" in data or "seed" in data:
+            raise ConfigError("seeds: given together with runs/seed, expected one way of naming the seeds")
+        seeds = data["seeds"]
+        if not isinstance(seeds, list) or not seeds or any(isinstance(s, bool) or not isinstance(s, int) or s < 0
+                                                           for s in seeds):
+            raise ConfigError(f"seeds: got {seeds!r}, expected a non-empty list of integers >= 0")
+        if len(set(seeds)) != len(seeds):
+            raise ConfigError(f"seeds: got {seeds!r}, expected each seed once")
+        return tuple(seeds)
+    runs, first = data.get("runs", 1), data.get("seed", 0)
+    if isinstance(runs, bool) or not isinstance(runs, int) or runs < 1:
+        raise ConfigError(f"runs: got {runs!r}, expected an integer >= 1")
+    if isinstance(first, bool) or not isinstance(first, int) or first < 0:
+        raise ConfigError(f"seed: got {first!r}, expected an integer >= 0")
+    return tuple(range(first, first + runs))
+
+
+def load_campaign(path: Path) -> Campaign:
+    """Read and check a campaign file (see the module docstring); ConfigError naming the field otherwise."""
+    path = Path(path)
+    try:
+        data = toml.loads(path.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise ConfigError(f"CAMPAIGN: got {str(path)!r}, expected an existing TOML file") from None
+    except (toml.TomlDecodeError, UnicodeDecodeError) as err:
+        raise ConfigError(f"CAMPAIGN: {str(path)!r} is not valid TOML ({err})") from None
+    unknown = sorted(set(data) - set(_TOP_KEYS))
+    if unknown:
+        raise ConfigError(f"{path.name}: unknown key(s) {unknown}, expected only {list(_TOP_KEYS)}")
+    base = path.parent
+    defaults = dict(AXES)
+    defaults["case"] = _check_value("case", AXES["case"], "defaults", base)
+    defaults["disturbance"] = ()
+    for name, value in _table(data, "defaults").items():
+        defaults[name] = _check_value(name, value, "defaults", base)
+    grid = _table(data, "grid")
+    axes: list[tuple[str, list[Any]]] = []
+    for name, values in grid.items():
+        if not isinstance(values, list) or not values:
+            raise ConfigError(f"grid.{name}: got {values!r}, expected a non-empty list of values")
+        if name == "disturbance" and not all(isinstance(v, list) for v in values):
+            raise ConfigError(f"grid.disturbance: got {values!r}, expected a list of lists of disturbance texts")
+        axes.append((name, [_check_value(name, v, "grid", base) for v in values]))
+    entries = data.get("settings", [{}])
+    if not isinstance(entries, list) or not entries or not all(isinstance(e, Mapping) for e in entries):
+        raise ConfigError(f"settings: got {entries!r}, expected an array of tables ([[settings]])")
+    settings: list[tuple[tuple[str, Any], ...]] = []
+    for i, entry in enumerate(entries):
+        base_setting = dict(defaults)
+        for name, value in entry.items():
+            base_setting[name] = _check_value(name, value, f"settings[{i}]", base)
+        for combo in itertools.product(*(values for _, values in axes)):
+            setting = dict(base_setting)
+            setting.update({name: value for (name, _), value in zip(axes, combo)})
+            frozen = tuple(sorted(setting.items()))
+            if frozen not in settings:
+                settings.append(frozen)
+    name = data.get("name", path.stem)
+    if not isinstance(name, str):
+        raise ConfigError(f"name: got {name!r}, expected a string")
+    return Campaign(name=name, path=path.resolve(), settings=tuple(settings), seeds=_seeds(data))
+
+
+def _label(setting: Mapping[str, Any], base: Path) -> dict[str, Any]:
+    """The setting as results-table columns: paths shown relative to the campaign file where they can be."""
+
+    def short(p: str) -> str:
+        try:
+            return os.path.relpath(p, base)
+        except ValueError:
+            return p
+
+    case = setting["case"]
+    return {
+        "case": case if case in ("1", "2") else short(case),
+        "config": short(setting["config"]) if setting["config"] else "default",
+        "controller": setting["controller"],
+        "noise": setting["noise"],
+        "noise_scale": setting["noise_scale"] if setting["noise"] else 0.0,
+        "localisation_steps": setting["localisation_steps"] if setting["noise"] else 0,
+        "disturbance": "; ".join(setting["disturbance"]),
+    }
+
+
+@dataclass(frozen=True)
+class PlannedRun:
+    """One run of a campaign: its spec, its results-table columns and its setting's short name."""
+
+    spec: RunSpec
+    label: tuple[tuple[str, Any], ...]
+    setting_name: str
+
+
+def campaign_configs(campaign: Campaign) -> dict[str, tuple[FormationConfig, str]]:
+    """The formation configs the campaign's TCP settings need: config_key -> (config, TOML path or "")."""
+    out: dict[str, tuple[FormationConfig, str]] = {}
+    for setting in campaign.settings:
+        s = dict(setting)
+        if s["controller"] != "tcp":
+            continue
+        cfg = FormationConfig.from_toml(s["config"]) if s["config"] else FormationConfig()
+        out.setdefault(config_key(cfg), (cfg, s["config"]))
+    return out
+
+
+def plan_runs(campaign: Campaign, solvers: Mapping[str, SolverSource]) -> list[PlannedRun]:
+    """Every run of the campaign, setting by setting, seed by seed; `solvers` maps config_key -> solver."""
+    runs = []
+    configs: dict[str, FormationConfig] = {}
+    labels = [_label(dict(setting), campaign.path.parent) for setting in campaign.settings]
+    # A setting is named by what varies across the campaign (box-plot labels, summary rows).
+    varying = [k for k in labels[0] if len({str(lab[k]) for lab in labels}) > 1]
+    for setting, label_dict in zip(campaign.settings, labels):
+        s = dict(setting)
+        name = ", ".join(f"{k}={label_dict[k]}" for k in varying) or "all runs"
+        if s["config"] not in configs:
+            configs[s["config"]] = FormationConfig.from_toml(s["config"]) if s["config"] else FormationConfig()
+        cfg = configs[s["config"]]
+        source = None
+        if s["controller"] == "tcp":
+            source = solvers.get(config_key(cfg))
+            if source is None:
+                raise ConfigError(f"config: no solver built for {s['config'] or 'the built-in config'}")
+        options = {"localisation_steps": s["localisation_steps"], "noise_scale": s["noise_scale"]}
+        options.update(disturbance_options(s["disturbance"]))
+        label = tuple(label_dict.items())
+        for seed in campaign.seeds:
+            spec = RunSpec(
+                case=s["case"],
+                seed=seed,
+                controller=s["controller"],
+                config=cfg,
+                noise=s["noise"],
+                sim_options=tuple(options.items()),
+                solver=source,
+                labels=label,
+            )
+            runs.append(PlannedRun(spec, label, name))
+    return runs
+
+
+class ResultLog:
+    """The append-only record of finished runs (JSON lines), written by one process."""
+
+    def __init__(self, path: Path) -> None:
+        self.path = Path(path)
+        self.records: dict[str, dict[str, Any]] = {}
+        if self.path.exists():
+            self._load()
+
+    def _load(self) -> None:
+        data = self.path.read_bytes()
+        complete = data[: data.rfind(b"\n") + 1]  # a line cut by a crash has no newline: drop it
+        if len(complete) != len(data):
+            with self.path.open("r+b") as fh:
+                fh.truncate(len(complete))
+        for number, line in enumerate(complete.splitlines(), 1):
+            try:
+                record = json.loads(line)
+                key = record["key"]
+            except (ValueError, KeyError, TypeError):
+                raise ConfigError(f"{self.path}: line {number} is not a run record; move the file away to start "
+                                  f"the campaign afresh") from None
+            self.records.setdefault(key, record)
+
+    def __contains__(self, key: str) -> bool:
+        return key in self.records
+
+    def add(self, record: dict[str, Any]) -> bool:
+        """Append `record` (once per key); False when its key was already recorded."""
+        if record["key"] in self.records:
+            return False
+        line = (json.dumps(_no_nan(record), separators=(",", ":"), sort_keys=True) + "\n").encode("utf-8")
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        fd = os.open(self.path, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
+        try:
+            os.write(fd, line)  # one append of the whole line
+            os.fsync(fd)
+        finally:
+            os.close(fd)
+        self.records[record["key"]] = record
+        return True
+
+
+def _no_nan(v: Any) -> Any:
+    if isinstance(v, float) and not math.isfinite(v):
+        return None
+    if isinstance(v, dict):
+        return {k: _no_nan(x) for k, x in v.items()}
+    if isinstance(v, (list, tuple)):
+        return [_no_nan(x) for x in v]
+    return v
+
+
+def run_campaign(
+    planned: Sequence[PlannedRun],
+    log: ResultLog,
+    *,
+    jobs: int = 1,
+    cluster: Any = None,
+    on_record: Callable[[dict[str, Any]], None] | None = None,
+) -> int:
+    """Run the planned runs not yet in `log`, recording each as it finishes; returns how many were run here."""
+    todo = [p for p in planned if p.spec.key() not in log]
+    done = 0
+    outcomes: Iterator[tuple[int, Any]] = run_specs([p.spec for p in todo], jobs=jobs, cluster=cluster)
+    try:
+        for i, outcome in outcomes:
+            record = {"key": outcome["key"], "label": dict(todo[i].label), "metrics": outcome["metrics"],
+                      "worker": outcome["worker"]}
+            if log.add(record):
+                done += 1
+            if on_record is not None:
+                on_record(record)
+    finally:
+        close = getattr(outcomes, "close", None)
+        if close is not None:
+            close()  # stop the workers now, also when a callback or Ctrl-C ends the loop early
+    return done
