@@ -139,6 +139,7 @@ def _check_value(name: str, value: Any, where: str, base: Path) -> Any:
     if name == "disturbance":
         if not isinstance(value, list) or not all(isinstance(t, str) for t in value):
             raise ConfigError(f"{field}: got {value!r}, expected a list of disturbance texts")
+        disturbance_options(value)  # refused here, before any solver is built, if it cannot be run
         return tuple(value)
     raise ConfigError(f"{field}: unknown setting, expected one of {sorted(AXES)}")
 
@@ -262,11 +263,12 @@ def plan_runs(campaign: Campaign, solvers: Mapping[str, SolverSource]) -> list[P
     runs = []
     configs: dict[str, FormationConfig] = {}
     labels = [_label(dict(setting), campaign.path.parent) for setting in campaign.settings]
-    # A setting is named by what varies across the campaign (box-plot labels, summary rows).
+    # A setting is named by what varies across the campaign (box-plot labels, summary rows); no commas, which
+    # numpy's genfromtxt cannot read inside quotes.
     varying = [k for k in labels[0] if len({str(lab[k]) for lab in labels}) > 1]
     for setting, label_dict in zip(campaign.settings, labels):
         s = dict(setting)
-        name = ", ".join(f"{k}={label_dict[k]}" for k in varying) or "all runs"
+        name = " ".join(f"{k}={label_dict[k]}" for k in varying) or "all runs"
         if s["config"] not in configs:
             configs[s["config"]] = FormationConfig.from_toml(s["config"]) if s["config"] else FormationConfig()
         cfg = configs[s["config"]]

@@ -24,16 +24,24 @@ __all__ = ["campaign_command"]
 
 
 def _check_crate_matches(crate: Path, cfg: Any) -> None:
-    """The crate given with --crate must have been built from `cfg` (its atrgen.json says from what)."""
+    """The crate given with --crate must fit `cfg`: its atrgen.json's formation record (written by `atrgen build`)
+    and solver settings equal the config's, and its parameter vector has the config's length."""
     try:
         manifest = json.loads((crate / "atrgen.json").read_text(encoding="utf-8"))
     except (OSError, ValueError):
         raise ConfigError(f"--crate: {str(crate)!r} has no readable atrgen.json, expected a crate from `atrgen build`")
+
+    def plain(v: Any) -> Any:
+        return json.loads(json.dumps(v))
+
     built = (manifest.get("problem") or {}).get("formation")
     wanted = {k: v for k, v in cfg.to_dict().items() if k != "solver"}
-    if json.loads(json.dumps(built)) != json.loads(json.dumps(wanted)) or manifest.get(
-        "solver_settings"
-    ) != json.loads(json.dumps(cfg.solver.to_dict())):
+    n_p = (manifest.get("dimensions") or {}).get("n_p")
+    if (
+        (built is not None and plain(built) != plain(wanted))
+        or manifest.get("solver_settings") != plain(cfg.solver.to_dict())
+        or n_p != cfg.n_parameters
+    ):
         raise ConfigError(f"--crate: {str(crate)!r} was not built from the built-in formation config, expected one "
                           f"made by a plain `atrgen build`")
 

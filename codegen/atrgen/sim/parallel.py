@@ -45,6 +45,7 @@ __all__ = [
     "execute_run_metrics",
     "run_specs",
     "close_solvers",
+    "solver_pids",
     "default_jobs",
     "file_digest",
     "TIMING_METRICS",
@@ -233,6 +234,12 @@ def execute_run_metrics(spec: RunSpec) -> dict[str, Any]:
     """Run `spec` and return only what a results table needs: its key, its metrics and which worker ran it."""
     result = execute_run(spec)
     return {"key": spec.key(), "metrics": result.metrics(), "worker": f"{socket.gethostname()}:{os.getpid()}"}
+
+
+def solver_pids() -> list[int]:
+    """Process ids of the solver servers this process started and still holds (to watch them from outside)."""
+    with _started_lock:
+        return [server.process.pid for server, _ in _started if server is not None and server.process is not None]
 
 
 def close_solvers() -> None:

@@ -3,7 +3,8 @@
 The nested metrics of a run (``max_traj_error_m`` per robot, ``solve_time_ms`` statistics, exit-status counts)
 become columns ``max_traj_error_m_1``, ``max_traj_error_m_2``, ``solve_time_ms_p99``, ``exit_status_Converged``,
 so the file loads with ``pandas.read_csv`` or ``numpy.genfromtxt(path, delimiter=",", names=True, dtype=None,
-encoding="utf-8")`` without parsing anything inside a cell. A count missing from a run (an exit status it never
+encoding="utf-8")`` without parsing anything inside a cell (numpy reads no quoted commas: atrgen's own text
+cells have none). A count missing from a run (an exit status it never
 had) is 0, other missing values are empty cells.
 """
 
