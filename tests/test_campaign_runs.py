@@ -100,6 +100,18 @@ def test_jobs_give_the_serial_figures_with_a_server_per_worker(atr_formation_cra
     assert len({parallel[i]["worker"] for i in range(3)}) == 2
 
 
+def test_ipopt_runs_in_workers_give_the_serial_figures(short_csv):
+    from atrgen.sim.controllers import IpoptController
+    from atrgen.sim.trajectories import load_trajectory
+
+    specs = [RunSpec(case=str(short_csv), seed=s, controller="ipopt", sim_options=(("localisation_steps", 0),))
+             for s in (3, 4)]
+    parallel = dict(run_specs(specs, jobs=2))
+    serial = simulate_runs(load_trajectory(short_csv), IpoptController(), seed=3, runs=2, localisation_steps=0)
+    assert [outcome(parallel[i]["metrics"]) for i in range(2)] == [outcome(r.metrics()) for r in serial]
+    assert all(parallel[i]["metrics"]["controller"] == "ipopt" for i in range(2))
+
+
 def test_cli_sim_jobs_2_writes_the_serial_metrics_and_a_per_run_csv(atr_formation_crate, short_csv, tmp_path):
     with SolverServer(atr_formation_crate) as srv:
         docs = []

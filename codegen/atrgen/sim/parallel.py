@@ -168,11 +168,12 @@ def _start_server(crate_dir: str) -> Any:
     return server.start()
 
 
-def _tcp_client(source: SolverSource) -> Any:
+def _tcp_client(source: SolverSource, poll_s: float | None) -> Any:
     from atrgen.client import SolverClient, find_server_binary
 
+    polling = {} if poll_s is None else {"poll_s": poll_s}
     if source.server is not None:
-        client = SolverClient(*source.server, timeout=10.0)
+        client = SolverClient(*source.server, timeout=10.0, **polling)
         server = None
     else:
         assert source.crate_dir is not None
@@ -183,7 +184,7 @@ def _tcp_client(source: SolverSource) -> Any:
                 f"(sha256 differs); workers need the crate directory on a shared filesystem, up to date"
             )
         server = _start_server(source.crate_dir)
-        client = server.client(timeout=10.0)
+        client = server.client(timeout=10.0, **polling)
     with _started_lock:
         if not _exit_hooks:
             atexit.register(close_solvers)
@@ -194,21 +195,21 @@ def _tcp_client(source: SolverSource) -> Any:
     return client
 
 
-def _controller(spec: RunSpec) -> Any:
+def _controller(spec: RunSpec, poll_s: float | None) -> Any:
     from atrgen.sim.controllers import IpoptController, TcpController
 
     cache: dict[Any, Any] = _local.__dict__.setdefault("controllers", {})
     cfg_key = json.dumps(spec.config.to_dict(), sort_keys=True)
-    key = (spec.controller, cfg_key, spec.solver)
+    key = (spec.controller, cfg_key, spec.solver, poll_s)
     if key not in cache:
         if spec.controller == "ipopt":
             cache[key] = IpoptController(spec.config)
         else:
             assert spec.solver is not None
-            clients: dict[SolverSource, Any] = _local.__dict__.setdefault("clients", {})
-            if spec.solver not in clients:
-                clients[spec.solver] = _tcp_client(spec.solver)
-            cache[key] = TcpController(clients[spec.solver], spec.config)
+            clients: dict[Any, Any] = _local.__dict__.setdefault("clients", {})
+            if (spec.solver, poll_s) not in clients:
+                clients[spec.solver, poll_s] = _tcp_client(spec.solver, poll_s)
+            cache[key] = TcpController(clients[spec.solver, poll_s], spec.config)
     return cache[key]
 
 
@@ -221,18 +222,21 @@ def _trajectory(case: str, ts: float, distance: float, digest: str | None) -> An
     return load_trajectory(Path(case), ts=ts)
 
 
-def execute_run(spec: RunSpec) -> RunResult:
-    """Run `spec` in this process with this thread's solver (started on first use); the full `RunResult`."""
+def execute_run(spec: RunSpec, poll_s: float | None = None) -> RunResult:
+    """Run `spec` in this process with this thread's solver (started on first use); the full `RunResult`.
+
+    `poll_s` is the client's busy-poll time for a reply (`SolverClient`; None: its default).
+    """
     from atrgen.sim.runner import simulate
 
     digest = None if spec.case_number else file_digest(spec.case)
     traj = _trajectory(spec.case, spec.config.Ts, spec.config.l, digest)
-    return simulate(traj, _controller(spec), spec.config, seed=spec.seed, noise=spec.noise, **dict(spec.sim_options))
+    return simulate(traj, _controller(spec, poll_s), spec.config, seed=spec.seed, noise=spec.noise, **dict(spec.sim_options))
 
 
-def execute_run_metrics(spec: RunSpec) -> dict[str, Any]:
+def execute_run_metrics(spec: RunSpec, poll_s: float | None = None) -> dict[str, Any]:
     """Run `spec` and return only what a results table needs: its key, its metrics and which worker ran it."""
-    result = execute_run(spec)
+    result = execute_run(spec, poll_s)
     return {"key": spec.key(), "metrics": result.metrics(), "worker": f"{socket.gethostname()}:{os.getpid()}"}
 
 
@@ -290,8 +294,11 @@ def run_specs(
     `distributed.Client`) on a Dask cluster instead. A run that fails stops the rest and raises here.
     """
     fn = execute_run if full_results else execute_run_metrics
+    # Workers fill the cores: one spinning for its reply takes the CPU its own server or another worker needs
+    # (measured: 2 workers on 2 cores do ~25 % more runs/s blocking in recv than busy-polling).
+    worker_fn = functools.partial(fn, poll_s=0.0)
     if cluster is not None:
-        yield from _run_on_dask(specs, fn, cluster)
+        yield from _run_on_dask(specs, worker_fn, cluster)
         return
     if isinstance(jobs, bool) or not isinstance(jobs, int) or jobs < 1:
         raise ConfigError(f"--jobs: got {jobs!r}, expected an integer >= 1")
@@ -305,7 +312,7 @@ def run_specs(
     # spawn: a fresh interpreter per worker (no forked sockets, threads or server handles of this process).
     pool = cf.ProcessPoolExecutor(max_workers=min(jobs, len(specs)), mp_context=multiprocessing.get_context("spawn"))
     try:
-        futures = {pool.submit(fn, spec): i for i, spec in enumerate(specs)}
+        futures = {pool.submit(worker_fn, spec): i for i, spec in enumerate(specs)}
         for future in cf.as_completed(futures):
             yield futures[future], future.result()
     finally:
