@@ -92,11 +92,12 @@ def main(argv: list[str] | None = None) -> None:
     print(f"case {args.case}, {args.runs} runs per batch, {args.rounds} rounds, {os.cpu_count()} cores, "
           f"load average {load[0]:.1f} / {load[1]:.1f} / {load[2]:.1f}")
     base = statistics.median(rates["jobs 1 (one process)"])
-    print(f"{'way':34} | {'workers':>7} | {'runs/s':>7} | {'per worker':>10} | {'vs jobs 1':>9} | {'start-up s':>10}")
+    print(f"{'way':34} | {'workers':>7} | {'runs/s':>7} | {'per worker':>10} | {'vs jobs 1':>9} | {'start-up s':>10}"
+          f" | runs/s of each round")
     for name, (workers, _) in ways.items():
         rate = statistics.median(rates[name])
         print(f"{name:34} | {workers:7d} | {rate:7.3f} | {rate / workers:10.3f} | {rate / base:9.2f} | "
-              f"{startup[name]:10.2f}")
+              f"{startup[name]:10.2f} | {' '.join(f'{x:.3f}' for x in rates[name])}")
 
 
 if __name__ == "__main__":
