@@ -164,8 +164,10 @@ def _alive(pid: int) -> bool:
         return False
 
 
-def test_dask_cluster_gives_the_local_figures_and_survives_a_killed_worker(planned, local_records, tmp_path):
-    distributed = pytest.importorskip("distributed")  # in the test extra: installed wherever the suite runs
+def test_dask_cluster_gives_the_local_figures_and_survives_a_killed_worker(
+    planned, local_records, sweep, atr_formation_crate, tmp_path
+):
+    import distributed  # in the test extra: a missing one fails here, it is never skipped
     with distributed.LocalCluster(n_workers=3, threads_per_worker=1, processes=True, host="127.0.0.1",
                                   dashboard_address=None, silence_logs=50) as cluster, \
             distributed.Client(cluster) as client:
@@ -184,11 +186,19 @@ def test_dask_cluster_gives_the_local_figures_and_survives_a_killed_worker(plann
 
         ran = run_campaign(planned, log, cluster=client, on_record=kill_a_worker)
         assert killed and ran == len(planned)
+        # The command line, given the scheduler's address, runs the same campaign there.
+        out = tmp_path / "cli"
+        res = CliRunner().invoke(atrgen, ["campaign", str(sweep), "--crate", str(atr_formation_crate), "--cluster",
+                                          cluster.scheduler_address, "--quiet", "--out", str(out)])
+        assert res.exit_code == 0, res.output
+        assert f"on Dask cluster {cluster.scheduler_address}" not in res.output  # --quiet: no bar
+        cli_records = ResultLog(out / "runs.jsonl").records
     lines = log.path.read_text().splitlines()
     keys = [json.loads(line)["key"] for line in lines]
     assert len(keys) == len(set(keys)) == len(planned)  # none lost, none twice
-    assert {k: outcome(r["metrics"]) for k, r in log.records.items()} == {
-        k: outcome(r["metrics"]) for k, r in local_records.items()}
+    local = {k: outcome(r["metrics"]) for k, r in local_records.items()}
+    assert {k: outcome(r["metrics"]) for k, r in log.records.items()} == local
+    assert {k: outcome(r["metrics"]) for k, r in cli_records.items()} == local
     # The killed worker's server went with it (parent-death signal), no orphan left listening.
     deadline = time.monotonic() + 5.0
     while any(_alive(p) for p in killed["servers"]) and time.monotonic() < deadline:

@@ -87,7 +87,7 @@ def _short_hash(text: str) -> str:
     "--out",
     "out_dir",
     type=click.Path(file_okay=False, path_type=Path),
-    help="Directory for runs.jsonl, results.csv, summary.csv and the plots [default: out/campaign/CAMPAIGN-NAME].",
+    help="Directory for runs.jsonl, results.csv, summary.csv and the plots [default: out/campaign/FILE-STEM].",
 )
 @click.option(
     "--jobs",
@@ -118,7 +118,7 @@ def campaign_command(
     """Run a Monte Carlo campaign: every setting of CAMPAIGN (a TOML file) with every seed.
 
     CAMPAIGN lists what varies (case or trajectory file, seeds, noise scale, formation config, controller) as a
-    [grid] of lists and/or [[settings]]; see `atrgen.sim.campaign` for the format. Each finished run is appended to
+    [grid] of lists and/or [[settings]] (the format: README.md, "Many runs"). Each finished run is appended to
     OUT/runs.jsonl at once, so an interrupted campaign continues where it stopped when the same command is run
     again. Writes OUT/results.csv (one row per run, every metric), OUT/summary.csv (one row per setting, also
     printed) and plots across the sweep.

@@ -231,7 +231,8 @@ def execute_run(spec: RunSpec, poll_s: float | None = None) -> RunResult:
 
     digest = None if spec.case_number else file_digest(spec.case)
     traj = _trajectory(spec.case, spec.config.Ts, spec.config.l, digest)
-    return simulate(traj, _controller(spec, poll_s), spec.config, seed=spec.seed, noise=spec.noise, **dict(spec.sim_options))
+    controller = _controller(spec, poll_s)
+    return simulate(traj, controller, spec.config, seed=spec.seed, noise=spec.noise, **dict(spec.sim_options))
 
 
 def execute_run_metrics(spec: RunSpec, poll_s: float | None = None) -> dict[str, Any]:
