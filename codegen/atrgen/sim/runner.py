@@ -41,8 +41,7 @@ from atrgen.sim.disturbances import Disturbance, Push, Slip, as_disturbances
 from atrgen.sim.kalman import P0, KalmanFilter
 from atrgen.sim.plant import unicycle_step
 from atrgen.sim.robust import InnovationTestFilter
-from atrgen.sim.sensors import Odometry, Photogrammetry
-from atrgen.sim.sensors import wrap_angle
+from atrgen.sim.sensors import Q_ODOM, R_PHOTO, Odometry, Photogrammetry, wrap_angle
 from atrgen.sim.trajectories import Trajectory, check_formation
 
 __all__ = [
@@ -92,6 +91,7 @@ class RunResult:
     total_time_s: float
     reached_goal: bool
     localisation_steps: int = 0
+    noise_scale: float = 1.0
     errors: dict[str, NDArray[np.float64]] = field(default_factory=dict)
     estimator: str = "thesis"
     truth_to_controller: bool = False
@@ -136,6 +136,7 @@ class RunResult:
             "seed": self.seed,
             "noise": self.noise,
             "localisation_steps": self.localisation_steps,
+            "noise_scale": self.noise_scale,
             "controller": self.controller,
             "trajectory": self.trajectory.name,
             "reached_goal": bool(self.reached_goal),
@@ -258,12 +259,17 @@ def simulate(
     goal_tolerance: float = GOAL_TOLERANCE,
     max_steps: int | None = None,
     localisation_steps: int = LOCALISATION_STEPS,
+    noise_scale: float = 1.0,
     on_step: Callable[[int], None] | None = None,
     disturbances: Any = (),
     estimator: str = "thesis",
     truth_to_controller: bool = False,
 ) -> RunResult:
-    """Run the closed loop once along `trajectory` from its first point; see the module docstring."""
+    """Run the closed loop once along `trajectory` from its first point; see the module docstring.
+
+    `noise_scale` multiplies the standard deviations of both sensors' noise (1 = the thesis's); the Kalman
+    filter keeps the thesis's covariances, as a filter tuned once would when the sensors turn out worse.
+    """
     cfg = config or FormationConfig()
     if controller.horizon != cfg.N:
         raise ConfigError(
@@ -292,10 +298,13 @@ def simulate(
         if isinstance(d, Push):
             pushes[d.step].append(d)
     slips = [d for d in events if isinstance(d, Slip)]
+    if isinstance(noise_scale, bool) or not isinstance(noise_scale, (int, float)) or not 0 < noise_scale < 1e6:
+        raise ConfigError(f"noise_scale: got {noise_scale!r}, expected a number > 0 (1 = the thesis's sensor noise)")
 
     rng = np.random.default_rng(seed)
-    odometry = Odometry(rng, noise=noise)
-    camera = Photogrammetry(rng, noise=noise)
+    variance_scale = float(noise_scale) ** 2  # exactly 1.0 at scale 1: the thesis's matrices bit for bit
+    odometry = Odometry(rng, Q_ODOM * variance_scale, noise=noise)
+    camera = Photogrammetry(rng, R_PHOTO * variance_scale, noise=noise)
     x = trajectory.states()[0].copy()
     kf = (InnovationTestFilter if estimator == "robust" else KalmanFilter)(x.reshape(2, 3), P0)
     if noise:
@@ -378,6 +387,7 @@ def simulate(
         truth_to_controller=bool(truth_to_controller or not noise),
         filtered=np.array(filtered) if noise else None,
         disturbances=events,
+        noise_scale=float(noise_scale) if noise else 0.0,
     )
     if noise and isinstance(kf, InnovationTestFilter):
         # Update u >= localisation_steps corrected the state of index u - localisation_steps + 1.
