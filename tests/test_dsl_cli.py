@@ -138,9 +138,16 @@ def test_a_non_editable_install_renders_the_same_crate(tmp_path: Path, repo_root
     import subprocess
     import sys
 
+    import shutil
+
+    # From a copy without build output: setuptools reuses a checkout's build/lib, which can hold files a
+    # later commit removed (a stale src/server.rs template once).
+    source = tmp_path / "source"
+    shutil.copytree(repo_root, source, ignore=shutil.ignore_patterns(
+        ".git", ".venv", "build", "target", "generated", "out", "*.egg-info", "__pycache__", ".pytest_cache"))
     site = tmp_path / "site"
     subprocess.run([sys.executable, "-m", "pip", "install", "-q", "--no-deps", "--no-build-isolation",
-                    "--target", str(site), str(repo_root)], check=True, capture_output=True)
+                    "--target", str(site), str(source)], check=True, capture_output=True)
     assert (site / "atrgen" / "templates" / "crate" / "src" / "lib.rs.jinja").is_file()
     assert (site / "atrgen" / "runtime" / "Cargo.toml").is_file()
     cwd = tmp_path / "elsewhere"
