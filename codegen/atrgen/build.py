@@ -18,7 +18,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from atrgen.casadi_codegen import generated_banner
+from atrgen.bundle import BundleSettings, write_bundle
+from atrgen.cross import (KNOWN_TARGETS, RustToolchain, check_c_toolchain, find_rust_toolchain, host_triple,
+                          linker_env_var)
 from atrgen.errors import AtrgenError, BuildError, ConfigError
 from atrgen.ocp import OptimalControlProblem
 from atrgen.problem import Problem
@@ -26,19 +28,12 @@ from atrgen.render import RenderedCrate, read_manifest, render_crate, write_crat
 from atrgen.settings import BuildSettings, SolverSettings
 
 __all__ = ["BuildResult", "build_crate", "cargo_build", "cargo_vendor", "server_binary_path", "as_problem",
-           "check_target_installed"]
+           "check_target_installed", "cargo_target", "prepare_toolchain"]
 
 Echo = Callable[[str], None]
 # cargo status lines worth showing while it runs (the rest is noise or goes into the error report).
+_STATIC_FLAGS = "-C target-feature=+crt-static"
 _PROGRESS = re.compile(r"^\s*(Compiling|Finished|Downloaded|Downloading|Updating|Locking|Vendoring|Checking)\b")
-_VENDOR_CONFIG = """{banner}
-# Offline builds: every dependency is read from vendor/ (written by `atrgen build --vendor`).
-[source.crates-io]
-replace-with = "vendored-sources"
-
-[source.vendored-sources]
-directory = "vendor"
-"""
 
 
 @dataclass(frozen=True)
@@ -50,6 +45,7 @@ class BuildResult:
     skipped: bool  # True when nothing changed and the binary was already there
     changed_files: list[str] = field(default_factory=list)
     input_hash: str = ""
+    bundle: Path | None = None  # the deployment archive, with --bundle
 
 
 def as_problem(obj: Any, where: str = "problem") -> Problem:
@@ -67,9 +63,35 @@ def as_problem(obj: Any, where: str = "problem") -> Problem:
     raise ConfigError(f"{where}: got {type(obj).__name__}, expected an atrgen Problem or OptimalControlProblem")
 
 
-def server_binary_path(crate_dir: Path, name: str) -> Path:
-    """Where `atrgen build` puts the server executable (independent of CARGO_TARGET_DIR)."""
+def server_binary_path(crate_dir: Path, name: str, target: str | None = None) -> Path:
+    """Where `atrgen build` puts the server executable (independent of CARGO_TARGET_DIR).
+
+    DIR/bin/NAME-server is this machine's (what `atrgen serve` and `sim` run); a binary for another
+    target goes to DIR/bin/TRIPLE/NAME-server, so a cross build never replaces the host's.
+    """
+    if target is not None and target != host_triple():
+        return Path(crate_dir) / "bin" / target / f"{name}-server"
     return Path(crate_dir) / "bin" / f"{name}-server"
+
+
+def cargo_target(build: BuildSettings) -> str | None:
+    """The --target cargo is given: the requested one; with --static the host's if none was requested
+    (crt-static needs an explicit --target, or the build scripts and serde's proc-macro would be static too)."""
+    if build.target is None and build.static:
+        host = host_triple()
+        if host is None:
+            raise BuildError("--static: cannot tell this machine's target triple (`rustc -vV` failed)")
+        return host
+    return build.target
+
+
+def prepare_toolchain(build: BuildSettings) -> RustToolchain | None:
+    """Check everything a (cross) build of `build` needs before cargo runs; returns the toolchain to use."""
+    target = cargo_target(build)
+    toolchain = find_rust_toolchain(target)
+    if target is not None and (target in KNOWN_TARGETS or target != host_triple()):
+        check_c_toolchain(target, static=build.static)
+    return toolchain
 
 
 def build_crate(
@@ -82,15 +104,20 @@ def build_crate(
     extra_manifest: dict[str, Any] | None = None,
     notes: str = "",
     echo: Echo | None = None,
+    bundle: BundleSettings | None = None,
 ) -> BuildResult:
-    """Render the crate for `problem` into `build.out_dir` and (unless `no_build`) build its server."""
+    """Render the crate for `problem` into `build.out_dir` and (unless `no_build`) build its server.
+
+    With `bundle`, also write the deployment archive (binary, systemd unit, manifest, README).
+    """
     say = echo or (lambda _line: None)
     prob = as_problem(problem)
-    if build.target and not no_build:
-        check_target_installed(build.target)
+    if bundle and no_build:
+        raise ConfigError("--bundle: needs the built server; drop --no-build")
+    toolchain = None if no_build else prepare_toolchain(build)
     rendered = render_crate(prob, build, solver, description=description, extra_manifest=extra_manifest, notes=notes)
     crate_dir = Path(build.out_dir)
-    binary = server_binary_path(crate_dir, build.name)
+    binary = server_binary_path(crate_dir, build.name, build.target)
     old = read_manifest(crate_dir)
     # ... and the files on disk are still the generated ones (not edited or deleted by hand)
     unchanged = old is not None and old.get("input_hash") == rendered.input_hash and _on_disk(rendered, crate_dir)
@@ -100,7 +127,8 @@ def build_crate(
     binary_current = binary.is_file() and stamp.is_file() and stamp.read_text().strip() == rendered.input_hash
     if unchanged and (no_build or binary_current) and (not build.vendor or (crate_dir / "vendor").is_dir()):
         say(f"{crate_dir}: up to date (input hash {rendered.input_hash[:12]})")
-        return BuildResult(crate_dir, None if no_build else binary, True, [], rendered.input_hash)
+        archive = _bundle(crate_dir, binary, build, bundle, say)
+        return BuildResult(crate_dir, None if no_build else binary, True, [], rendered.input_hash, archive)
 
     changed = _write(rendered, crate_dir)
     say(f"generated {crate_dir} ({len(changed)} file(s) written)")
@@ -108,14 +136,23 @@ def build_crate(
         cargo_vendor(crate_dir, echo=say)
     if no_build:
         return BuildResult(crate_dir, None, False, changed, rendered.input_hash)
-    built = cargo_build(crate_dir, build, echo=say)
+    built = cargo_build(crate_dir, build, echo=say, toolchain=toolchain)
     binary.parent.mkdir(parents=True, exist_ok=True)
     tmp = binary.with_name(binary.name + ".tmp")
     shutil.copy2(built, tmp)
     # rename over the old file: a server still running from it keeps its inode ("text file busy" otherwise)
     os.replace(tmp, binary)
     stamp.write_text(rendered.input_hash + "\n")
-    return BuildResult(crate_dir, binary, False, changed, rendered.input_hash)
+    archive = _bundle(crate_dir, binary, build, bundle, say)
+    return BuildResult(crate_dir, binary, False, changed, rendered.input_hash, archive)
+
+
+def _bundle(crate_dir: Path, binary: Path, build: BuildSettings, bundle: BundleSettings | None, say: Echo) -> Path | None:
+    if bundle is None:
+        return None
+    archive = write_bundle(crate_dir, binary, build, bundle)
+    say(f"bundle: {archive}")
+    return archive
 
 
 def _on_disk(rendered: RenderedCrate, crate_dir: Path) -> bool:
@@ -138,27 +175,8 @@ def _write(rendered: RenderedCrate, crate_dir: Path) -> list[str]:
 
 
 def check_target_installed(target: str) -> None:
-    """Fail early, naming the fix, when the Rust standard library for `target` is not installed.
-
-    (cargo would otherwise compile the dependencies before rustc says "can't find crate for `std`".)
-    Without a usable rustc the check is left to cargo.
-    """
-    rustc = os.environ.get("RUSTC") or shutil.which("rustc")
-    if not rustc:
-        return
-    try:
-        sysroot = subprocess.run([rustc, "--print", "sysroot"], capture_output=True, text=True, check=True).stdout
-        known = subprocess.run([rustc, "--print", "target-list"], capture_output=True, text=True,
-                               check=True).stdout.split()
-    except (OSError, subprocess.CalledProcessError):
-        return
-    if target not in known:
-        raise ConfigError(f"--target: got {target!r}, expected a Rust target triple (`rustc --print target-list`)")
-    rustlib = Path(sysroot.strip()) / "lib" / "rustlib"
-    if not (rustlib / target / "lib").is_dir():
-        installed = sorted(d.name for d in rustlib.iterdir() if (d / "lib").is_dir()) if rustlib.is_dir() else []
-        raise ConfigError(f"--target: got {target!r}, expected an installed target (installed: "
-                          f"{', '.join(installed) or 'none'}); run `rustup target add {target}`")
+    """Fail early, naming the fix, when `target`'s Rust standard library or C cross toolchain is missing."""
+    prepare_toolchain(BuildSettings(target=target))
 
 
 def _cargo() -> str:
@@ -168,9 +186,10 @@ def _cargo() -> str:
     return cargo
 
 
-def _run_streaming(cmd: list[str], cwd: Path, echo: Echo) -> tuple[int, list[str], list[str]]:
+def _run_streaming(cmd: list[str], cwd: Path, echo: Echo,
+                   extra_env: dict[str, str] | None = None) -> tuple[int, list[str], list[str]]:
     """Run `cmd`, echoing cargo's progress lines from stderr; returns (code, stdout lines, stderr lines)."""
-    env = dict(os.environ)
+    env = {**os.environ, **(extra_env or {})}
     env.setdefault("CARGO_TERM_COLOR", "never")
     env["CARGO_TERM_PROGRESS_WHEN"] = "never"
     try:
@@ -210,20 +229,32 @@ def _error_report(err_lines: list[str], limit: int = 80) -> str:
     return "\n".join(tail)
 
 
-def cargo_build(crate_dir: Path, build: BuildSettings, echo: Echo | None = None) -> Path:
+def cargo_build(crate_dir: Path, build: BuildSettings, echo: Echo | None = None,
+                toolchain: RustToolchain | None = None) -> Path:
     """`cargo build` the crate; returns the path of the `NAME-server` executable cargo produced."""
     say = echo or (lambda _line: None)
     crate_dir = Path(crate_dir).resolve()
-    cmd = [_cargo(), "build", "--manifest-path", str(crate_dir / "Cargo.toml"), "--bins",
+    target = cargo_target(build)
+    env = dict(toolchain.env) if toolchain else {}
+    if build.static:
+        assert target is not None  # cargo_target gives the host's triple for a static native build
+        # RUSTFLAGS, when set, overrides the per-target flags: add to it instead
+        if os.environ.get("RUSTFLAGS"):
+            env["RUSTFLAGS"] = os.environ["RUSTFLAGS"] + " " + _STATIC_FLAGS
+        else:
+            env[linker_env_var(target).replace("_LINKER", "_RUSTFLAGS")] = _STATIC_FLAGS
+    cmd = [toolchain.cargo if toolchain else _cargo(), "build", "--manifest-path", str(crate_dir / "Cargo.toml"), "--bins",
            "--message-format=json-render-diagnostics"]
     if not build.debug:
         cmd.append("--release")
-    if build.target:
-        cmd += ["--target", build.target]
-    if (crate_dir / ".cargo" / "config.toml").is_file() and (crate_dir / "vendor").is_dir():
+    if target:
+        cmd += ["--target", target]
+    if _vendored(crate_dir):
         cmd.append("--offline")
-    say(f"cargo build ({build.profile}{', ' + build.target if build.target else ''}) of {build.name} ...")
-    code, out_lines, err_lines = _run_streaming(cmd, crate_dir, say)
+    what = ", ".join([build.profile] + ([target] if target else []) + (["static"] if build.static else [])
+                     + ([f"rustc {toolchain.version} {toolchain.rustc}"] if toolchain and toolchain.env else []))
+    say(f"cargo build ({what}) of {build.name} ...")
+    code, out_lines, err_lines = _run_streaming(cmd, crate_dir, say, env)
     if code != 0:
         raise BuildError(f"cargo build of {build.name!r} failed (exit code {code})", cmd, _error_report(err_lines))
     wanted = build.server_binary_name
@@ -241,18 +272,27 @@ def cargo_build(crate_dir: Path, build: BuildSettings, echo: Echo | None = None)
     return Path(exe)
 
 
+def _vendored(crate_dir: Path) -> bool:
+    """The crate reads its dependencies from vendor/ (so cargo runs --offline)."""
+    config = crate_dir / ".cargo" / "config.toml"
+    return (crate_dir / "vendor").is_dir() and config.is_file() and "vendored-sources" in config.read_text("utf-8")
+
+
 def cargo_vendor(crate_dir: Path, echo: Echo | None = None) -> None:
-    """`cargo vendor` into `crate_dir/vendor` and point `.cargo/config.toml` at it, for offline builds."""
+    """`cargo vendor` into `crate_dir/vendor`, for offline builds (the crate's config points there with --vendor)."""
     say = echo or (lambda _line: None)
     crate_dir = Path(crate_dir).resolve()
     config = crate_dir / ".cargo" / "config.toml"
-    # cargo vendor must see crates.io itself, not an earlier vendor config.
+    aside = config.with_name("config.toml.vendoring")
+    # cargo vendor must see crates.io itself, not the vendor/ source the config names
     if config.is_file():
-        config.unlink()
+        os.replace(config, aside)
     cmd = [_cargo(), "vendor", "--manifest-path", str(crate_dir / "Cargo.toml"), "--versioned-dirs", "vendor"]
     say("cargo vendor ...")
-    code, _out, err_lines = _run_streaming(cmd, crate_dir, say)
+    try:
+        code, _out, err_lines = _run_streaming(cmd, crate_dir, say)
+    finally:
+        if aside.is_file():
+            os.replace(aside, config)
     if code != 0:
         raise BuildError("cargo vendor failed", cmd, _error_report(err_lines))
-    config.parent.mkdir(parents=True, exist_ok=True)
-    config.write_text(_VENDOR_CONFIG.format(banner=generated_banner("#")), encoding="utf-8")

@@ -103,9 +103,17 @@ def _default_name(path: Path) -> str:
 @click.option("--debug", is_flag=True, help="Build the debug profile instead of release.")
 @click.option("--no-build", is_flag=True, help="Only generate the crate; do not run cargo.")
 @click.option("--vendor", is_flag=True, help="Run `cargo vendor` so the crate builds offline (`cargo build --offline`).")
-@click.option("--target", help="Rust target triple to cross-compile for, e.g. aarch64-unknown-linux-gnu.")
+@click.option("--target", help="Rust target triple to cross-compile for, e.g. aarch64-unknown-linux-gnu or "
+                                "armv7-unknown-linux-gnueabihf; the server goes to OUT/bin/TRIPLE/.")
+@click.option("--static", "static", is_flag=True,
+              help="Link the C library in (+crt-static): the server runs on any Linux of its architecture.")
+@click.option("--bundle", is_flag=True,
+              help="Also write OUT/dist/NAME-server-TRIPLE.tar.gz: server, hardened systemd unit, manifest, README.")
+@click.option("--host", default=None, help="Address the bundled service binds [default: 127.0.0.1, the robot only].")
+@click.option("--port", type=click.IntRange(1, 65535), default=None, help="Port of the bundled service [default: 8333].")
 def build_command(problem: Path | None, config_path: Path | None, name: str | None, out_dir: Path | None,
-                  debug: bool, no_build: bool, vendor: bool, target: str | None) -> None:
+                  debug: bool, no_build: bool, vendor: bool, target: str | None, static: bool = False,
+                  bundle: bool = False, host: str | None = None, port: int | None = None) -> None:
     """Generate a solver crate and build its server binary.
 
     Without PROBLEM: the built-in two-robot formation problem. PROBLEM may be a Python file
@@ -119,6 +127,7 @@ def build_command(problem: Path | None, config_path: Path | None, name: str | No
       atrgen build --config atr.toml --out /tmp/atr
       atrgen build rosenbrock.py --name rosenbrock --debug
       atrgen build --no-build --vendor --out robot/atr_formation   # copy to the robot, build offline
+      atrgen build --target aarch64-unknown-linux-gnu --bundle      # -> generated/atr_formation/dist/
     """
     from atrgen.build import build_crate
     from atrgen.settings import BuildSettings, SolverSettings
@@ -153,9 +162,16 @@ def build_command(problem: Path | None, config_path: Path | None, name: str | No
         description = f"atrgen solver for {problem.name}"
         notes = ""
     settings = BuildSettings(name=name, out_dir=out_dir or Path("generated") / name, debug=debug, target=target,
-                             vendor=vendor)
+                             vendor=vendor, static=static)
+    for flag, value in (("--host", host), ("--port", port)):
+        if value is not None and not bundle:
+            raise ConfigError(f"{flag}: got {value!r}, but it is only used with --bundle (`atrgen serve --host` "
+                              "runs a server here)")
+    from atrgen.bundle import BundleSettings
+
+    bundle_settings = BundleSettings(host=host or "127.0.0.1", port=port or 8333) if bundle else None
     result = build_crate(prob, settings, solver, no_build=no_build, description=description, extra_manifest=extra,
-                         notes=notes, echo=click.echo)
+                         notes=notes, echo=click.echo, bundle=bundle_settings)
     if result.binary is not None:
         click.echo(f"server: {result.binary}")
     else:

@@ -16,6 +16,7 @@ import os
 import queue
 import socket
 import subprocess
+import sys
 import threading
 import time
 from dataclasses import dataclass
@@ -536,8 +537,19 @@ def find_server_binary(crate_dir_or_binary: str | os.PathLike[str]) -> Path:
     if path.is_file():
         if not os.access(path, os.X_OK):
             raise ConfigError(f"server binary {path} is not executable")
+        _check_runs_here(path)
         return path
     raise ConfigError(f"{path}: expected a built crate directory or a server binary; it does not exist")
+
+
+def _check_runs_here(binary: Path) -> None:
+    """A cross-built server (bin/TRIPLE/) is for the robot: say so instead of `Exec format error`."""
+    from atrgen.cross import ELF_MACHINES, elf_machine
+
+    mine, theirs = elf_machine(Path(sys.executable).resolve()), elf_machine(binary)
+    if mine is not None and theirs is not None and mine != theirs:
+        raise ConfigError(f"server binary {binary} is built for {ELF_MACHINES.get(theirs, theirs)}, this machine "
+                          f"is {ELF_MACHINES.get(mine, mine)}: copy it to the robot (`atrgen build --bundle`)")
 
 
 def _manifest_dimensions(crate_dir_or_binary: str | os.PathLike[str]) -> dict[str, int] | None:

@@ -22,6 +22,7 @@ import jinja2
 
 from atrgen import __version__
 from atrgen.casadi_codegen import GeneratedC, generate_c, generated_banner
+from atrgen.cross import cargo_config
 from atrgen.errors import CodegenError, ConfigError
 from atrgen.problem import Problem
 from atrgen.settings import BuildSettings, SolverSettings
@@ -221,11 +222,13 @@ def render_crate(
 
     settings_json = json.dumps(
         {"solver": solver.to_dict(), "name": build.name, "debug": build.debug, "target": build.target,
-         "vendor": build.vendor, "extra": extra_manifest or {}},
+         "vendor": build.vendor, "static": build.static, "extra": extra_manifest or {}},
         sort_keys=True,
     )
     generated_c = {f"c/{gen.c_filename}": gen.c_source.encode("utf-8"),
-                   f"c/{gen.h_filename}": gen.header.encode("utf-8")}
+                   f"c/{gen.h_filename}": gen.header.encode("utf-8"),
+                   # cross targets' linkers (and vendor/ with --vendor), for cargo run in the crate by hand too
+                   ".cargo/config.toml": cargo_config(generated_banner("#"), build.vendor).encode("utf-8")}
     bare = {**_render_templates(templates, {**ctx, "crate_version": CRATE_VERSION}), **generated_c, **runtime_tagged}
     crate_version = f"{CRATE_VERSION}+{_files_hash(bare, settings_json)[:IDENTITY_HEX]}"
     files = {**_render_templates(templates, {**ctx, "crate_version": crate_version}), **generated_c, **runtime_tagged}
@@ -241,7 +244,7 @@ def render_crate(
         "input_hash": input_hash,
         "dimensions": {"n_u": problem.n_u, "n_p": problem.n_p, "n_f1": problem.n_f1, "n_f2": problem.n_f2},
         "solver_settings": solver.to_dict(),
-        "build": {"debug": build.debug, "target": build.target, "vendor": build.vendor},
+        "build": {"debug": build.debug, "target": build.target, "vendor": build.vendor, "static": build.static},
         "constraints": {
             "U": type(problem.u_set).__name__,
             "C": None if problem.c_set is None else type(problem.c_set).__name__,

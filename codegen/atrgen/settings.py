@@ -138,6 +138,7 @@ class BuildSettings:
     debug: bool = False
     target: str | None = None
     vendor: bool = False
+    static: bool = False  # link the C library in (+crt-static): the binary runs on any Linux of its architecture
 
     def __post_init__(self) -> None:
         name = self.name
@@ -161,6 +162,8 @@ class BuildSettings:
             raise ConfigError(f"BuildSettings.debug: got {self.debug!r}, expected true or false")
         if not isinstance(self.vendor, bool):
             raise ConfigError(f"BuildSettings.vendor: got {self.vendor!r}, expected true or false")
+        if not isinstance(self.static, bool):
+            raise ConfigError(f"BuildSettings.static: got {self.static!r}, expected true or false")
         if self.target is not None and (not isinstance(self.target, str) or not _TRIPLE_RE.match(self.target)):
             raise ConfigError(
                 f"BuildSettings.target: got {self.target!r}, expected a target triple like x86_64-unknown-linux-gnu"
