@@ -25,7 +25,7 @@ test-rust:
 	cd solver_runtime && cargo test --quiet
 
 test-python: setup
-	$(PY) -m pytest -q
+	$(PY) -m pytest -q -rs
 
 demo: setup
 	$(ATRGEN) build

@@ -318,10 +318,11 @@ def test_cross_built_server_matches_native_under_qemu(triple: str, static: bool,
     readme = _read(archive, f"{folder}/README.md")
     glibc = cross.required_glibc(binary)
     if static:
-        assert glibc is None and b"ld-linux" not in data  # no loader, no C library needed on the board
+        assert glibc is None and cross.elf_interpreter(binary) is None  # no loader, no C library on the board
         assert "linked statically" in readme
         command = [target.qemu, str(binary)]  # no -L: nothing to load
     else:
+        assert cross.elf_interpreter(binary) == "/lib/ld-linux-aarch64.so.1"
         assert glibc is not None and _version(glibc) <= (2, 34), glibc
         assert f"needs glibc >= {glibc}" in readme
         command = cross.qemu_command(triple, binary)

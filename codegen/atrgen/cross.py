@@ -22,7 +22,7 @@ from pathlib import Path
 
 from atrgen.errors import ConfigError
 
-__all__ = ["CrossTarget", "KNOWN_TARGETS", "RustToolchain", "cargo_config", "check_c_toolchain", "elf_machine",
+__all__ = ["CrossTarget", "KNOWN_TARGETS", "RustToolchain", "cargo_config", "check_c_toolchain", "elf_interpreter", "elf_machine",
            "find_rust_toolchain", "host_triple", "linker_env_var", "qemu_command", "required_glibc"]
 
 
@@ -241,6 +241,23 @@ def elf_machine(path: Path) -> int | None:
         return None
     order = "little" if head[5] == 1 else "big"
     return int.from_bytes(head[18:20], order)
+
+
+def elf_interpreter(path: Path) -> str | None:
+    """The program loader an ELF executable names (PT_INTERP), None for a static one."""
+    data = Path(path).read_bytes()
+    wide, order = data[4] == 2, "little" if data[5] == 1 else "big"
+
+    def word(at: int, size: int) -> int:
+        return int.from_bytes(data[at : at + size], order)
+
+    phoff, phentsize, phnum = (word(32, 8), word(54, 2), word(56, 2)) if wide else (word(28, 4), word(42, 2), word(44, 2))
+    for k in range(phnum):
+        header = phoff + k * phentsize
+        if word(header, 4) == 3:  # PT_INTERP
+            offset, size = (word(header + 8, 8), word(header + 32, 8)) if wide else (word(header + 4, 4), word(header + 16, 4))
+            return data[offset : offset + size].rstrip(b"\0").decode()
+    return None
 
 
 def required_glibc(path: Path) -> str | None:
