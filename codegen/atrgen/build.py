@@ -31,8 +31,8 @@ __all__ = ["BuildResult", "build_crate", "cargo_build", "cargo_vendor", "server_
            "check_target_installed", "cargo_target", "prepare_toolchain"]
 
 Echo = Callable[[str], None]
-# cargo status lines worth showing while it runs (the rest is noise or goes into the error report).
 _STATIC_FLAGS = "-C target-feature=+crt-static"
+# cargo status lines worth showing while it runs (the rest is noise or goes into the error report).
 _PROGRESS = re.compile(r"^\s*(Compiling|Finished|Downloaded|Downloading|Updating|Locking|Vendoring|Checking)\b")
 
 
