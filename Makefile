@@ -26,7 +26,7 @@ test-rust:
 	cd solver_runtime && cargo test --workspace --quiet
 
 test-python: setup
-	$(PY) -m pytest -q
+	$(PY) -m pytest -q -rs
 
 demo: setup
 	$(ATRGEN) build
