@@ -133,7 +133,7 @@ config = "strong.toml"
         ("seeds = [1, 1]\n", "seeds: got [1, 1], expected each seed once"),
         ("seeds = [1]\nruns = 2\n", "seeds: given together with runs/seed"),
         ("runs = 0\n", "runs: got 0, expected an integer >= 1"),
-        ("[[settings]]\ndisturbance = [\"push 1cm\"]\n", "disturbance: got ['push 1cm'], but this atrgen's"),
+        ("[[settings]]\ndisturbance = [\"push 1cm\"]\n", "--disturbance 'push 1cm': kind 'push 1cm', expected push or slip"),
         ("name = \"open\n", "is not valid TOML"),
         ("name = 3\n", "name: got 3, expected a string"),
     ],
@@ -183,3 +183,23 @@ def test_per_run_csv_loads_with_numpy_as_numbers(tmp_path):
     assert table["max_traj_error_m_1"][1] == 0.3 and np.isnan(table["max_traj_error_m_2"][1])
     assert list(table["exit_status_NotConvergedIterations"]) == [0, 2]  # a count a run never had is 0
     assert table["solve_time_ms_p99"][1] == 0.25 and table["trajectory"][0] == "case 1 (straight line)"
+
+
+def test_a_disturbance_axis_reaches_every_run_of_its_setting(tmp_path):
+    push = "push:robot=2,size=0.01,dir=-90,step=400"
+    path = _write(
+        tmp_path,
+        f"""
+seeds = [0, 1]
+[defaults]
+controller = "ipopt"
+[grid]
+disturbance = [[], ["{push}"]]
+""",
+    )
+    planned = plan_runs(load_campaign(path), {})
+    assert len(planned) == 4 and len({p.spec.key() for p in planned}) == 4
+    with_push = [p for p in planned if dict(p.spec.sim_options).get("disturbances") == (push,)]
+    without = [p for p in planned if "disturbances" not in dict(p.spec.sim_options)]
+    assert len(with_push) == 2 and len(without) == 2
+    assert {dict(p.label)["disturbance"] for p in with_push} == {push}

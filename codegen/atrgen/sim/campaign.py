@@ -12,7 +12,7 @@ A campaign file (paths in it are relative to the file)::
     noise_scale = 1.0               # multiplies the sensors' noise standard deviations
     localisation_steps = 100
     config = ""                     # formation TOML (N, Ts, weights, ...); "" = the built-in one
-    disturbance = []                # texts of `atrgen sim --disturbance` (hook: `disturbance_options`)
+    disturbance = []                # texts of `atrgen sim --disturbance`, e.g. ["push:robot=2,size=0.01,step=400"]
 
     [grid]                          # every combination of these lists ...
     noise_scale = [0.5, 1.0, 2.0]
@@ -70,18 +70,14 @@ _TOP_KEYS = ("name", "seeds", "runs", "seed", "defaults", "grid", "settings")
 
 
 def disturbance_options(texts: Sequence[str]) -> dict[str, Any]:
-    """The `simulate` keywords for a setting's `disturbance` list.
-
-    The hook for disturbances (issue #15): once `atrgen sim --disturbance TEXT` exists, parse the texts here the
-    way that option does and return ``{"disturbances": ...}``; every run of the setting then gets them, serially,
-    in worker processes and on a cluster alike. Until then a campaign that sets disturbances is refused.
-    """
+    """The `simulate` keywords for a setting's `disturbance` list: the texts of `atrgen sim --disturbance`,
+    checked here (a ConfigError naming the text) so a bad one costs no solver build and no run."""
     if not texts:
         return {}
-    raise ConfigError(
-        f"disturbance: got {list(texts)!r}, but this atrgen's simulation has no disturbance model yet "
-        f"(expected an empty list)"
-    )
+    from atrgen.sim.disturbances import as_disturbances
+
+    as_disturbances(texts)
+    return {"disturbances": tuple(texts)}
 
 
 def config_key(cfg: FormationConfig) -> str:
