@@ -68,10 +68,18 @@ def atrgen() -> None:
 @click.option("--debug", is_flag=True, help="Build the debug profile instead of release.")
 @click.option("--no-build", is_flag=True, help="Only generate the crate; do not run cargo.")
 @click.option("--vendor", is_flag=True, help="Run `cargo vendor` so the crate builds offline (`cargo build --offline`).")
-@click.option("--target", help="Rust target triple to cross-compile for, e.g. aarch64-unknown-linux-gnu.")
+@click.option("--target", help="Rust target triple to cross-compile for, e.g. aarch64-unknown-linux-gnu or "
+                                "armv7-unknown-linux-gnueabihf; the server goes to OUT/bin/TRIPLE/.")
+@click.option("--static", "static", is_flag=True,
+              help="Link the C library in (+crt-static): the server runs on any Linux of its architecture.")
+@click.option("--bundle", is_flag=True,
+              help="Also write OUT/dist/NAME-server-TRIPLE.tar.gz: server, hardened systemd unit, manifest, README.")
+@click.option("--host", default=None, help="Address the bundled service binds [default: 127.0.0.1, the robot only].")
+@click.option("--port", type=click.IntRange(1, 65535), default=None, help="Port of the bundled service [default: 8333].")
 @quiet_option
 def build_command(problem: str | None, config_path: Path | None, name: str | None, out_dir: Path | None,
-                  debug: bool, no_build: bool, vendor: bool, target: str | None, quiet: bool) -> None:
+                  debug: bool, no_build: bool, vendor: bool, target: str | None, static: bool, bundle: bool,
+                  host: str | None, port: int | None, quiet: bool) -> None:
     """Generate a solver crate and build its server binary.
 
     PROBLEM is a built-in problem [default: atr_formation, the two-robot formation] or a Python
@@ -86,6 +94,7 @@ def build_command(problem: str | None, config_path: Path | None, name: str | Non
       atrgen build --config atr.toml --out /tmp/atr
       atrgen build rosenbrock.py --name rosenbrock --debug
       atrgen build --no-build --vendor --out robot/atr_formation   # copy to the robot, build offline
+      atrgen build --target aarch64-unknown-linux-gnu --bundle      # -> generated/atr_formation/dist/
     """
     from atrgen.build import build_crate
     from atrgen.problems import problem_source, read_config
@@ -95,10 +104,17 @@ def build_command(problem: str | None, config_path: Path | None, name: str | Non
     spec = problem_source(problem).load(read_config(config_path) if config_path else None)
     name = spec.default_name if name is None else name
     settings = BuildSettings(name=name, out_dir=out_dir or Path("generated") / name, debug=debug, target=target,
-                             vendor=vendor)
+                             vendor=vendor, static=static)
+    for flag, value in (("--host", host), ("--port", port)):
+        if value is not None and not bundle:
+            raise ConfigError(f"{flag}: got {value!r}, but it is only used with --bundle (`atrgen serve --host` "
+                              "runs a server here)")
+    from atrgen.bundle import BundleSettings
+
+    bundle_settings = BundleSettings(host=host or "127.0.0.1", port=port or 8333) if bundle else None
     result = build_crate(spec.problem, settings, spec.solver, no_build=no_build, description=spec.description,
                          extra_manifest=spec.extra_manifest, notes=spec.notes, echo=console.echo,
-                         progress=console.progress)
+                         progress=console.progress, bundle=bundle_settings)
     if result.binary is not None:
         click.echo(f"server: {result.binary}")
     else:
@@ -110,6 +126,10 @@ from atrgen.sim.command import sim_command  # noqa: E402
 
 atrgen.add_command(sim_command)
 atrgen.add_command(bench_group)
+
+from atrgen.sim.campaign_command import campaign_command  # noqa: E402
+
+atrgen.add_command(campaign_command)
 
 
 @atrgen.command("serve")

@@ -7,7 +7,7 @@ import re
 import tempfile
 from collections.abc import Iterator
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import click
 
@@ -83,25 +83,15 @@ def _check_server_dimensions(client: SolverClient, server: str, cfg: FormationCo
         )
 
 
-@contextlib.contextmanager
-def _tcp_controller(server: str | None, cfg: FormationConfig, console: Console) -> Iterator[Controller]:
-    """A TcpController on --server, or on the default solver built (if needed) for `cfg` and started here."""
+def build_default_solver(cfg: FormationConfig, console: Console, out_dir: Path = DEFAULT_CRATE) -> Path:
+    """What `atrgen build [--config]` does for `cfg`: the crate in `out_dir`, rebuilt only when out of date."""
     from atrgen.build import build_crate
-    from atrgen.client import SolverClient, SolverServer
     from atrgen.settings import BuildSettings
-    from atrgen.sim.controllers import TcpController
 
-    if server is not None:
-        host, port = parse_server(server)
-        with SolverClient(host, port, timeout=10.0) as client:
-            _check_server_dimensions(client, server, cfg)
-            yield TcpController(client, cfg)
-        return
-    # What `atrgen build [--config]` does, so an up-to-date crate is not rebuilt.
     spec = formation_spec(cfg)
     build_crate(
         spec.problem,
-        BuildSettings(name=spec.default_name, out_dir=DEFAULT_CRATE),
+        BuildSettings(name=spec.default_name, out_dir=out_dir),
         spec.solver,
         description=spec.description,
         extra_manifest=spec.extra_manifest,
@@ -109,8 +99,25 @@ def _tcp_controller(server: str | None, cfg: FormationConfig, console: Console) 
         echo=console.echo,
         progress=console.progress,
     )
-    with SolverServer(DEFAULT_CRATE) as srv, srv.client(timeout=10.0) as client:
-        yield TcpController(client, cfg)
+    return out_dir
+
+
+@contextlib.contextmanager
+def _tcp_controller(
+    server: str | None, cfg: FormationConfig, console: Console, initial_penalty: float | None = None
+) -> Iterator[Controller]:
+    """A TcpController on --server, or on the default solver built (if needed) for `cfg` and started here."""
+    from atrgen.client import SolverClient, SolverServer
+    from atrgen.sim.controllers import TcpController
+
+    if server is not None:
+        host, port = parse_server(server)
+        with SolverClient(host, port, timeout=10.0) as client:
+            _check_server_dimensions(client, server, cfg)
+            yield TcpController(client, cfg, initial_penalty)
+        return
+    with SolverServer(build_default_solver(cfg, console)) as srv, srv.client(timeout=10.0) as client:
+        yield TcpController(client, cfg, initial_penalty)
 
 
 class _RunProgress:
@@ -119,21 +126,51 @@ class _RunProgress:
     def __init__(self, console: Console, label: str, runs: int, n_steps: int, seed: int) -> None:
         self.console, self.label, self.runs, self.n_steps, self.seed = console, label, runs, n_steps, seed
         self.run = 0
+        self.done = 0
 
     def on_step(self, k: int) -> None:
-        """Called before each controller step `k` of the current run."""
+        """Called before each controller step `k` of the current run (serial runs)."""
         if k % 20 == 0:
             self.console.progress(f"{self.label}: run {self.run + 1}/{self.runs}, step {k}/{self.n_steps}")
 
     def on_run(self, i: int, result: RunResult) -> None:
-        """Called when run `i` has ended."""
+        """Called when run `i` has ended (in any order when the runs are parallel)."""
         self.run = i + 1
+        self.done += 1
         metrics = result.metrics()
         goal = "" if result.reached_goal else ", goal NOT reached"
         self.console.echo(
-            f"{self.label}: run {i + 1}/{self.runs} (seed {self.seed + i}): {result.steps} steps, "
+            f"{self.label}: run {i + 1}/{self.runs} (seed {self.seed + i}, {self.done} done): {result.steps} steps, "
             f"max |d - l| {1e3 * metrics['max_distance_error_m']:.3f} mm, {result.total_time_s:.1f} s{goal}"
         )
+
+
+def _parallel_runs(specs: list[Any], jobs: int, progress: _RunProgress) -> list[RunResult]:
+    """The runs of `specs` in `jobs` worker processes (each with its own solver), in seed order."""
+    from atrgen.sim.parallel import run_specs
+
+    progress.console.echo(f"{progress.label}: {len(specs)} runs on {jobs} workers")
+    results: list[Any] = [None] * len(specs)
+    for i, result in run_specs(specs, jobs=jobs, full_results=True):
+        results[i] = result
+        progress.on_run(i, result)
+    return results
+
+
+def _serial_runs(name: str, server: str | None, cfg: FormationConfig, traj: Any, seed: int, runs: int, noise: bool,
+                 sim_options: dict[str, Any], solve_penalty: float | None, console: Console,
+                 progress: _RunProgress) -> list[RunResult]:
+    """The runs one after another in this process."""
+    from atrgen.sim.controllers import IpoptController
+    from atrgen.sim.runner import simulate_runs
+
+    with contextlib.ExitStack() as stack:
+        if name == "tcp":
+            controller = stack.enter_context(_tcp_controller(server, cfg, console, solve_penalty))
+        else:
+            controller = IpoptController(cfg)
+        return simulate_runs(traj, controller, cfg, seed=seed, runs=runs, noise=noise, on_step=progress.on_step,
+                             on_run=progress.on_run, **sim_options)
 
 
 def _check_out_dir(path: Path) -> None:
@@ -182,6 +219,18 @@ def _check_out_dir(path: Path) -> None:
 @click.option("--runs", default=1, show_default=True, type=click.IntRange(min=1), help="Number of runs.")
 @click.option("--no-noise", is_flag=True, help="No sensor noise: the controller sees the true state.")
 @click.option(
+    "--noise-scale",
+    default=1.0,
+    show_default=True,
+    type=click.FloatRange(min=0, min_open=True),
+    help="Multiplies the sensors' noise standard deviations (1 = the thesis's); the Kalman filter keeps its tuning.",
+)
+@click.option(
+    "--jobs",
+    type=click.IntRange(min=1),
+    help="Worker processes for the runs, each with its own solver server [default: the number of cores].",
+)
+@click.option(
     "--localise-steps",
     "localisation_steps",
     default=100,
@@ -189,6 +238,37 @@ def _check_out_dir(path: Path) -> None:
     type=click.IntRange(min=0),
     help="Camera frames the Kalman filter takes of the standing robots before they start; "
     "0 starts at once as in the thesis (the first solves are then often infeasible).",
+)
+@click.option(
+    "--disturbance",
+    "disturbance_specs",
+    multiple=True,
+    metavar="SPEC",
+    help="Repeatable. push:robot=1|2,size=M,dir=DEG,step=K moves the robot M metres (DEG in its frame: 0 ahead, "
+    "90 left, -90 right) before step K, unseen by the odometry; slip:robot=1|2,wheel=left|right|both,size=M,"
+    "duration=S,step=K[,b=0.3] makes the wheel's encoder count M metres the robot never drove, over S seconds.",
+)
+@click.option(
+    "--estimator",
+    type=click.Choice(["thesis", "robust"]),
+    default="thesis",
+    show_default=True,
+    help="thesis: one linear Kalman filter per robot (the reference); robust: the same with a windowed "
+    "chi-square (GLR) test on the camera residuals that re-estimates a pose jump (push, slip).",
+)
+@click.option(
+    "--truth-to-controller",
+    is_flag=True,
+    help="Give the controller the true state (sensors and filter still run and are reported).",
+)
+@click.option(
+    "--solve-penalty",
+    "solve_penalty",
+    type=click.FloatRange(min=0.0, min_open=True),
+    default=None,
+    metavar="C",
+    help="tcp: start every solve's penalty at C (a `initial_penalty` request field) instead of the previous "
+    "solve's final penalty, which the server carries over and which ratchets up while the band cannot be met.",
 )
 @click.option(
     "--out",
@@ -207,7 +287,13 @@ def sim_command(
     seed: int,
     runs: int,
     no_noise: bool,
+    noise_scale: float,
+    jobs: int | None,
     localisation_steps: int,
+    disturbance_specs: tuple[str, ...],
+    estimator: str,
+    truth_to_controller: bool,
+    solve_penalty: float | None,
     out_dir: Path,
     quiet: bool,
 ) -> None:
@@ -223,11 +309,15 @@ def sim_command(
       atrgen sim --case 2 --out out/demo            # builds and starts the default solver
       atrgen sim --case 1 --controller tcp --controller ipopt
       atrgen sim --case my_path.csv --server 127.0.0.1:8333 --runs 20 --seed 1
+      atrgen sim --case 2 --disturbance push:robot=2,size=0.01,dir=-90,step=400 --estimator robust
+      atrgen sim --case 2 --runs 100 --jobs 2 --noise-scale 2   # also writes OUT/runs.csv
     """
-    from atrgen.sim.controllers import IpoptController
+    from atrgen.sim.disturbances import as_disturbances
+    from atrgen.sim.parallel import RunSpec, SolverSource, default_jobs
     from atrgen.sim.plots import write_plots
     from atrgen.sim.report import format_table, metrics_document, write_metrics
-    from atrgen.sim.runner import aggregate, simulate_runs
+    from atrgen.sim.runner import aggregate
+    from atrgen.sim.table import write_csv
     from atrgen.sim.trajectories import check_formation, load_trajectory, thesis_case
 
     console = Console(quiet)
@@ -243,6 +333,21 @@ def sim_command(
     traj = thesis_case(case_number, cfg.Ts, cfg.l) if case_number else load_trajectory(Path(case), ts=cfg.Ts)
     check_formation(traj, cfg.l, cfg.delta, cfg.v_max, cfg.w_max)
     noise = not no_noise
+    disturbances = as_disturbances(disturbance_specs)
+    for d in disturbances:
+        if d.step >= traj.n_steps:
+            raise ConfigError(
+                f"--disturbance {d.describe()!r}: step={d.step}, expected a step < {traj.n_steps} (the trajectory's length)"
+            )
+    # The simulate() keywords of every run, serial or parallel (a new run option is added here once).
+    sim_options = {
+        "localisation_steps": localisation_steps,
+        "noise_scale": noise_scale,
+        "disturbances": tuple(disturbance_specs),
+        "estimator": estimator,
+        "truth_to_controller": truth_to_controller,
+    }
+    jobs = min(jobs or default_jobs(), runs)
     # Before the runs, so a bad --out costs no simulation time.
     for name in controllers:
         _check_out_dir(out_dir if len(controllers) == 1 else out_dir / name)
@@ -250,22 +355,31 @@ def sim_command(
     columns = []
     label = f"case {case_number}" if case_number else Path(case).name
     for name in controllers:
-        with contextlib.ExitStack() as stack:
+        progress = _RunProgress(console, f"{label}, {name}", runs, traj.n_steps, seed)
+        if jobs > 1:
+            source = None
             if name == "tcp":
-                controller = stack.enter_context(_tcp_controller(server, cfg, console))
-            else:
-                controller = IpoptController(cfg)
-            progress = _RunProgress(console, f"{label}, {name}", runs, traj.n_steps, seed)
-            results = simulate_runs(
-                traj,
-                controller,
-                cfg,
-                seed=seed,
-                runs=runs,
-                noise=noise,
-                on_step=progress.on_step,
-                on_run=progress.on_run,
-                localisation_steps=localisation_steps,
+                if server is not None:
+                    source = SolverSource(server=parse_server(server))
+                else:
+                    source = SolverSource.for_crate(build_default_solver(cfg, console))
+            specs = [
+                RunSpec(
+                    case=str(case_number) if case_number else str(Path(case).resolve()),
+                    seed=seed + i,
+                    controller=name,
+                    config=cfg,
+                    noise=noise,
+                    sim_options=tuple(sim_options.items()),
+                    solver=source,
+                    initial_penalty=solve_penalty if name == "tcp" else None,
+                )
+                for i in range(runs)
+            ]
+            results = _parallel_runs(specs, jobs, progress)
+        else:
+            results = _serial_runs(
+                name, server, cfg, traj, seed, runs, noise, sim_options, solve_penalty, console, progress
             )
         target = out_dir if len(controllers) == 1 else out_dir / name
         meta = {
@@ -273,14 +387,22 @@ def sim_command(
             "controller": name,
             "seed": seed,
             "noise": noise,
+            "noise_scale": noise_scale if noise else 0.0,
             "localisation_steps": localisation_steps if noise else 0,
+            "estimator": estimator,
+            "truth_to_controller": truth_to_controller or not noise,
+            "solve_penalty": solve_penalty,
             "formation": {k: v for k, v in cfg.to_dict().items() if k != "solver"},
         }
-        write_metrics(target / "metrics.json", metrics_document(results, meta))
+        doc = metrics_document(results, meta)
+        write_metrics(target / "metrics.json", doc)
+        write_csv(target / "runs.csv", doc["per_run"], first=("seed",))
         pngs = write_plots(results, target)
         columns.append((f"atrgen {name}", aggregate(results)))
-        console.echo(f"{name}: wrote {target / 'metrics.json'} and {len(pngs)} plots in {target}")
+        console.echo(f"{name}: wrote {target / 'metrics.json'}, runs.csv and {len(pngs)} plots in {target}")
     start = f"{localisation_steps} localisation frames" if noise else "true state to the controller"
+    if noise:
+        start += ", true state to the controller" if truth_to_controller else f", {estimator} estimator"
     click.echo(
         f"\n{traj.name}, {'with' if noise else 'without'} noise ({start}), seed {seed}, {runs} run(s)"
         f"{' (worst over runs)' if runs > 1 else ''}:"
@@ -289,3 +411,4 @@ def sim_command(
     failed = [label for label, agg in columns if not agg["reached_goal"]]
     if failed:
         raise click.ClickException(f"{', '.join(failed)}: did not reach the goal within the step cap")
+
