@@ -7,7 +7,7 @@ ATRGEN    := $(VENV)/bin/atrgen
 # serde & co. are compiled once per machine, not once per crate.
 export CARGO_TARGET_DIR ?= $(CURDIR)/target
 
-.PHONY: setup test test-rust test-python demo bench clean mutants
+.PHONY: setup test lint test-rust test-python demo bench clean mutants
 
 setup: $(VENV)/.installed
 
@@ -19,7 +19,13 @@ $(VENV)/.installed: pyproject.toml
 	PYTHONWARNINGS="ignore:Editable installation" $(PY) -m pip install --quiet -e '.[test]'
 	touch $@
 
-test: setup test-rust test-python
+test: setup lint test-rust test-python
+
+# Python style and types, kept by tools (configured in pyproject.toml): ruff lint, ruff format check, mypy --strict.
+lint: setup
+	$(PY) -m ruff check .
+	$(PY) -m ruff format --check .
+	$(PY) -m mypy
 
 # solver_runtime/ is a workspace: the optimizer (atrgen_runtime) and the server crate (server/).
 test-rust:

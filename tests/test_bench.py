@@ -254,7 +254,7 @@ def test_bench_problem_is_the_formation_problem_of_the_reference() -> None:
     rng = np.random.default_rng(0)
     for _ in range(5):
         u, p = rng.normal(size=40), rng.normal(size=112)
-        for a, b in zip(f_ours(u, p), f_ref(u, p)):
+        for a, b in zip(f_ours(u, p), f_ref(u, p), strict=True):
             np.testing.assert_allclose(np.array(a), np.array(b), rtol=1e-12, atol=1e-12)
 
 

@@ -53,8 +53,9 @@ def test_package_versions_carry_a_hash_of_the_packages_own_files(monkeypatch: py
     crate4, runtime4 = _versions(4)
     assert crate4 != crate3 and runtime4 == runtime3
     original = render_mod.runtime_files
-    changed = lambda: [(rel, data + b"// changed\n" if rel == "src/lib.rs" else data)  # noqa: E731
-                       for rel, data in original()]
+    def changed() -> list[tuple[str, bytes]]:
+        return [(rel, data + b"// changed\n" if rel == "src/lib.rs" else data) for rel, data in original()]
+
     monkeypatch.setattr(render_mod, "runtime_files", changed)
     crate3_changed, runtime3_changed = _versions(3)
     assert runtime3_changed != runtime3 and crate3_changed != crate3

@@ -70,17 +70,20 @@ def test_sim_prints_a_line_per_run_and_nothing_with_quiet(tmp_path: Path) -> Non
     assert json.loads((tmp_path / "quiet" / "metrics.json").read_text())["per_run"]
 
 
-def test_ctrl_c_ends_an_ipopt_simulation_with_exit_code_130(tmp_path: Path) -> None:
-    # Case 1 with five runs takes far longer than this test waits: only Ctrl-C can end it early.
+@pytest.mark.parametrize("jobs, started", [("1", "case 1, ipopt: run 1/5, step 0/"),
+                                            ("2", "case 1, ipopt: 5 runs on 2 workers")])
+def test_ctrl_c_ends_an_ipopt_simulation_with_exit_code_130(tmp_path: Path, jobs: str, started: str) -> None:
+    # Case 1 with five runs takes far longer than this test waits: only Ctrl-C can end it early. With one job
+    # IPOPT runs in this process (where CasADi would swallow the KeyboardInterrupt), with two in workers.
     cmd = [sys.executable, "-m", "atrgen", "sim", "--case", "1", "--controller", "ipopt", "--runs", "5",
-           "--out", str(tmp_path / "out")]
+           "--jobs", jobs, "--out", str(tmp_path / "out")]
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                             env={**os.environ, "PYTHONUNBUFFERED": "1"})
     try:
         assert proc.stderr is not None
         first = proc.stderr.readline()  # the first progress line: the closed loop (and IPOPT) is running
-        assert "case 1, ipopt: run 1/5, step 0/" in first, first
-        time.sleep(0.5)
+        assert started in first, first
+        time.sleep(0.5 if jobs == "1" else 3.0)  # workers: let them start solving
         proc.send_signal(signal.SIGINT)
         code = proc.wait(timeout=60)  # a generous bound: the point is that it ends, not how fast
         rest = proc.stderr.read()

@@ -142,10 +142,9 @@ def test_a_non_editable_install_renders_the_same_crate(tmp_path: Path, repo_root
     """`pip install .` (a real copy, not the editable finder) ships templates and runtime: the
     installed `atrgen build`, run from an unrelated directory, writes the same files."""
     import os
+    import shutil
     import subprocess
     import sys
-
-    import shutil
 
     # From a copy without build output: setuptools reuses a checkout's build/lib, which can hold files a
     # later commit removed (a stale src/server.rs template once).

@@ -15,15 +15,16 @@ import subprocess
 import textwrap
 import threading
 import time
+from collections.abc import Callable, Iterator
 from pathlib import Path
-from typing import Any, Callable, Iterator
+from typing import Any
 
 import numpy as np
 import pytest
 
-from atrgen.client import SolveResult, SolverClient, SolverServer, request_one_shot, solve_one_shot
-from atrgen.errors import SolverError
 from atrgen.bench.latency import formation_parameters
+from atrgen.client import SolverClient, SolveResult, SolverServer, request_one_shot, solve_one_shot
+from atrgen.errors import SolverError
 
 pytestmark = pytest.mark.cargo
 
@@ -218,7 +219,7 @@ def test_run_equals_the_in_process_solve_bit_for_bit(
     expected = reference([params[:20]])[0]
     with SolverClient("127.0.0.1", server.port) as client:
         got = [client.solve(p) for p in params[:20]]  # one connection: a warm-started chain
-    for i, (result, exp) in enumerate(zip(got, expected)):
+    for i, (result, exp) in enumerate(zip(got, expected, strict=True)):
         assert _same(result, exp), f"request {i}: server and in-process solve differ"
     assert _same(solve_one_shot("127.0.0.1", server.port, params[0]), cold)
     assert got[0].exit_status == "Converged"
@@ -261,7 +262,8 @@ def _bad_requests(dims: dict, p: np.ndarray) -> list[tuple[bytes, int, str]]:
         (b'{"Run" "parameter"}', 1000, "malformed JSON: expected `:` at line 1 column 8"),
         (b'{"Run":{"parameter":[0.5\xff]}}', 1000, "request is not valid UTF-8: invalid byte at offset 24"),
         (b'{"Run":{"parameter":[NaN]}}', 1000,
-         "non-finite number literal at line 1 column 22: JSON numbers must be finite (NaN and Infinity are not JSON)"),
+         "non-finite number literal at line 1 column 22: "
+         "JSON numbers must be finite (NaN and Infinity are not JSON)"),
         (b'{"Run":{"parameter":[1,-Infinity]}}', 1000, "non-finite number literal at line 1 column ..."),
         (b'{"Run":{"parameter":[1e999]}}', 1000, "non-finite number in the request (number out of range ..."),
         (b'{"Run":{"parameter":"abc"}}', 1000, "wrong type of 'parameter': expected an array of numbers, found a string"),
@@ -271,7 +273,8 @@ def _bad_requests(dims: dict, p: np.ndarray) -> list[tuple[bytes, int, str]]:
         (run(parameter=p.tolist(), initial_penalty=-1.0), 1000,
          "invalid 'initial_penalty': provided -1, expected a positive finite number"),
         (run(parameter=p.tolist(), initial_y=[]), 1000,
-         "unknown field 'initial_y' in Run: expected parameter, initial_guess, initial_lagrange_multipliers or initial_penalty"),
+         "unknown field 'initial_y' in Run: "
+         "expected parameter, initial_guess, initial_lagrange_multipliers or initial_penalty"),
         (b'{"Run":{}}', 1000, "missing field 'parameter' in Run"),
         (b'{"Run":[1,2]}', 1000, "wrong type of 'Run': expected an object with a 'parameter' array, found an array"),
         (b'{"Solve":1}', 1000, "unknown request 'Solve': expected Run, Ping or Kill"),
@@ -439,7 +442,7 @@ def test_16_clients_x_500_requests_without_state_crossing(server: SolverServer, 
     assert not failures, failures
     for k in range(clients):
         assert len(results[k]) == requests
-        wrong = [i for i, (r, e) in enumerate(zip(results[k], expected[k])) if not _same(r, e)]
+        wrong = [i for i, (r, e) in enumerate(zip(results[k], expected[k], strict=True)) if not _same(r, e)]
         assert not wrong, f"client {k}: replies {wrong[:5]}.. differ from its own in-process chain"
 
 

@@ -13,8 +13,8 @@ from typing import Any
 import numpy as np
 import pytest
 
-from atrgen.client import SolverServer
 from atrgen.bench.latency import formation_parameters
+from atrgen.client import SolverServer
 
 pytestmark = pytest.mark.cargo
 

@@ -19,6 +19,7 @@ import shutil
 import subprocess
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Literal
 
 from atrgen.errors import ConfigError
 
@@ -239,14 +240,14 @@ def elf_machine(path: Path) -> int | None:
         return None
     if len(head) < 20 or head[:4] != b"\x7fELF":
         return None
-    order = "little" if head[5] == 1 else "big"
-    return int.from_bytes(head[18:20], order)
+    return int.from_bytes(head[18:20], "little" if head[5] == 1 else "big")
 
 
 def elf_interpreter(path: Path) -> str | None:
     """The program loader an ELF executable names (PT_INTERP), None for a static one."""
     data = Path(path).read_bytes()
-    wide, order = data[4] == 2, "little" if data[5] == 1 else "big"
+    wide = data[4] == 2
+    order: Literal["little", "big"] = "little" if data[5] == 1 else "big"
 
     def word(at: int, size: int) -> int:
         return int.from_bytes(data[at : at + size], order)

@@ -258,8 +258,10 @@ def formation_notes(config: FormationConfig) -> str:
     n = config.N
     return (
         f"Two ATRs, state `[X1 Y1 phi1 X2 Y2 phi2]`, input `[v1 w1 v2 w2]`, horizon N = {n}, Ts = {config.Ts} s, "
-        f"{config.discretisation} discretisation, distance l = {config.l} m ± {config.delta} m (penalty, stages 1..N).\n\n"
-        f"- `u = [u_0 .. u_{n - 1}]`, 4 numbers per stage; |v| <= {config.v_max} m/s, |omega| <= {config.w_max} rad/s.\n"
+        f"{config.discretisation} discretisation, "
+        f"distance l = {config.l} m ± {config.delta} m (penalty, stages 1..N).\n\n"
+        f"- `u = [u_0 .. u_{n - 1}]`, 4 numbers per stage; "
+        f"|v| <= {config.v_max} m/s, |omega| <= {config.w_max} rad/s.\n"
         f"- `p = [x0 (6) | xref_0 .. xref_{n} (6 each) | uref_0 .. uref_{n - 1} (4 each)]`, "
         f"{parameter_length(n)} numbers."
     )

@@ -142,7 +142,7 @@ def runtime_copy(rel: str, data: bytes, name: str, build_metadata: str = "", lib
     if rel.endswith(".rs"):
         return f"{generated_banner('//')}: {note}\n{text}".encode()
     if rel.endswith(".md"):
-        return f"<!-- {generated_banner('').strip()}: {note} -->\n{text}".encode("utf-8")
+        return f"<!-- {generated_banner('').strip()}: {note} -->\n{text}".encode()
     raise CodegenError(f"{lib} file {rel}: no comment syntax known for its generated-file banner")
 
 

@@ -19,8 +19,9 @@ import multiprocessing
 import os
 import statistics
 import time
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 from atrgen.sim.parallel import RunSpec, SolverSource, close_solvers, default_jobs, execute_run_metrics
 

@@ -8,9 +8,16 @@ Every peer (IPOPT, sqpmethod, alpaqa, Optimization Engine) and the accuracy chec
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import casadi as ca
 import numpy as np
+
+from atrgen.constraints import Rectangle
+from atrgen.errors import ConfigError
+
+if TYPE_CHECKING:
+    from atrgen.formation import FormationConfig
 
 
 
@@ -56,7 +63,7 @@ class BenchProblem:
         return ca.Function("bench_metrics", [self.u, self.p], [self.cost, ca.sqrt(self.dist_sq)])
 
 
-def from_formation(config: "FormationConfig | None" = None) -> BenchProblem:  # noqa: F821
+def from_formation(config: FormationConfig | None = None) -> BenchProblem:
     """The problem atrgen generates (`atrgen.formation.formation_problem`), plus the hard distance band.
 
     The cost, F2 and the input box are taken from the lowered `Problem`; the predicted distances for
@@ -74,8 +81,10 @@ def from_formation(config: "FormationConfig | None" = None) -> BenchProblem:  # 
         x = step(x, prob.u[4 * i : 4 * i + 4], float(cfg.Ts))
         dist_sq.append((x[0] - x[3]) ** 2 + (x[1] - x[4]) ** 2)
     u_set = prob.u_set
-    umin = np.asarray(u_set.xmin, dtype=float)
-    umax = np.asarray(u_set.xmax, dtype=float)
+    if not isinstance(u_set, Rectangle) or u_set.xmin is None or u_set.xmax is None:
+        raise ConfigError(f"the formation problem's input set: got {u_set!r}, expected a bounded Rectangle")
+    umin = np.asarray(u_set.xmin, dtype=np.float64)
+    umax = np.asarray(u_set.xmax, dtype=np.float64)
     return BenchProblem(
         prob.u, prob.p, prob.cost, prob.f2_expr(), ca.vertcat(*dist_sq), umin, umax,
         float(cfg.l), float(cfg.delta), int(cfg.N), "atrgen.formation.formation_problem",

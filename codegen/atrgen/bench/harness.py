@@ -38,7 +38,7 @@ from atrgen.bench.formulation import BenchProblem, bench_problem
 from atrgen.bench.records import Results, read_results, write_workload
 from atrgen.bench.workload import load_or_record, subset
 from atrgen.build import default_cargo_target_dir
-from atrgen.errors import BuildError, ConfigError
+from atrgen.errors import AtrgenError, BuildError, ConfigError
 
 Log = Callable[[str], None]
 
@@ -193,7 +193,7 @@ def _results_from_replies(replies: list[Any], wall: list[float], n_u: int) -> Re
 
 def vm_status(pid: int) -> dict[str, int]:
     """VmRSS and VmHWM (peak) of a process, in bytes, from /proc/PID/status."""
-    out = {}
+    out: dict[str, int] = {}
     try:
         text = Path(f"/proc/{pid}/status").read_text()
     except OSError:
@@ -273,6 +273,8 @@ def summarize(runs: list[Run], problem: BenchProblem, params: np.ndarray, refere
     out: dict[str, Any] = {}
     for run in runs:
         res = run.results
+        if res is None:
+            raise AtrgenError(f"benchmark run {run.name!r} has no results: it was never replayed")
         cost, dist = _evaluate(problem, params, res.solutions)
         statuses: dict[str, int] = {}
         for s in res.exit_status:
@@ -292,7 +294,7 @@ def summarize(runs: list[Run], problem: BenchProblem, params: np.ndarray, refere
                 cost, ref_cost, dist, problem.length, problem.delta, COST_TOLERANCE, DISTANCE_TOLERANCE
             ),
         }
-    for name, s in out.items():
+    for s in out.values():
         base = out.get(s["baseline"])
         s["ratio_to_baseline_median"] = stats.ratio(s["wall"]["median_us"], base["wall"]["median_us"]) if base else None
         s["ratio_to_baseline_p99"] = stats.ratio(s["wall"]["p99_us"], base["wall"]["p99_us"]) if base else None
@@ -358,7 +360,7 @@ def plot(summary_runs: list[Run], path: Path) -> None:
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(9, 0.45 * len(summary_runs) + 1.5))
-    data = [np.maximum(r.results.wall_s * 1e6, 1e-3) for r in summary_runs]
+    data = [np.maximum(r.results.wall_s * 1e6, 1e-3) for r in summary_runs if r.results is not None]
     # `orientation` replaced `vert` in Matplotlib 3.10.
     major, minor = (int(x) for x in matplotlib.__version__.split(".")[:2])
     horizontal = {"orientation": "horizontal"} if (major, minor) >= (3, 10) else {"vert": False}
@@ -440,7 +442,7 @@ def run_bench(
     wl_path = work / "replayed.f64"
     write_workload(wl_path, params)
     n = params.shape[0]
-    log(f"workload: {n} problems ({'every %dth of ' % QUICK_EVERY if quick else ''}{params_all.shape[0]} recorded)")
+    log(f"workload: {n} problems ({f'every {QUICK_EVERY}th of ' if quick else ''}{params_all.shape[0]} recorded)")
 
     problem = bench_problem()
     if params.ndim != 2 or params.shape[1] != problem.n_p:
@@ -530,6 +532,8 @@ def run_bench(
         extra["build_times"] = measure_build_times(work, cold=not quick, log=log)
 
     reference = next(r.results for r in runs if r.name == "casadi ipopt warm")
+    if reference is None:
+        raise AtrgenError("benchmark: the IPOPT reference run was never replayed")
     summary = summarize(runs, problem, params, reference)
     table = format_table(summary, skipped)
     plot(runs, out_dir / "bench_times.png")

@@ -15,15 +15,16 @@ from __future__ import annotations
 import contextlib
 import hashlib
 import json
-import os
 import socket
 import subprocess
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
+from typing import Any
 
 from atrgen.bench.cargo_env import cargo_target_dir
 from atrgen.bench.formulation import BenchProblem
+from atrgen.build import default_cargo_target_dir
 from atrgen.errors import BuildError
 
 OPEN_NAME = "open_atr_formation"
@@ -143,10 +144,10 @@ def available() -> bool:
 
 
 def _target_dir() -> Path:
-    return Path(os.environ.get("CARGO_TARGET_DIR", Path.cwd() / "target")).resolve()
+    return default_cargo_target_dir().resolve()
 
 
-def _fingerprint(problem: BenchProblem, settings: dict) -> str:
+def _fingerprint(problem: BenchProblem, settings: dict[str, Any]) -> str:
     h = hashlib.sha256()
     h.update(str(problem.cost).encode())
     h.update(str(problem.f2).encode())
@@ -156,7 +157,8 @@ def _fingerprint(problem: BenchProblem, settings: dict) -> str:
     return h.hexdigest()
 
 
-def build(problem: BenchProblem, settings: dict, build_dir: Path, name: str = OPEN_NAME, log=print) -> dict:
+def build(problem: BenchProblem, settings: dict[str, Any], build_dir: Path, name: str = OPEN_NAME,
+          log: Callable[[str], None] = print) -> dict[str, Any]:
     """Generate and build the OpEn solver, its TCP server and the in-process replay program.
 
     `settings` uses atrgen's `SolverSettings` field names. Skipped when the inputs' hash has not
@@ -246,7 +248,8 @@ def free_port() -> int:
     """A TCP port nobody listens on right now (the OpEn server cannot bind port 0 and report it)."""
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
         s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+        port: int = s.getsockname()[1]
+        return port
 
 
 @contextlib.contextmanager

@@ -60,7 +60,8 @@ def read_workload(path: Path) -> np.ndarray:
     rows, cols, body = _read(path, WORKLOAD_MAGIC, "workload")
     if body.size != rows * cols:
         raise ConfigError(f"workload {path}: {body.size} numbers, expected {rows} x {cols} = {rows * cols}")
-    return body.reshape(rows, cols).copy()
+    matrix: np.ndarray = body.reshape(rows, cols).copy()
+    return matrix
 
 
 @dataclass(frozen=True)

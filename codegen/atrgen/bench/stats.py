@@ -70,7 +70,8 @@ def relative_cost_gap(cost: np.ndarray, reference: np.ndarray, floor: float = CO
     r = np.asarray(reference, dtype=float)
     if c.shape != r.shape:
         raise ConfigError(f"cost: got shape {c.shape}, expected the reference's shape {r.shape}")
-    return (c - r) / np.maximum(np.abs(r), floor)
+    gap: np.ndarray = (c - r) / np.maximum(np.abs(r), floor)
+    return gap
 
 
 def distance_violation(distances: np.ndarray, length: float, delta: float) -> np.ndarray:
@@ -78,7 +79,8 @@ def distance_violation(distances: np.ndarray, length: float, delta: float) -> np
     d = np.asarray(distances, dtype=float)
     if d.ndim != 2:
         raise ConfigError(f"distances: got shape {d.shape}, expected (n_solves, N)")
-    return np.max(np.abs(d - length) - delta, axis=1)
+    worst: np.ndarray = np.max(np.abs(d - length) - delta, axis=1)
+    return worst
 
 
 def accuracy_summary(

@@ -10,6 +10,7 @@ recording settings change.
 from __future__ import annotations
 
 import json
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -43,7 +44,8 @@ class RecordingController:
         from atrgen.formation import pack_parameters
 
         self.params.append(pack_parameters(x_hat, xref, uref))
-        return self.inner.solve(x_hat, xref, uref)
+        solved: tuple[NDArray[np.float64], dict[str, Any]] = self.inner.solve(x_hat, xref, uref)
+        return solved
 
 
 def record(case: int = 2, seed: int = 0, noise: bool = True) -> tuple[np.ndarray, dict[str, Any]]:
@@ -72,8 +74,8 @@ def record(case: int = 2, seed: int = 0, noise: bool = True) -> tuple[np.ndarray
 
 
 def load_or_record(
-    out_dir: Path, case: int = 2, seed: int = 0, noise: bool = True, log=print
-) -> tuple[np.ndarray, dict]:
+    out_dir: Path, case: int = 2, seed: int = 0, noise: bool = True, log: Callable[[str], None] = print
+) -> tuple[np.ndarray, dict[str, Any]]:
     """The workload of `out_dir` (recorded there first if missing or recorded with other settings)."""
     path = out_dir / WORKLOAD_FILE
     meta_path = out_dir / META_FILE

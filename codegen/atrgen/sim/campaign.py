@@ -34,9 +34,10 @@ import itertools
 import json
 import math
 import os
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable, Iterator, Mapping, Sequence
+from typing import Any
 
 import toml
 
@@ -202,7 +203,7 @@ def load_campaign(path: Path) -> Campaign:
             base_setting[name] = _check_value(name, value, f"settings[{i}]", base)
         for combo in itertools.product(*(values for _, values in axes)):
             setting = dict(base_setting)
-            setting.update({name: value for (name, _), value in zip(axes, combo)})
+            setting.update({name: value for (name, _), value in zip(axes, combo, strict=True)})
             frozen = tuple(sorted(setting.items()))
             if frozen not in settings:
                 settings.append(frozen)
@@ -262,7 +263,7 @@ def plan_runs(campaign: Campaign, solvers: Mapping[str, SolverSource]) -> list[P
     # A setting is named by what varies across the campaign (box-plot labels, summary rows); no commas, which
     # numpy's genfromtxt cannot read inside quotes.
     varying = [k for k in labels[0] if len({str(lab[k]) for lab in labels}) > 1]
-    for setting, label_dict in zip(campaign.settings, labels):
+    for setting, label_dict in zip(campaign.settings, labels, strict=True):
         s = dict(setting)
         name = " ".join(f"{k}={label_dict[k]}" for k in varying) or "all runs"
         if s["config"] not in configs:

@@ -16,8 +16,9 @@ CSV only: Parquet would need pyarrow, which atrgen does not depend on.
 
 from __future__ import annotations
 
+from collections.abc import Mapping, Sequence
 from pathlib import Path
-from typing import Any, Mapping, Sequence
+from typing import Any
 
 import matplotlib
 
@@ -111,10 +112,10 @@ def format_summary(rows: Sequence[Mapping[str, Any]]) -> str:
         for r in rows
     ]
     widths = [max(len(h), *(len(b[i]) for b in body)) for i, (h, _) in enumerate(columns)]
-    lines = [" | ".join(h.ljust(w) if i == 0 else h.rjust(w) for i, ((h, _), w) in enumerate(zip(columns, widths)))]
+    lines = [" | ".join(h.ljust(w) if i == 0 else h.rjust(w) for i, ((h, _), w) in enumerate(zip(columns, widths, strict=True)))]
     lines.append("-+-".join("-" * w for w in widths))
     for b in body:
-        lines.append(" | ".join(c.ljust(w) if i == 0 else c.rjust(w) for i, (c, w) in enumerate(zip(b, widths))))
+        lines.append(" | ".join(c.ljust(w) if i == 0 else c.rjust(w) for i, (c, w) in enumerate(zip(b, widths, strict=True))))
     return "\n".join(lines)
 
 

@@ -337,7 +337,8 @@ def sim_command(
     for d in disturbances:
         if d.step >= traj.n_steps:
             raise ConfigError(
-                f"--disturbance {d.describe()!r}: step={d.step}, expected a step < {traj.n_steps} (the trajectory's length)"
+                f"--disturbance {d.describe()!r}: step={d.step}, "
+                f"expected a step < {traj.n_steps} (the trajectory's length)"
             )
     # The simulate() keywords of every run, serial or parallel (a new run option is added here once).
     sim_options = {

@@ -21,7 +21,6 @@ import casadi as ca
 import numpy as np
 from numpy.typing import NDArray
 
-from atrgen.interrupt import sigint_after_call
 from atrgen.formation import (
     NU,
     NX,
@@ -32,6 +31,7 @@ from atrgen.formation import (
     rk4_step,
     unicycle_rhs,
 )
+from atrgen.interrupt import sigint_after_call
 
 __all__ = ["Controller", "TcpController", "IpoptController", "CONVERGED"]
 

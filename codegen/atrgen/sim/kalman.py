@@ -45,12 +45,11 @@ class KalmanFilter:
         `ds` is the distance each robot's odometry measured; by default the length of the measured
         position increment.
         """
-        dx = np.asarray(dx, dtype=float).reshape(self.x.shape)
-        if ds is None:
-            ds = np.hypot(dx[:, 0], dx[:, 1])
-        ds = np.abs(np.asarray(ds, dtype=float)).reshape(-1)
-        self.x = self.x + dx
-        self.P = self.P + ds[:, None, None] * self.q_per_metre
+        step = np.asarray(dx, dtype=float).reshape(self.x.shape)
+        arc = np.hypot(step[:, 0], step[:, 1]) if ds is None else np.asarray(ds, dtype=float)
+        arc = np.abs(arc).reshape(-1)
+        self.x = self.x + step
+        self.P = self.P + arc[:, None, None] * self.q_per_metre
 
     def update(self, z: ArrayLike) -> None:
         """Correct with the photogrammetry poses `z` ``(n, 3)``."""
@@ -68,4 +67,5 @@ class KalmanFilter:
     @property
     def state(self) -> NDArray[np.float64]:
         """The stacked estimate ``[X1 Y1 phi1 X2 Y2 phi2 ...]``."""
-        return self.x.reshape(-1).copy()
+        stacked: NDArray[np.float64] = self.x.reshape(-1).copy()
+        return stacked

@@ -9,7 +9,8 @@
 from __future__ import annotations
 
 from collections import Counter
-from typing import Any, Sequence
+from collections.abc import Sequence
+from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -117,13 +118,15 @@ def trajectory_errors(positions: ArrayLike, reference: ArrayLike) -> NDArray[np.
     pos = np.asarray(positions, dtype=float).reshape(-1, 2)
     ref = np.asarray(reference, dtype=float).reshape(-1, 2)
     idx = np.minimum(np.arange(pos.shape[0]), ref.shape[0] - 1)
-    return np.hypot(*(pos - ref[idx]).T)
+    errors: NDArray[np.float64] = np.hypot(*(pos - ref[idx]).T)
+    return errors
 
 
 def distance_errors(states: ArrayLike, distance: float) -> NDArray[np.float64]:
     """|d - l| for formation states ``(n, 6)``."""
     x = np.asarray(states, dtype=float).reshape(-1, 6)
-    return np.abs(np.hypot(x[:, 0] - x[:, 3], x[:, 1] - x[:, 4]) - distance)
+    errors: NDArray[np.float64] = np.abs(np.hypot(x[:, 0] - x[:, 3], x[:, 1] - x[:, 4]) - distance)
+    return errors
 
 
 def time_stats(times_ms: Sequence[float] | NDArray[np.float64]) -> dict[str, float]:

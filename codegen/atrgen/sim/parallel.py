@@ -28,9 +28,10 @@ import shutil
 import socket
 import sys
 import threading
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Iterator, Sequence
+from typing import TYPE_CHECKING, Any
 
 from atrgen.errors import AtrgenError, ConfigError
 from atrgen.formation import FormationConfig
@@ -173,7 +174,7 @@ def _start_server(crate_dir: str) -> Any:
 def _tcp_client(source: SolverSource, poll_s: float | None) -> Any:
     from atrgen.client import SolverClient, find_server_binary
 
-    polling = {} if poll_s is None else {"poll_s": poll_s}
+    polling: dict[str, Any] = {} if poll_s is None else {"poll_s": poll_s}
     if source.server is not None:
         client = SolverClient(*source.server, timeout=10.0, **polling)
         server = None

@@ -10,6 +10,7 @@ matplotlib.use("Agg")  # files only: no display on servers and in CI
 
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
+from matplotlib.figure import Figure  # noqa: E402
 
 from atrgen.sim.runner import RunResult  # noqa: E402
 
@@ -111,8 +112,9 @@ def plot_solve_times(results: list[RunResult], path: Path) -> Path:
     step = np.concatenate([r.step_time_ms for r in results])
     fig, ax = plt.subplots(figsize=(7, 4))
     finite = solve[np.isfinite(solve)]
-    ax.hist(finite, bins=_time_bins(finite, step), alpha=0.7, label="solver time")
-    ax.hist(step, bins=_time_bins(finite, step), alpha=0.5, label="controller call (round trip)")
+    bins = _time_bins(finite, step).tolist()
+    ax.hist(finite, bins=bins, alpha=0.7, label="solver time")
+    ax.hist(step, bins=bins, alpha=0.5, label="controller call (round trip)")
     # The solver takes tens of microseconds and a round trip a fraction of a millisecond, with rare
     # millisecond outliers: only a log axis shows all three.
     ax.set_xscale("log")
@@ -160,7 +162,7 @@ def plot_disturbance(result: RunResult, index: int, path: Path, before_s: float 
             ax.axvline(td, color="tab:green", lw=0.6, ls=":")
         ax.grid(True, lw=0.3)
         ax.legend(fontsize=8, loc="upper right")
-    axes[2].set_xlabel(f"time after the disturbance [s] (green dotted: estimator detections)")
+    axes[2].set_xlabel("time after the disturbance [s] (green dotted: estimator detections)")
     who = "true state" if result.truth_to_controller else f"{result.estimator} estimator"
     axes[0].set_title(f"{d.describe()} — {result.controller}, {who}, seed {result.seed}", fontsize=9)
     return _save(fig, path)
@@ -178,7 +180,7 @@ def write_plots(results: list[RunResult], out_dir: Path) -> list[Path]:
     return files
 
 
-def _save(fig: plt.Figure, path: Path) -> Path:
+def _save(fig: Figure, path: Path) -> Path:
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)

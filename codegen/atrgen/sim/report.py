@@ -106,10 +106,10 @@ def format_table(columns: list[tuple[str, dict[str, Any]]], case: int | None) ->
             body.append([name] + [get(agg["disturbances"][i]) for _, agg in columns] + ["-" for _ in thesis])
     widths = [max(len(r[i]) for r in body + [["", *headers]]) for i in range(len(headers) + 1)]
     line = "-+-".join("-" * w for w in widths)
-    out = [" | ".join(h.rjust(w) if i else h.ljust(w) for i, (h, w) in enumerate(zip(["", *headers], widths)))]
+    out = [" | ".join(h.rjust(w) if i else h.ljust(w) for i, (h, w) in enumerate(zip(["", *headers], widths, strict=True)))]
     out.append(line)
     for r in body:
-        out.append(" | ".join(c.rjust(w) if i else c.ljust(w) for i, (c, w) in enumerate(zip(r, widths))))
+        out.append(" | ".join(c.rjust(w) if i else c.ljust(w) for i, (c, w) in enumerate(zip(r, widths, strict=True))))
     return "\n".join(out)
 
 

@@ -27,8 +27,9 @@ the true state (to measure the controller's own recovery apart from the estimato
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -235,8 +236,8 @@ def _back_within(values: NDArray[np.float64], limit: float, ts: float) -> float 
     run = np.zeros(n + 1, dtype=np.int64)
     for k in range(n - 1, -1, -1):
         run[k] = run[k + 1] + 1 if ok[k] else 0
-    k = np.arange(n)
-    good = np.flatnonzero(((run[:n] >= hold) | ((run[:n] > 0) & (k + run[:n] == n))) & (k > first_above))
+    steps = np.arange(n)
+    good = np.flatnonzero(((run[:n] >= hold) | ((run[:n] > 0) & (steps + run[:n] == n))) & (steps > first_above))
     return float(good[0] * ts) if good.size else None
 
 
@@ -293,7 +294,7 @@ def simulate(
     for d in events:
         if d.step >= cap:
             raise ConfigError(f"--disturbance {d.describe()!r}: step={d.step}, expected a step < {cap} (the run's cap)")
-    pushes = {d.step: [] for d in events if isinstance(d, Push)}
+    pushes: dict[int, list[Push]] = {d.step: [] for d in events if isinstance(d, Push)}
     for d in events:
         if isinstance(d, Push):
             pushes[d.step].append(d)

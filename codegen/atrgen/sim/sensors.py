@@ -44,12 +44,13 @@ class Odometry:
 
         `ds` is the arc length each robot drove (``v * Ts``); the noise scales with its square root.
         """
-        delta = np.asarray(x_after, dtype=float) - np.asarray(x_before, dtype=float)
-        if not self.noise:
+        delta: NDArray[np.float64] = np.asarray(x_after, dtype=float) - np.asarray(x_before, dtype=float)
+        if self._chol is None:
             return delta
         ds = np.abs(np.asarray(ds, dtype=float))
         white = self.rng.standard_normal(delta.shape)
-        return delta + np.sqrt(ds)[..., None] * (white @ self._chol.T)
+        noisy: NDArray[np.float64] = delta + np.sqrt(ds)[..., None] * (white @ self._chol.T)
+        return noisy
 
 
 class Photogrammetry:
@@ -64,7 +65,7 @@ class Photogrammetry:
     def measure(self, x: ArrayLike) -> NDArray[np.float64]:
         """The pose plus noise of covariance `R_photo`."""
         z = np.array(x, dtype=float)
-        if self.noise:
+        if self._chol is not None:
             z = z + self.rng.standard_normal(z.shape) @ self._chol.T
         z[..., 2] = wrap_angle(z[..., 2])
         return z

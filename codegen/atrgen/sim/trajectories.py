@@ -20,9 +20,10 @@ from __future__ import annotations
 import csv
 import json
 import math
-from dataclasses import dataclass
+from collections.abc import Callable
+from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -58,6 +59,9 @@ class Trajectory:
     v: NDArray[np.float64]
     omega: NDArray[np.float64]
     name: str = "trajectory"
+    # Set in __post_init__: the stacked states and inputs the MPC windows are cut from.
+    _states: NDArray[np.float64] = field(init=False, repr=False, compare=False)
+    _inputs: NDArray[np.float64] = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         shape = np.shape(self.X)
@@ -161,8 +165,8 @@ def formation_from_leader(leader: NDArray[np.float64], distance: float, name: st
     follower = leader.copy()
     follower[:, 0] += dx
     follower[:, 1] += dy
-    cols = [np.column_stack([leader[:, i], follower[:, i]]) for i in range(5)]
-    return Trajectory(*cols, name=name)
+    X, Y, phi, v, omega = (np.column_stack([leader[:, i], follower[:, i]]) for i in range(5))
+    return Trajectory(X, Y, phi, v, omega, name=name)
 
 
 def straight_line(n_steps: int = 1000, ts: float = 0.01, distance: float = 0.5, v_cruise: float = 0.2) -> Trajectory:
@@ -257,12 +261,12 @@ def _load_csv(path: Path) -> Trajectory:
                 f"{path}: line {line_no}: got {len(cells)} values, "
                 f"expected {len(header)} (one per column of the header)"
             )
-        for name, cell in zip(header, cells):
+        for name, cell in zip(header, cells, strict=True):
             data[r, CSV_COLUMNS.index(name)] = _number(cell.strip(), f"{path}: line {line_no}, column {name}")
     if data.shape[0] < 2:
         raise ConfigError(f"{path}: got {data.shape[0]} row(s) of data, expected at least 2")
-    cols = [data[:, [i, i + 5]] for i in range(5)]
-    return Trajectory(*cols, name=str(path))
+    X, Y, phi, v, omega = (data[:, [i, i + 5]] for i in range(5))
+    return Trajectory(X, Y, phi, v, omega, name=str(path))
 
 
 def _load_json(path: Path, ts: float | None) -> Trajectory:
@@ -319,7 +323,8 @@ def _load_json(path: Path, ts: float | None) -> Trajectory:
             cols[f].append([_number(x, f"{path}: robots[{j}].{f}[{i}]") for i, x in enumerate(values)])
     if n is None or n < 2:
         raise ConfigError(f"{path}: got {n or 0} step(s), expected at least 2")
-    return Trajectory(*(np.array(cols[f]).T for f in _FIELDS), name=str(path))
+    X, Y, phi, v, omega = (np.array(cols[f]).T for f in _FIELDS)
+    return Trajectory(X, Y, phi, v, omega, name=str(path))
 
 
 def load_trajectory(path: str | Path, ts: float | None = None) -> Trajectory:
