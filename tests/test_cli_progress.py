@@ -60,10 +60,11 @@ def test_build_shows_cargo_progress_and_is_silent_with_quiet(tmp_path: Path, req
 
 def test_sim_prints_a_line_per_run_and_nothing_with_quiet(tmp_path: Path) -> None:
     case = _straight_csv(tmp_path / "short.csv")
-    args = ["sim", "--case", str(case), "--controller", "ipopt", "--runs", "2", "--no-noise"]
+    args = ["sim", "--case", str(case), "--controller", "ipopt", "--runs", "2", "--no-noise", "--jobs", "1"]
     loud = CliRunner().invoke(atrgen, [*args, "--out", str(tmp_path / "loud")])
     assert loud.exit_code == 0, loud.output
-    assert "short.csv, ipopt: run 1/2 (seed 0):" in loud.stderr and "short.csv, ipopt: run 2/2 (seed 1):" in loud.stderr
+    assert "short.csv, ipopt: run 1/2 (seed 0, 1 done):" in loud.stderr, loud.stderr
+    assert "short.csv, ipopt: run 2/2 (seed 1, 2 done):" in loud.stderr
     assert "short.csv, ipopt: run 1/2, step 0/60" in loud.stderr  # the progress line, printed at once on a pipe
     assert "max distance error" in loud.stdout
     quiet = CliRunner().invoke(atrgen, [*args, "--quiet", "--out", str(tmp_path / "quiet")])
