@@ -271,3 +271,5 @@ def input_bounds(config: FormationConfig) -> Rectangle:
     """The input box of one stage: the problem's bound on every stage and the simulation's saturation."""
     b = (config.v_max, config.w_max, config.v_max, config.w_max)
     return Rectangle(tuple(-v for v in b), b)
+
+

@@ -342,3 +342,4 @@ def _run_on_dask(specs: Sequence[RunSpec], fn: Any, cluster: Any) -> Iterator[tu
     finally:
         if owned:
             client.close()
+
