@@ -914,3 +914,29 @@ fn alm_outer_loop_iterates_follow_the_multiplier_update() {
     );
     assert!(max_abs_diff(&u, &[0.5, 0.5]) < 1e-6, "{u:?}");
 }
+
+fn quartic(u: &[f64], g: &mut [f64]) -> f64 {
+    g[0] = u[0].powi(3);
+    0.25 * u[0].powi(4)
+}
+
+/// The first L is the finite difference ‖∇ψ(u + h) − ∇ψ(u)‖/‖h‖ with h_i = max(10⁻⁶|u_i|, 10⁻⁸)
+/// (the runtime's README). For u⁴/4 from u = 1 that is ≈ 3, the curvature at 1, and it already
+/// satisfies the quadratic bound, so iterate 0 reports it unchanged.
+#[test]
+fn the_first_lipschitz_estimate_is_the_finite_difference_at_the_start() {
+    let run = checked_solve(quartic, &Bounds::free(1), &[1.0], settings(1e-6, 1000));
+    let h = (1e-6f64 * 1.0).max(1e-8);
+    let (mut g0, mut g1) = ([0.0], [0.0]);
+    quartic(&[1.0], &mut g0);
+    quartic(&[1.0 + h], &mut g1);
+    let expected = (g1[0] - g0[0]).abs() / ((1.0 + h) - 1.0);
+    let first = &run.iterates[0];
+    assert!(
+        (first.lip - expected).abs() <= 1e-12 * expected,
+        "L₀ = {}, expected {expected}",
+        first.lip
+    );
+    assert!((first.gamma - 0.95 / expected).abs() <= 1e-12 / expected);
+    assert_eq!(run.status.exit_status, ExitStatus::Converged);
+}
