@@ -189,6 +189,10 @@ fn checked_solve(cost: Cost, bounds: &Bounds, u0: &[f64], s: Settings) -> Run {
         })
         .unwrap();
     assert!(!iterates.is_empty());
+    // No curvature pair exists before the first step, so it is the forward-backward step.
+    if let [first, second, ..] = iterates.as_slice() {
+        assert_eq!(second.u, first.u_bar, "the first step is u₁ = ū₀");
+    }
 
     let close = |a: f64, b: f64, what: &str, k: usize| {
         assert!(
