@@ -31,6 +31,12 @@ pub struct Settings {
     pub max_duration: Duration,
     /// Number of L-BFGS pairs kept, in [1, 1000].
     pub lbfgs_memory: usize,
+    /// Read the multiplier set Y as the weight of an exact penalty: `F1 ∈ C` becomes the soft
+    /// constraint of `min f + σ_Y(z)  s.t.  F1 − z ∈ C` (σ_Y the support function, ρ‖z‖₁ for
+    /// `BallInf(ρ)`). Where C is reachable and Y holds the optimal multipliers the solution is the
+    /// hard one; where it is not, the least violation in that weighted sense is found and the solve
+    /// converges instead of raising the penalty forever. `false`: Y only bounds the multipliers.
+    pub exact_penalty: bool,
 }
 
 impl Default for Settings {
@@ -47,6 +53,7 @@ impl Default for Settings {
             max_inner_iterations: 500,
             max_duration: Duration::from_secs(5),
             lbfgs_memory: 10,
+            exact_penalty: false,
         }
     }
 }

@@ -110,7 +110,7 @@ fn solve_allocates_nothing() {
     .unwrap();
     assert_eq!(
         opt.cache_size_floats(),
-        (13 + 2 * 10) * N + 2 * 10 + 3 * 2 + 1
+        (13 + 2 * 10) * N + 2 * 10 + 5 * 2 + 1
     );
 
     let p = [1.0];

@@ -473,3 +473,87 @@ fn overflow_on_a_long_first_step_is_recovered_by_backtracking() {
     assert!((u[0] - 30.0).abs() < 1e-8, "{u:?}");
     assert!((st.cost + 29.0).abs() < 1e-10);
 }
+
+/// Projecting z = (0, 0.8) onto C = [2, 3] × [−0.5, 0.5] with u held in U = [−1, 1]²: C ∩ U is
+/// empty, so F1 = u ∈ C cannot hold. With `exact_penalty` and Y = BallInf(ρ) the solve is that of
+/// min ½‖u − z‖² + ρ dist₁(u, C) over U, in closed form for ρ = 10: u1 = 1 (as close to C as U
+/// allows, multiplier −ρ), u2 = 0.5 (on C's face, multiplier z2 − 0.5 = 0.3 < ρ).
+fn unreachable_box(exact_penalty: bool) -> Optimizer<Fns> {
+    let sets = AlmSets {
+        c: rect(&[2.0, -0.5], &[3.0, 0.5]),
+        y: Box::new(BallInf::new(None, 10.0).unwrap()),
+    };
+    let settings = Settings {
+        tolerance: 1e-9,
+        initial_tolerance: 1e-9,
+        delta_tolerance: 1e-8,
+        penalty_update_factor: 10.0,
+        max_outer_iterations: 30,
+        exact_penalty,
+        ..Settings::default()
+    };
+    Optimizer::new(
+        Fns::new(2, 2, 2, 0, projection_cost, identity_f1),
+        rect(&[-1.0, -1.0], &[1.0, 1.0]),
+        Some(sets),
+        settings,
+    )
+    .unwrap()
+}
+
+#[test]
+fn exact_penalty_solves_an_unreachable_constraint_in_closed_form() {
+    let mut opt = unreachable_box(true);
+    let mut u = [0.0; 2];
+    let st = opt.solve(&[0.0, 0.8], &mut u, None, None).unwrap();
+    assert_eq!(st.exit_status, ExitStatus::Converged, "{st:?}");
+    assert!(max_abs_diff(&u, &[1.0, 0.5]) < 1e-7, "{u:?}");
+    assert!(
+        max_abs_diff(opt.multipliers(), &[-10.0, 0.3]) < 1e-6,
+        "{:?}",
+        opt.multipliers()
+    );
+    // the saturated multiplier needs c·violation ≥ ρ only for its own constraint
+    assert!(st.penalty < 1e6, "{st:?}");
+}
+
+#[test]
+fn without_exact_penalty_an_unreachable_constraint_is_reported_not_converged() {
+    let mut opt = unreachable_box(false);
+    let mut u = [0.0; 2];
+    let st = opt.solve(&[0.0, 0.8], &mut u, None, None).unwrap();
+    assert_eq!(st.exit_status, ExitStatus::NotConvergedIterations, "{st:?}");
+    assert!(st.delta_y_norm_over_c > 0.5, "{st:?}"); // u1 stays ≥ 1 away from C
+}
+
+/// Where Y holds the optimal multiplier the exact penalty changes nothing: the ball projection
+/// of `alm_projection_onto_a_ball_with_its_multiplier` with a box C instead.
+#[test]
+fn exact_penalty_with_a_reachable_constraint_is_the_hard_solution() {
+    let sets = AlmSets {
+        c: rect(&[-1.0, -1.0, -1.0], &[0.5, 0.5, 0.5]),
+        y: Box::new(BallInf::new(None, 100.0).unwrap()),
+    };
+    let settings = Settings {
+        exact_penalty: true,
+        max_outer_iterations: 30,
+        ..tight()
+    };
+    let mut opt = Optimizer::new(
+        Fns::new(3, 3, 3, 0, projection_cost, identity_f1),
+        Box::new(NoConstraints::new()),
+        Some(sets),
+        settings,
+    )
+    .unwrap();
+    let z = [2.0, -3.0, 0.2];
+    let mut u = [0.0; 3];
+    let st = opt.solve(&z, &mut u, None, None).unwrap();
+    assert_eq!(st.exit_status, ExitStatus::Converged, "{st:?}");
+    assert!(max_abs_diff(&u, &[0.5, -1.0, 0.2]) < 1e-7, "{u:?}");
+    assert!(
+        max_abs_diff(opt.multipliers(), &[1.5, -2.0, 0.0]) < 1e-6,
+        "{:?}",
+        opt.multipliers()
+    );
+}

@@ -12,6 +12,10 @@ pub(crate) struct AlmCache {
     pub(crate) f1: Vec<f64>,
     pub(crate) w1: Vec<f64>,
     pub(crate) y: Vec<f64>,
+    /// Per-constraint penalties of F1 (used when `per_constraint`), and each constraint's
+    /// residual |F1 − Π_C(F1 + y/c)| after the previous outer iteration.
+    pub(crate) c1: Vec<f64>,
+    pub(crate) prev_r1: Vec<f64>,
     /// F2(u), scaled in place to the weights w2 = c F2 once its norm is taken.
     pub(crate) f2: Vec<f64>,
 }
@@ -22,12 +26,14 @@ impl AlmCache {
             f1: vec![0.0; n_f1],
             w1: vec![0.0; n_f1],
             y: vec![0.0; n_f1],
+            c1: vec![0.0; n_f1],
+            prev_r1: vec![0.0; n_f1],
             f2: vec![0.0; n_f2],
         }
     }
 
     pub(crate) fn floats(&self) -> usize {
-        3 * self.f1.len() + self.f2.len()
+        5 * self.f1.len() + self.f2.len()
     }
 }
 
@@ -36,7 +42,11 @@ pub(crate) struct AugmentedCost<'a, P> {
     pub(crate) problem: &'a mut P,
     pub(crate) p: &'a [f64],
     pub(crate) set_c: Option<&'a dyn Constraint>,
+    /// Y when it is an exact-penalty weight (`Settings::exact_penalty`), else None.
+    pub(crate) soft_y: Option<&'a dyn Constraint>,
     pub(crate) c: f64,
+    /// Each F1 constraint's own penalty instead of `c` (separable C and Y only).
+    pub(crate) c1: Option<&'a [f64]>,
     pub(crate) f1: &'a mut [f64],
     pub(crate) w1: &'a mut [f64],
     pub(crate) y: &'a [f64],
@@ -49,7 +59,9 @@ pub(crate) struct AugmentedCost<'a, P> {
 impl<P: ProblemFunctions> AugmentedCost<'_, P> {
     /// Evaluates the constraints at u and leaves the gradient weights in `w1` and `f2`:
     /// w1 = c (t − Π_C t) with t = F1 + y/c (which is also y + c(F1 − Π_C(F1 + y/c)), the
-    /// multiplier update before Π_Y), and f2 = c F2. Returns (dist²_C(t), ‖F2‖²).
+    /// multiplier update before Π_Y), and f2 = c F2. Returns (dist²_C(t), ‖F2‖²). `f1` is left
+    /// holding t − Π_C t. With `soft_y`, w1 is projected onto Y and the first value is the one
+    /// that makes c/2 · value the exact-penalty envelope.
     pub(crate) fn penalty_terms(&mut self, u: &[f64]) -> Result<(f64, f64), SolverError> {
         if self.f1.is_empty() && self.f2.is_empty() {
             return Ok((0.0, 0.0));
@@ -58,15 +70,38 @@ impl<P: ProblemFunctions> AugmentedCost<'_, P> {
         let c = self.c;
         let mut dist_sq = 0.0;
         if let Some(set_c) = self.set_c {
-            for (t, &y) in self.f1.iter_mut().zip(self.y) {
-                *t += y / c;
+            match self.c1 {
+                Some(c1) => {
+                    for ((t, &y), &ci) in self.f1.iter_mut().zip(self.y).zip(c1) {
+                        *t += y / ci;
+                    }
+                }
+                None => {
+                    for (t, &y) in self.f1.iter_mut().zip(self.y) {
+                        *t += y / c;
+                    }
+                }
             }
             self.w1.copy_from_slice(self.f1);
             set_c.project(self.w1);
-            for (w, &t) in self.w1.iter_mut().zip(self.f1.iter()) {
-                let s = t - *w;
-                dist_sq += s * s;
-                *w = c * s;
+            for (k, (w, t)) in self.w1.iter_mut().zip(self.f1.iter_mut()).enumerate() {
+                let s = *t - *w;
+                let ck = self.c1.map_or(c, |c1| c1[k]);
+                dist_sq += ck / c * s * s;
+                *w = ck * s;
+                *t = s;
+            }
+            if let Some(set_y) = self.soft_y {
+                // Soft F1 ∈ C: ψ's term is the Moreau envelope of the exact penalty σ_Y, whose
+                // gradient weight is Π_Y(c s) and whose value is Σ w s − w²/(2c) (c/2 s²
+                // wherever Π_Y leaves c s unchanged). Returned as the `dist_sq` with that value.
+                set_y.project(self.w1);
+                let mut term = 0.0;
+                for (k, (&w, &s)) in self.w1.iter().zip(self.f1.iter()).enumerate() {
+                    let ck = self.c1.map_or(c, |c1| c1[k]);
+                    term += w * s - w * w / (2.0 * ck);
+                }
+                dist_sq = 2.0 * term / c;
             }
         }
         let f2_sq = scale_penalty_weights(c, self.f2);

@@ -174,6 +174,15 @@ impl<P: ProblemFunctions> Optimizer<P> {
         } = self;
         let set_c = alm_sets.as_ref().map(|a| a.c.as_ref());
         let set_y = alm_sets.as_ref().map(|a| a.y.as_ref());
+        let soft_y = set_y.filter(|_| s.exact_penalty);
+        // With an exact penalty on a box C and a box Y, each constraint gets its own penalty,
+        // raised only while its own residual stalls (as alpaqa does): a band out of reach at
+        // one stage needs c·violation ≥ the penalty weight there, which must not stiffen ψ
+        // for every other stage.
+        let per_constraint =
+            soft_y.is_some_and(|y| y.is_separable()) && set_c.is_some_and(|c| c.is_separable());
+        alm.c1.fill(c);
+        alm.prev_r1.fill(0.0);
 
         match y0 {
             Some(y0) => alm.y.copy_from_slice(y0),
@@ -214,7 +223,9 @@ impl<P: ProblemFunctions> Optimizer<P> {
                 problem: &mut *problem,
                 p,
                 set_c,
+                soft_y,
                 c,
+                c1: per_constraint.then_some(&alm.c1[..]),
                 f1: &mut alm.f1,
                 w1: &mut alm.w1,
                 y: &alm.y,
@@ -241,10 +252,22 @@ impl<P: ProblemFunctions> Optimizer<P> {
             let f2_norm = f2_sq.sqrt();
             // ‖Δy‖ is measured before Π_Y: ‖w1 − y‖/c = ‖F1 − Π_C(F1 + y/c)‖, the violation
             // of F1 ∈ C and of complementarity. (After Π_Y it would vanish whenever Y clips y,
-            // and report convergence at an infeasible point.)
+            // and report convergence at an infeasible point.) With an exact penalty w1 is
+            // already in Y and this is the residual of the soft problem's F1 − z ∈ C.
             let mut dy_sq = 0.0;
             for (y, &w) in alm.y.iter().zip(alm.w1.iter()) {
                 dy_sq += (w - *y) * (w - *y);
+            }
+            // Per-constraint penalties: ‖Δy‖/c is replaced by the norm of the residuals
+            // r_k = Δy_k/c_k (kept in f1, free after the inner solve); each constraint is
+            // judged alone, so the measure is the largest |r_k|.
+            let mut r1_max: f64 = 0.0;
+            if per_constraint {
+                for (k, (&y, &w)) in alm.y.iter().zip(alm.w1.iter()).enumerate() {
+                    let r = ((w - y) / alm.c1[k]).abs();
+                    r1_max = r1_max.max(r);
+                    alm.f1[k] = r;
+                }
             }
             if let Some(set_y) = set_y {
                 set_y.project(&mut alm.w1);
@@ -254,19 +277,24 @@ impl<P: ProblemFunctions> Optimizer<P> {
                 alm.y.copy_from_slice(&alm.w1);
             }
             let dy_norm = dy_sq.sqrt();
+            let dy_over_c = if per_constraint { r1_max } else { dy_norm / c };
 
             status.num_outer_iterations = outer + 1;
             status.num_inner_iterations += inner.iterations;
             status.last_problem_norm_fpr = inner.fpr_norm;
-            status.delta_y_norm_over_c = dy_norm / c;
+            status.delta_y_norm_over_c = dy_over_c;
             status.f2_norm = f2_norm;
-            status.penalty = c;
+            status.penalty = if per_constraint {
+                alm.c1.iter().fold(c, |m, &ck| m.max(ck))
+            } else {
+                c
+            };
             status.cost = inner.cost;
 
             let at_final_tolerance = tolerance <= s.tolerance;
             if inner.status == InnerStatus::Converged
                 && at_final_tolerance
-                && dy_norm / c <= s.delta_tolerance
+                && dy_over_c <= s.delta_tolerance
                 && f2_norm <= s.delta_tolerance
             {
                 status.exit_status = ExitStatus::Converged;
@@ -281,8 +309,24 @@ impl<P: ProblemFunctions> Optimizer<P> {
             // Raise the penalty when a violation still above tolerance did not shrink by the
             // sufficient-decrease factor (on the first iteration: whenever it is above tolerance).
             let theta = s.sufficient_decrease_coefficient;
+            if per_constraint && outer + 1 < s.max_outer_iterations {
+                // Each c_k grows when its own residual did not shrink enough.
+                let tol_k = s.delta_tolerance;
+                for ((ck, prev), &r) in alm
+                    .c1
+                    .iter_mut()
+                    .zip(alm.prev_r1.iter_mut())
+                    .zip(alm.f1.iter())
+                {
+                    if r > tol_k && r > theta * *prev {
+                        *ck = (*ck * s.penalty_update_factor).min(MAX_PENALTY.max(*ck));
+                    }
+                    *prev = r;
+                }
+            }
             let f2_stalled = f2_norm > s.delta_tolerance && f2_norm > theta * prev_f2;
-            let y_stalled = dy_norm / c > s.delta_tolerance && dy_norm > theta * prev_dy;
+            let y_stalled =
+                !per_constraint && dy_norm / c > s.delta_tolerance && dy_norm > theta * prev_dy;
             if (f2_stalled || y_stalled) && outer + 1 < s.max_outer_iterations {
                 c = (c * s.penalty_update_factor).min(MAX_PENALTY.max(c));
             }
@@ -304,7 +348,7 @@ impl<P: ProblemFunctions> Optimizer<P> {
         &self.alm.y
     }
 
-    /// Size of the cache in `f64`s: (13 + 2m)·n_u + 2m + 3·n_f1 + n_f2, m the L-BFGS memory.
+    /// Size of the cache in `f64`s: (13 + 2m)·n_u + 2m + 5·n_f1 + n_f2, m the L-BFGS memory.
     pub fn cache_size_floats(&self) -> usize {
         self.panoc.floats() + self.alm.floats()
     }

@@ -43,6 +43,9 @@ impl Constraint for BallInf {
     fn dimension(&self) -> Option<usize> {
         self.center.as_ref().map(Vec::len)
     }
+    fn is_separable(&self) -> bool {
+        true
+    }
 }
 
 #[cfg(test)]

@@ -72,6 +72,9 @@ impl Constraint for CartesianProduct {
     fn dimension(&self) -> Option<usize> {
         Some(self.ends.last().copied().unwrap_or(0))
     }
+    fn is_separable(&self) -> bool {
+        self.parts.iter().all(|p| p.is_separable())
+    }
 }
 
 #[cfg(test)]

@@ -47,6 +47,11 @@ pub trait Constraint: Send {
     fn is_bounded(&self) -> bool;
     /// The length of the vectors in the set, or `None` when the set takes any length.
     fn dimension(&self) -> Option<usize>;
+    /// Whether the set is a product of intervals, so that its projection acts on each entry
+    /// alone (then each constraint of `F1 ∈ C` can have its own penalty).
+    fn is_separable(&self) -> bool {
+        false
+    }
 }
 
 /// Checks a scalar set parameter: finite and > 0.

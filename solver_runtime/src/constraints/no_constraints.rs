@@ -24,6 +24,9 @@ impl Constraint for NoConstraints {
     fn dimension(&self) -> Option<usize> {
         None
     }
+    fn is_separable(&self) -> bool {
+        true
+    }
 }
 
 #[cfg(test)]

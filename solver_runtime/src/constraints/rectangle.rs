@@ -87,6 +87,9 @@ impl Constraint for Rectangle {
     fn dimension(&self) -> Option<usize> {
         self.xmin.as_ref().or(self.xmax.as_ref()).map(Vec::len)
     }
+    fn is_separable(&self) -> bool {
+        true
+    }
 }
 
 #[cfg(test)]

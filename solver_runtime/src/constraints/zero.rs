@@ -26,6 +26,9 @@ impl Constraint for Zero {
     fn dimension(&self) -> Option<usize> {
         None
     }
+    fn is_separable(&self) -> bool {
+        true
+    }
 }
 
 #[cfg(test)]
