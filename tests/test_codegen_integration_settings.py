@@ -31,7 +31,7 @@ use atrgen_runtime::Settings;
 use std::io::BufRead;
 use std::time::Duration;
 
-// One JSON-free line per case: 11 numbers in SolverSettings field order (ints as integers).
+// One JSON-free line per case: 12 values in SolverSettings field order (ints as integers, bools as words).
 fn main() {
     for line in std::io::stdin().lock().lines() {
         let line = line.expect("stdin");
@@ -55,6 +55,7 @@ fn main() {
                     max_inner_iterations: n(8),
                     max_duration: d,
                     lbfgs_memory: n(10),
+                    exact_penalty: v[11].parse::<bool>().expect("bool"),
                 };
                 match s.validate() {
                     Ok(()) => "ok".to_string(),
@@ -72,6 +73,9 @@ def _cases() -> list[dict[str, Any]]:
     base = SolverSettings().to_dict()
     cases = []
     for f in fields(SolverSettings):
+        if f.type == "bool":
+            cases += [{**base, f.name: True}, {**base, f.name: False}]
+            continue
         for v in INTS if f.type == "int" else FLOATS:
             cases.append({**base, f.name: v})
     for tol in (1e-6, 1e-4, 1e-2):
@@ -80,7 +84,9 @@ def _cases() -> list[dict[str, Any]]:
     return cases
 
 
-def _rust_text(v: float | int) -> str:
+def _rust_text(v: float | int | bool) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
     if isinstance(v, int):
         return str(v)
     if math.isnan(v):

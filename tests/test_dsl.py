@@ -244,7 +244,8 @@ def test_solver_settings_match_the_rust_fields(repo_root) -> None:
             assert "max_duration: Duration::from_secs(5)" in default_block and value == 5.0
         else:
             line = next(ln for ln in default_block.splitlines() if ln.strip().startswith(f"{name}:"))
-            assert float(line.split(":")[1].strip().rstrip(",")) == value, name
+            text = line.split(":")[1].strip().rstrip(",")
+            assert (text == str(value).lower()) if isinstance(value, bool) else float(text) == value, name
 
 
 @pytest.mark.parametrize(
@@ -361,7 +362,13 @@ def test_ocp_rejects_bad_builders() -> None:
 
 def test_formation_dimensions_and_layout() -> None:
     prob = formation_problem()
-    assert (prob.n_u, prob.n_p, prob.n_f1, prob.n_f2) == (40, 112, 0, 20)
+    # default: the band as ALM constraints d_i^2 in one box, multipliers bounded by the exact-penalty weight
+    assert (prob.n_u, prob.n_p, prob.n_f1, prob.n_f2) == (40, 112, 10, 0)
+    assert prob.c_set == C.Rectangle([0.495**2] * 10, [0.505**2] * 10)
+    assert prob.y_set == C.BallInf(1e5)
+    assert FormationConfig().solver.exact_penalty
+    thesis = formation_problem(distance_constraint="penalty")
+    assert (thesis.n_f1, thesis.n_f2) == (0, 20)
     assert parameter_length(10) == 112
     assert prob.u_set == C.Rectangle([-1.0, -10.0, -1.0, -10.0] * 10, [1.0, 10.0, 1.0, 10.0] * 10)
     rng = np.random.default_rng(0)
@@ -378,25 +385,31 @@ def test_formation_dimensions_and_layout() -> None:
 
 def test_formation_cost_matches_the_thesis_formula() -> None:
     """Cost (REFERENCE §2) evaluated by hand with numpy RK4 vs the generated expression."""
-    cfg = FormationConfig(N=4)
+    cfg = FormationConfig(N=4, distance_constraint="penalty")
     prob = formation_problem(cfg)
+    alm = formation_problem(cfg.with_overrides(distance_constraint="alm"))
     rng = np.random.default_rng(1)
     x0 = np.array([0.0, 0.0, 0.1, 0.05, 0.5, 0.0])
     xref = x0 + 0.01 * rng.normal(size=(5, 6))
     uref = 0.2 + 0.01 * rng.normal(size=(4, 4))
     u = 0.3 * rng.normal(size=(4, 4))
-    x, cost, f2 = x0.copy(), 0.0, []
+    x, cost, f2, f1 = x0.copy(), 0.0, [], []
     for i in range(4):
         xt, ut = x - xref[i], u[i] - uref[i]
         cost += 0.5 * (100 * xt @ xt + 0.1 * ut @ ut)
         x = rk4_step(unicycle_rhs, x, u[i], 0.01)
         d2 = (x[0] - x[3]) ** 2 + (x[1] - x[4]) ** 2
         f2 += [max(0, d2 - 0.505**2), max(0, 0.495**2 - d2)]
+        f1.append(d2)
     cost += 0.5 * 2000 * np.sum((x - xref[4]) ** 2)
     fn = ca.Function("f", [prob.u, prob.p], [prob.cost, prob.f2])
     got_cost, got_f2 = fn(u.reshape(-1), pack_parameters(x0, xref, uref))
     assert float(got_cost) == pytest.approx(cost, rel=1e-12)
     np.testing.assert_allclose(np.array(got_f2).ravel(), f2, atol=1e-15)
+    alm_fn = ca.Function("g", [alm.u, alm.p], [alm.cost, alm.f1])
+    alm_cost, got_f1 = alm_fn(u.reshape(-1), pack_parameters(x0, xref, uref))
+    assert float(alm_cost) == pytest.approx(cost, rel=1e-12)
+    np.testing.assert_allclose(np.array(got_f1).ravel(), f1, rtol=1e-13)
 
 
 def test_exact_step_matches_eq_3_7_and_is_smooth_at_zero_turn() -> None:
@@ -466,8 +479,16 @@ def test_formation_config_toml_and_overrides(tmp_path) -> None:
         FormationConfig.from_toml(tmp_path / "bad.toml")
     with pytest.raises(ConfigError, match=r"^--config: got '.*missing.toml', expected an existing TOML file"):
         FormationConfig.from_toml(tmp_path / "missing.toml")
-    euler = formation_ocp(discretisation="euler").to_problem()
+    euler = formation_ocp(discretisation="euler", distance_constraint="penalty").to_problem()
     assert euler.n_f2 == 20
+    # [solver] keys not given keep the formation's defaults; a bad distance_constraint is named
+    assert cfg.solver.exact_penalty and cfg.solver.initial_penalty == 1000.0
+    with pytest.raises(ConfigError, match=r"^FormationConfig.distance_constraint: got 'hard', expected one of"):
+        FormationConfig(distance_constraint="hard")
+    with pytest.raises(ConfigError, match=r"^FormationConfig.band_penalty_weight: got -1"):
+        FormationConfig(band_penalty_weight=-1)
+    with pytest.raises(ConfigError, match=r"^SolverSettings.exact_penalty: got 1, expected true or false"):
+        SolverSettings(exact_penalty=1)
 
 
 def test_pack_parameters_checks_shapes() -> None:

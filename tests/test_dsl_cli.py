@@ -57,7 +57,7 @@ def test_config_file_overrides_the_formation(tmp_path: Path) -> None:
     code, out = _run("build", "--no-build", "--config", str(cfg), "--out", str(tmp_path / "c"))
     assert code == 0, out
     manifest = json.loads((tmp_path / "c" / "atrgen.json").read_text())
-    assert manifest["dimensions"] == {"n_u": 16, "n_p": 6 + 30 + 16, "n_f1": 0, "n_f2": 8}
+    assert manifest["dimensions"] == {"n_u": 16, "n_p": 6 + 30 + 16, "n_f1": 4, "n_f2": 0}
     assert manifest["solver_settings"]["max_outer_iterations"] == 20
     cfg.write_text("N = 4\nhorizon = 3\n")
     code, out = _run("build", "--no-build", "--config", str(cfg), "--out", str(tmp_path / "c"))

@@ -12,7 +12,7 @@ from atrgen.problem import Problem
 
 
 def test_psi_grad_equals_the_two_call_evaluation_on_the_formation_problem() -> None:
-    prob = formation_problem(N=4)
+    prob = formation_problem(N=4, distance_constraint="penalty")
     cost_grad, constraints = build_functions(prob, "t")
     psi_grad = build_psi_grad(prob, "t")
     assert psi_grad is not None and psi_grad.name() == "t_psi_grad"

@@ -19,7 +19,7 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
-from atrgen.constraints import Rectangle
+from atrgen.constraints import BallInf, Rectangle
 from atrgen.errors import ConfigError
 from atrgen.ocp import OptimalControlProblem, _symbolic, euler_step, exact_unicycle_step, rk4_step, unicycle_rhs
 from atrgen.problem import Problem
@@ -41,11 +41,26 @@ __all__ = [
     "distance_penalty",
     "formation_notes",
     "input_bounds",
+    "distance_squared",
+    "formation_solver_settings",
+    "DISTANCE_CONSTRAINTS",
 ]
 
 NX = 6  # [X1 Y1 phi1 X2 Y2 phi2]
 NU = 4  # [v1 w1 v2 w2]
 DISCRETISATIONS = ("rk4", "euler", "exact")
+DISTANCE_CONSTRAINTS = ("penalty", "alm")
+
+
+def formation_solver_settings(**overrides: Any) -> SolverSettings:
+    """The built-in problem's solver settings: Optimization Engine's defaults, changed where the distance band
+    binds (docs/BENCHMARKS.md, "Binding band"): the band is soft with an exact penalty (`exact_penalty`), the
+    inner and constraint tolerances are tight enough for a band violation <= 1e-5 m and a cost within 1e-3 of
+    IPOPT's, and the per-constraint penalties start at 1000 and grow tenfold, for at most 30 outer iterations."""
+    base = dict(tolerance=1e-5, initial_tolerance=1e-5, delta_tolerance=5e-6, initial_penalty=1000.0,
+                penalty_update_factor=10.0, max_outer_iterations=30, exact_penalty=True)
+    base.update(overrides)
+    return SolverSettings(**base)
 
 
 def _diag(name: str, value: Any, n: int) -> tuple[float, ...]:
@@ -77,6 +92,10 @@ class FormationConfig:
 
     q, qf, r are the scalar weights of Q = q I6, Qf = qf I6, R = r I4; `Q`, `Qf`, `R` given as full
     diagonals (6, 6, 4 numbers) take precedence. Inputs are bounded by |v| <= v_max, |omega| <= w_max.
+
+    distance_constraint: "alm" (default) keeps d_i^2 in [(l - delta)^2, (l + delta)^2] as augmented-Lagrangian
+    constraints, soft with an exact penalty of weight band_penalty_weight (per m^2 of d^2 outside the band) where
+    the band is out of reach; "penalty" is the thesis's form, max(0, ...) = 0 by the quadratic penalty method.
     """
 
     N: int = 10
@@ -92,7 +111,9 @@ class FormationConfig:
     Q: tuple[float, ...] | None = None
     Qf: tuple[float, ...] | None = None
     R: tuple[float, ...] | None = None
-    solver: SolverSettings = field(default_factory=SolverSettings)
+    distance_constraint: str = "alm"
+    band_penalty_weight: float = 1e5
+    solver: SolverSettings = field(default_factory=formation_solver_settings)
 
     def __post_init__(self) -> None:
         if isinstance(self.N, bool) or not isinstance(self.N, int) or not 1 <= self.N <= 1000:
@@ -107,6 +128,12 @@ class FormationConfig:
             raise ConfigError(
                 f"FormationConfig.discretisation: got {self.discretisation!r}, expected one of {list(DISCRETISATIONS)}"
             )
+        if self.distance_constraint not in DISTANCE_CONSTRAINTS:
+            raise ConfigError(
+                f"FormationConfig.distance_constraint: got {self.distance_constraint!r}, "
+                f"expected one of {list(DISTANCE_CONSTRAINTS)}"
+            )
+        object.__setattr__(self, "band_penalty_weight", _positive("band_penalty_weight", self.band_penalty_weight))
         for name, n in (("Q", NX), ("Qf", NX), ("R", NU)):
             v = getattr(self, name)
             if v is not None:
@@ -146,7 +173,12 @@ class FormationConfig:
         data = dict(data)
         check_unknown_keys(cls, data, "formation config")
         if "solver" in data and not isinstance(data["solver"], SolverSettings):
-            data["solver"] = SolverSettings.from_dict(data["solver"])
+            table = data["solver"]
+            if not isinstance(table, dict):
+                raise ConfigError(f"solver: got {table!r}, expected a table of settings")
+            check_unknown_keys(SolverSettings, table, "solver")
+            # keys not given keep the built-in problem's defaults, not the generic ones
+            data["solver"] = formation_solver_settings(**table)
         for name in ("Q", "Qf", "R"):
             if isinstance(data.get(name), list):
                 data[name] = tuple(data[name])
@@ -240,17 +272,33 @@ def formation_ocp(config: FormationConfig | None = None, **overrides: Any) -> Op
     discretisation = "exact_unicycle" if cfg.discretisation == "exact" else cfg.discretisation
     ocp = OptimalControlProblem(NX, NU, n, cfg.Ts, unicycle_rhs, discretisation, parameter_length(n) - NX)
     box = input_bounds(cfg)
-    return (
-        ocp.with_stage_cost(stage_cost)
-        .with_terminal_cost(terminal_cost)
-        .with_input_bounds(box.xmin, box.xmax)
-        .with_penalty_constraint(lambda x, u, params, i: distance_penalty(x, cfg.l, cfg.delta), range(1, n + 1))
-    )
+    ocp = ocp.with_stage_cost(stage_cost).with_terminal_cost(terminal_cost).with_input_bounds(box.xmin, box.xmax)
+    if cfg.distance_constraint == "alm":
+        band = Rectangle(((cfg.l - cfg.delta) ** 2,), ((cfg.l + cfg.delta) ** 2,))
+        return ocp.with_alm_constraint(lambda x, u, params, i: distance_squared(x), band, range(1, n + 1))
+    return ocp.with_penalty_constraint(lambda x, u, params, i: distance_penalty(x, cfg.l, cfg.delta), range(1, n + 1))
 
 
 def formation_problem(config: FormationConfig | None = None, **overrides: Any) -> Problem:
-    """The two-ATR problem lowered to a single-shooting Problem (4N inputs, 112 parameters for N = 10)."""
-    return formation_ocp(config, **overrides).to_problem()
+    """The two-ATR problem lowered to a single-shooting Problem (4N inputs, 112 parameters for N = 10).
+
+    With `distance_constraint = "alm"` the band is F1 = (d_1^2 .. d_N^2) in one box
+    [(l - delta)^2, (l + delta)^2]^N, and the multipliers are kept in BallInf(band_penalty_weight): with the
+    solver's `exact_penalty` that bound is the weight of an exact (L1) penalty, so a band the robots cannot
+    reach at the first stages is violated by the least (weighted) amount instead of driving the penalty up.
+    """
+    cfg = (config or FormationConfig()).with_overrides(**overrides) if overrides else (config or FormationConfig())
+    prob = formation_ocp(cfg).to_problem()
+    if cfg.distance_constraint == "alm":
+        n = cfg.N
+        band = Rectangle(((cfg.l - cfg.delta) ** 2,) * n, ((cfg.l + cfg.delta) ** 2,) * n)
+        prob = prob.with_aug_lagrangian_constraints(prob.f1, band, BallInf(cfg.band_penalty_weight))
+    return prob
+
+
+def distance_squared(x: Any) -> Any:
+    """d^2 = (X1 - X2)^2 + (Y1 - Y2)^2."""
+    return (x[0] - x[3]) ** 2 + (x[1] - x[4]) ** 2
 
 
 def formation_notes(config: FormationConfig) -> str:
@@ -258,11 +306,18 @@ def formation_notes(config: FormationConfig) -> str:
     n = config.N
     return (
         f"Two ATRs, state `[X1 Y1 phi1 X2 Y2 phi2]`, input `[v1 w1 v2 w2]`, horizon N = {n}, Ts = {config.Ts} s, "
-        f"{config.discretisation} discretisation, distance l = {config.l} m ± {config.delta} m (penalty, stages 1..N).\n\n"
+        f"{config.discretisation} discretisation, distance l = {config.l} m ± {config.delta} m "
+        f"({_band_words(config)}, stages 1..N).\n\n"
         f"- `u = [u_0 .. u_{n - 1}]`, 4 numbers per stage; |v| <= {config.v_max} m/s, |omega| <= {config.w_max} rad/s.\n"
         f"- `p = [x0 (6) | xref_0 .. xref_{n} (6 each) | uref_0 .. uref_{n - 1} (4 each)]`, "
         f"{parameter_length(n)} numbers."
     )
+
+
+def _band_words(config: FormationConfig) -> str:
+    if config.distance_constraint == "alm":
+        return f"augmented Lagrangian on d^2, exact penalty {config.band_penalty_weight:g} where out of reach"
+    return "penalty"
 
 
 def input_bounds(config: FormationConfig) -> Rectangle:

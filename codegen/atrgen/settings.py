@@ -64,6 +64,8 @@ class SolverSettings:
     max_inner_iterations: int = 500
     max_duration: float = 5.0
     lbfgs_memory: int = 10
+    # Y is the weight of an exact penalty on F1 ∈ C (a soft constraint); see the runtime's Settings.
+    exact_penalty: bool = False
 
     def __post_init__(self) -> None:
         inf = math.inf
@@ -86,6 +88,8 @@ class SolverSettings:
         # Rust holds it as a Duration (whole nanoseconds); a shorter one rounds to zero, which it rejects.
         _float_in("max_duration", self.max_duration, 1e-9, 1e9, lo_open=False, hi_open=False)
         _int_in("lbfgs_memory", self.lbfgs_memory, 1, 1000)
+        if not isinstance(self.exact_penalty, bool):
+            raise ConfigError(f"SolverSettings.exact_penalty: got {self.exact_penalty!r}, expected true or false")
         for f in fields(self):
             v = getattr(self, f.name)
             if f.type == "float" and isinstance(v, int):
@@ -110,6 +114,8 @@ class SolverSettings:
             v = getattr(self, f.name)
             if f.name == "max_duration":
                 out.append((f.name, f"std::time::Duration::from_secs_f64({rust_f64(v)})"))
+            elif f.type == "bool":
+                out.append((f.name, "true" if v else "false"))
             elif f.type == "int":
                 out.append((f.name, f"{v}_usize"))
             else:

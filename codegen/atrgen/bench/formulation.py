@@ -62,11 +62,11 @@ def from_formation(config: "FormationConfig | None" = None) -> BenchProblem:  # 
     The cost, F2 and the input box are taken from the lowered `Problem`; the predicted distances for
     the hard-constrained NLP peers are rolled out with the same step function on the same symbols.
     """
-    from atrgen.formation import FormationConfig, formation_ocp
+    from atrgen.formation import FormationConfig, formation_ocp, formation_problem
 
     cfg = config or FormationConfig()
     ocp = formation_ocp(cfg)
-    prob = ocp.to_problem()
+    prob = formation_problem(cfg)
     step = ocp.step_function()
     x = prob.p[0:6]
     dist_sq = []
@@ -83,5 +83,11 @@ def from_formation(config: "FormationConfig | None" = None) -> BenchProblem:  # 
 
 
 def bench_problem() -> BenchProblem:
-    """The benchmark's problem: atrgen's own `formation_problem()` (every solver solves exactly it)."""
-    return from_formation()
+    """The benchmark's problem: atrgen's own `formation_problem()` in the thesis's penalty form.
+
+    Its cost, rollout, input box and band are those of the default (ALM) problem too; the penalty form's F2 is
+    what the peers that take penalty constraints (Optimization Engine) are given.
+    """
+    from atrgen.formation import FormationConfig
+
+    return from_formation(FormationConfig(distance_constraint="penalty"))

@@ -51,6 +51,7 @@ pub fn default_settings() -> Settings {
         max_inner_iterations: 500_usize,
         max_duration: std::time::Duration::from_secs_f64(5.0_f64),
         lbfgs_memory: 10_usize,
+        exact_penalty: false,
     }
 }
 
