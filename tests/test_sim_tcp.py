@@ -84,3 +84,19 @@ def test_cli_sim_over_a_running_server(server, tmp_path):
     assert doc["max_distance_error_m"] == max(r["max_distance_error_m"] for r in doc["per_run"])
     assert doc["not_converged"] == 0 and doc["max_distance_error_m"] < 0.005
     assert (out / "paths.png").is_file() and (out / "solve_time_hist.png").is_file()
+
+
+@pytest.mark.parametrize("seed", [0, 3, 11])
+def test_thesis_start_without_localisation_holds_the_band_and_converges(tcp, seed):
+    """The thesis's start (issue 14): no camera frames before the robots move, so the first estimates carry the
+    camera's full noise and the band looks out of reach. Every solve converges, the object is held, and the
+    first-step reaction (measured 1.3 cm, 0.1 rad at worst over 20 runs) settles below 3 mm within 2 s.
+    Bounds have ~50% margin over the worst of 20 measured runs."""
+    result = simulate(thesis_case(2), tcp, seed=seed, noise=True, localisation_steps=0, max_steps=600)
+    m = result.metrics()
+    assert m["not_converged"] == 0, m["exit_status"]
+    assert m["max_distance_error_m"] < 0.0025, m
+    traj = result.errors["traj"].reshape(result.errors["traj"].shape[0], -1).max(axis=1)
+    angle = result.errors["angle"].reshape(result.errors["angle"].shape[0], -1).max(axis=1)
+    assert traj.max() < 0.02 and traj[200:].max() < 0.003, (traj.max(), traj[200:].max())
+    assert angle.max() < 0.15 and angle[200:].max() < 0.01, (angle.max(), angle[200:].max())

@@ -157,12 +157,18 @@ class IpoptReference:
         dist = np.asarray(d, dtype=float).reshape(-1)
         return float(cost), dist, band_violation(dist, self.config.l, self.config.delta)
 
-    def solve(self, p: np.ndarray) -> ReferenceSolution:
-        """The hard-band solution when IPOPT finds one, else the least-violation solution."""
+    def solve(self, p: np.ndarray, u0: np.ndarray | None = None) -> ReferenceSolution:
+        """The hard-band solution when IPOPT finds one, else the least-violation solution.
+
+        IPOPT starts from `u0` (default: the first reference input at every stage, a cold start). The problem
+        is not convex: started from another solver's answer it finds the local solution of that basin.
+        """
         cfg = self.config
         lo, hi = self._box(False)
         glo, ghi = self.problem.g_bounds
-        u0 = np.tile(p[6 + 6 * (cfg.N + 1) :][:4], cfg.N)
+        if u0 is None:
+            u0 = np.tile(p[6 + 6 * (cfg.N + 1) :][:4], cfg.N)
+        u0 = np.asarray(u0, dtype=float)[: 4 * cfg.N]
         r = self._hard(x0=np.clip(u0, lo, hi), p=p, lbx=lo, ubx=hi, lbg=glo, ubg=ghi)
         u = np.asarray(r["x"], dtype=float).reshape(-1)
         cost, dist, viol = self.evaluate(u, p)
