@@ -113,3 +113,12 @@ def test_an_unreachable_start_converges_back_into_the_band(references, atr_forma
     assert v.ok, (r.exit_status, viol, rs.violation)
     assert viol[-1] <= FEASIBLE_VIOLATION_TOLERANCE and np.all(np.diff(viol) <= 1e-9)
     assert r.penalty < 1e12
+
+
+def test_binding_workload_is_instances_then_the_thesis_start() -> None:
+    from atrgen.bench.binding import BINDING_INSTANCES, THESIS_START_STEPS, binding_workload
+
+    params, meta = binding_workload()
+    assert params.shape == (BINDING_INSTANCES + THESIS_START_STEPS, 112) and meta["steps"] == params.shape[0]
+    again, _ = binding_workload()
+    np.testing.assert_array_equal(params, again)  # recorded deterministically for a seed

@@ -276,7 +276,7 @@ def test_cli_bench_help_lists_its_options() -> None:
 
     out = CliRunner().invoke(atrgen, ["bench", "--help"])
     assert out.exit_code == 0
-    for opt in ("--out", "--quick", "--no-open"):
+    for opt in ("--out", "--quick", "--no-open", "--workload"):
         assert opt in out.output
 
 

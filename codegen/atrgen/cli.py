@@ -172,7 +172,10 @@ atrgen.add_command(sim_command)
               show_default=True, help="Directory for bench.json, bench.md, bench_times.png and the workload.")
 @click.option("--quick", is_flag=True, help="Every 10th problem of the workload, no cold-cache build timing.")
 @click.option("--no-open", is_flag=True, help="Leave Optimization Engine out (it needs opengen and a cargo build).")
-def bench_command(out_dir: Path, quick: bool, no_open: bool) -> None:
+@click.option("--workload", type=click.Choice(["case2", "binding"]), default="case2", show_default=True,
+              help="case2: the recorded case-2 closed loop; binding: starts a few mm off the formation and the "
+                   "thesis-start closed loop, where the distance band is active.")
+def bench_command(out_dir: Path, quick: bool, no_open: bool, workload: str) -> None:
     """Benchmark the generated two-robot solver against IPOPT, sqpmethod, alpaqa and Optimization Engine.
 
     Every solver replays the same recorded workload (the case-2 closed loop with noise), warm- and
@@ -186,7 +189,12 @@ def bench_command(out_dir: Path, quick: bool, no_open: bool) -> None:
     """
     from atrgen.bench.harness import run_bench
 
-    run_bench(out_dir, quick=quick, include_open=not no_open, log=click.echo)
+    params = meta = None
+    if workload == "binding":
+        from atrgen.bench.binding import binding_workload
+
+        params, meta = binding_workload()
+    run_bench(out_dir, quick=quick, include_open=not no_open, params=params, workload_meta=meta, log=click.echo)
 
 
 @atrgen.command("serve")

@@ -226,3 +226,37 @@ def judge(reference: ReferenceSolution, exit_status: str, cost: float, violation
         ok = (converged and excess <= INFEASIBLE_EXCESS_TOLERANCE
               and float(violation[-1]) <= FEASIBLE_VIOLATION_TOLERANCE)
     return Verdict(reference.feasible, converged, float(violation.max()), excess, float(violation[-1]), gap, ok)
+
+
+#: The binding workload: this many generated instances, then the first THESIS_START_STEPS steps of the case-2
+#: closed loop started as in the thesis (no localisation frames, so the first estimates carry the camera noise).
+BINDING_INSTANCES = 300
+THESIS_START_STEPS = 300
+
+
+def binding_workload(seed: int = 0) -> tuple[np.ndarray, dict[str, Any]]:
+    """(n, 112) parameter matrix where the band is active, and its description."""
+    from atrgen.bench.workload import RecordingController
+    from atrgen.formation import FormationConfig
+    from atrgen.sim.controllers import IpoptController
+    from atrgen.sim.runner import simulate
+    from atrgen.sim.trajectories import thesis_case
+
+    cfg = FormationConfig()
+    insts = generate_instances(cfg, BINDING_INSTANCES, seed=seed)
+    rec = RecordingController(IpoptController(cfg))
+    simulate(thesis_case(2, ts=cfg.Ts, distance=cfg.l), rec, cfg, seed=seed, noise=True, localisation_steps=0,
+             max_steps=THESIS_START_STEPS)
+    params = np.vstack([np.array([i.p for i in insts]), np.array(rec.params)])
+    meta = {
+        "source": "atrgen.bench.binding.binding_workload: generated binding instances + the thesis-start closed "
+                  "loop (case 2, localisation_steps=0, IPOPT controller)",
+        "workload": "binding",
+        "seed": seed,
+        "instances": BINDING_INSTANCES,
+        "infeasible_instances_generated": sum(i.kind == "infeasible" for i in insts),
+        "thesis_start_steps": THESIS_START_STEPS,
+        "steps": int(params.shape[0]),
+        "n_parameters": int(params.shape[1]),
+    }
+    return params, meta

@@ -376,6 +376,7 @@ def run_bench(
     include_open: bool = True,
     measure_builds: bool = True,
     params: np.ndarray | None = None,
+    workload_meta: dict[str, Any] | None = None,
     log: Log = print,
 ) -> dict[str, Any]:
     """Run every solver over the workload; writes DIR/bench.json, DIR/bench.md and DIR/bench_times.png.
@@ -393,7 +394,7 @@ def run_bench(
         params_all, wl_meta = load_or_record(out_dir, log=log)
     else:
         params_all = np.asarray(params, dtype=float)
-        wl_meta = {"source": "given by the caller", "steps": int(params_all.shape[0])}
+        wl_meta = workload_meta or {"source": "given by the caller", "steps": int(params_all.shape[0])}
     params = subset(params_all, QUICK_EVERY) if quick else params_all
     if limit is not None:
         if limit < 1:
@@ -432,9 +433,10 @@ def run_bench(
         skipped["OpEn"] = "opengen not installed (pip install 'atrgen[bench]')"
     else:
         log("building the Optimization Engine solver (opengen; skipped when up to date) ...")
-        from atrgen.formation import FormationConfig
+        from atrgen.settings import SolverSettings
 
-        settings = FormationConfig().solver.to_dict()
+        # Optimization Engine's own defaults (REFERENCE §6) on the thesis's penalty form
+        settings = SolverSettings().to_dict()
         ob = opengen_peer.build(problem, settings, Path(open_dir), log=log)
         settings_tight = {
             **settings,
