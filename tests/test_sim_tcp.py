@@ -90,8 +90,8 @@ def test_cli_sim_over_a_running_server(server, tmp_path):
 def test_thesis_start_without_localisation_holds_the_band_and_converges(tcp, seed):
     """The thesis's start (issue 14): no camera frames before the robots move, so the first estimates carry the
     camera's full noise and the band looks out of reach. Every solve converges, the object is held, and the
-    first-step reaction (measured 1.3 cm, 0.1 rad at worst over 20 runs) settles below 3 mm within 2 s.
-    Bounds have ~50% margin over the worst of 20 measured runs."""
+    first-steps reaction settles below 3 mm within 2 s. Seeds 0, 3, 11 measured 1.34 / 0.64 / 1.0 cm, 0.095 /
+    0.001 / 0.008 rad, 1.45 / 0.54 / 1.66 mm; the worst of 20 seeds (seed 9) was 2.04 cm, 0.2 rad, 3.99 mm."""
     result = simulate(thesis_case(2), tcp, seed=seed, noise=True, localisation_steps=0, max_steps=600)
     m = result.metrics()
     assert m["not_converged"] == 0, m["exit_status"]
