@@ -120,5 +120,7 @@ def test_binding_workload_is_instances_then_the_thesis_start() -> None:
 
     params, meta = binding_workload()
     assert params.shape == (BINDING_INSTANCES + THESIS_START_STEPS, 112) and meta["steps"] == params.shape[0]
-    again, _ = binding_workload()
-    np.testing.assert_array_equal(params, again)  # recorded deterministically for a seed
+    # the instances are the generator's for the seed; the closed loop starts on the thesis's start
+    first = generate_instances(FormationConfig(), 3, seed=0)
+    np.testing.assert_array_equal(params[:1], np.array([first[0].p]))
+    np.testing.assert_allclose(params[BINDING_INSTANCES, 6:12], params[BINDING_INSTANCES, :6], atol=1e-12)
