@@ -188,8 +188,9 @@ def test_formation_solver_matches_ipopt(atr_formation_crate: Path, label: str, p
 
 @pytest.fixture(scope="session")
 def strong_formation_crate(tmp_path_factory: pytest.TempPathFactory, require_cargo: str) -> Path:
-    """The two-ATR solver with a steeper penalty schedule, for cases where the distance band binds."""
-    cfg = FormationConfig(solver=SolverSettings(initial_penalty=100.0, penalty_update_factor=5.0,
+    """The thesis's penalty form of the two-ATR solver with a steeper penalty schedule, for cases where the
+    distance band binds (the default ALM form is checked against IPOPT in test_band.py)."""
+    cfg = FormationConfig(distance_constraint="penalty", solver=SolverSettings(initial_penalty=100.0, penalty_update_factor=5.0,
                                                 max_outer_iterations=20, max_inner_iterations=2000))
     out = tmp_path_factory.mktemp("strong") / "crate"
     build_crate(formation_problem(cfg), BuildSettings(name="itest_atr_strong", out_dir=out), cfg.solver)
@@ -213,7 +214,7 @@ def test_formation_with_binding_distance_matches_ipopt(strong_formation_crate: P
                                                        p: np.ndarray) -> None:
     """The distance band is active: the penalty solution may violate it by ‖F2‖ ≤ delta_tolerance = 1e-4
     (in d², i.e. ~1e-4 m in d), so the cost may sit up to 0.2 % below IPOPT's and inputs differ by < 1e-2."""
-    prob = formation_problem()
+    prob = formation_problem(distance_constraint="penalty")
     gs = _distances_sq(prob.u, prob.p)
     u_ref, cost_ref, _ = ipopt(prob, p, ca.vertcat(*gs), 0.495**2, 0.505**2)
     with running(strong_formation_crate / "bin" / "itest_atr_strong-server") as port:

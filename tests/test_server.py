@@ -576,7 +576,7 @@ def test_optimization_engine_python_client_works_unchanged(
     assert response.is_ok()
     status = response.get()
     assert (status.num_inner_iterations, status.exit_status, _bits(status.solution)) == cold
-    assert status.lagrange_multipliers == [] and status.cost >= 0.0
+    assert len(status.lagrange_multipliers) == dims["n_f1"] and status.cost >= 0.0
     bad = manager.call([0.0] * 3)
     assert not bad.is_ok()
     assert (bad.get().code, bad.get().message) == (3003, f"wrong length of parameter: provided 3, expected {dims['n_p']}")
