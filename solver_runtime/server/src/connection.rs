@@ -188,8 +188,7 @@ fn poll_read(
     };
     if stream.set_nonblocking(false).is_err() {
         // A socket left non-blocking would turn the read timeouts into busy loops: give up on it.
-        return Some(Err(io::Error::new(
-            io::ErrorKind::Other,
+        return Some(Err(io::Error::other(
             "could not switch the socket back to blocking",
         )));
     }
