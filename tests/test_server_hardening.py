@@ -128,10 +128,11 @@ def _peak_rss_kib(pid: int) -> int:
     raise AssertionError("no VmHWM in /proc/PID/status")
 
 
-@pytest.mark.parametrize("kind, bound_mib", [("malformed", 64), ("valid", 32)])
+@pytest.mark.parametrize("kind, bound_mib", [("malformed", 64), ("wrong-type", 64), ("valid", 32)])
 def test_peak_memory_under_a_flood_of_64_clients(atr_formation_crate: Path, p: list[float], kind: str,
                                                  bound_mib: int) -> None:
-    """64 clients at once: ~1 MiB of malformed JSON each, or a stream of valid Runs each; VmHWM bounded."""
+    """64 clients at once: ~1 MiB of malformed JSON each (a syntax fault somewhere, or a wrong type at the end),
+    or a stream of valid Runs each; the server's VmHWM bounded."""
     rng = np.random.default_rng(5)
     if kind == "malformed":
         numbers = ",".join(["0.5"] * 250_000)
@@ -141,10 +142,14 @@ def test_peak_memory_under_a_flood_of_64_clients(atr_formation_crate: Path, p: l
             at = int(rng.integers(100, len(text) - 100))
             text[at] = ord("x") if i % 2 else ord("{")  # a syntax fault somewhere in the megabyte
             payloads.append(bytes(text))
+    elif kind == "wrong-type":  # well-formed JSON, the fault at the very end: all of it must be read
+        numbers = ",".join(["0.5"] * 250_000)
+        payloads = [f'{{"Run":{{"parameter":[{numbers},"x"]}}}}'.encode() for _ in range(64)]
     else:
         line = json.dumps({"Run": {"parameter": p}}).encode() + b"\n"
         payloads = [line * 20 for _ in range(64)]
-    with SolverServer(atr_formation_crate, log_level="error") as srv:
+    args = ["--max-connections-per-peer", "64"]  # all 64 clients are 127.0.0.1
+    with SolverServer(atr_formation_crate, log_level="error", extra_args=args) as srv:
         assert srv.process is not None
         errors: list[BaseException] = []
 

@@ -11,7 +11,7 @@ use atrgen_runtime::SolverStatus;
 use serde::de::DeserializeSeed;
 use serde::Deserialize;
 
-use crate::validate::{Faults, RequestSeed};
+use crate::validate::{Asks, Faults, RequestSeed};
 
 /// Error code: invalid request (malformed JSON, invalid UTF-8, unknown request, wrong types, too large).
 pub const ERROR_INVALID_REQUEST: u16 = 1000;
@@ -184,16 +184,32 @@ pub fn parse_request(bytes: &[u8]) -> Result<Request, RequestError> {
             e.valid_up_to()
         ))
     })?;
-    match parse_typed_run(text) {
-        Some(run) => Ok(Request::Run(run)),
-        None => parse_validating(text).map_err(|refusal| match refusal {
-            Refusal::Json(e) => json_error(text, &e),
-            Refusal::Fault(message) => invalid(message),
-        }),
+    let refused = |refusal| match refusal {
+        Refusal::Json(e) => json_error(text, &e),
+        Refusal::Fault(message) => invalid(message),
+    };
+    // A large document is checked first, storing nothing, so a large faulty one costs only its
+    // text (the fast path would first store every number before its fault).
+    if text.len() > LARGE_DOCUMENT_BYTES {
+        parse_validating(text).map_err(refused)?;
+    }
+    if let Some(run) = parse_typed_run(text) {
+        return Ok(Request::Run(run));
+    }
+    match parse_validating(text).map_err(refused)? {
+        Asks::Ping => Ok(Request::Ping),
+        Asks::Kill => Ok(Request::Kill),
+        // The fast path takes every valid Run (a unit test holds the two to that).
+        Asks::Run => Err(invalid(
+            "malformed Run request: expected a 'parameter' array of numbers".to_string(),
+        )),
     }
 }
 
-/// Why the slow path refused a document.
+/// Documents longer than this are checked before the typed parse.
+const LARGE_DOCUMENT_BYTES: usize = 64 * 1024;
+
+/// Why the check refused a document.
 pub(crate) enum Refusal {
     /// Not JSON (or nested too deep, or not finished): serde_json's error.
     Json(serde_json::Error),
@@ -201,9 +217,9 @@ pub(crate) enum Refusal {
     Fault(String),
 }
 
-/// The slow path: one streaming pass over `text` that builds the request or names its first fault,
-/// without a JSON tree (see `validate`).
-pub(crate) fn parse_validating(text: &str) -> Result<Request, Refusal> {
+/// The check: one streaming pass over `text` that says what it asks for or names its first fault,
+/// without a JSON tree and without storing numbers (see `validate`).
+pub(crate) fn parse_validating(text: &str) -> Result<Asks, Refusal> {
     let faults = Faults::default();
     let mut de = serde_json::Deserializer::from_str(text);
     let request = RequestSeed(&faults)
@@ -449,7 +465,8 @@ mod tests {
         ] {
             let fast = parse_typed_run(text).map(Request::Run);
             assert!(fast.is_some(), "fast path refused {text}");
-            assert_eq!(fast, parse_validating(text).ok(), "{text}");
+            assert_eq!(parse_validating(text).ok(), Some(Asks::Run), "{text}");
+            assert_eq!(parse_request(text.as_bytes()).ok(), fast, "{text}");
         }
         // Anything the tree path treats differently (or rejects) is refused by the fast path.
         for text in [

@@ -1,6 +1,7 @@
-//! The slow path of a request: one streaming pass with serde's visitors that builds the request and
-//! names its first fault (wrong type, unknown or duplicate key, missing field) without building a
-//! JSON tree, so a large malformed request costs its text and no more.
+//! The check of a request: one streaming pass with serde's visitors that names its first fault (wrong
+//! type, unknown or duplicate key, missing field) without building a JSON tree or storing a number,
+//! so a large malformed request costs its text and no more. A valid `Run` is then read by the typed
+//! fast path (`protocol::parse_typed_run`), which stores its vectors.
 //!
 //! A fault is recorded and the rest of the document is still read (as `Skip`), so a syntax
 //! error or a nesting beyond 128 anywhere in the text is reported before it, as a parser that first
@@ -11,7 +12,18 @@ use std::fmt;
 
 use serde::de::{self, Deserialize, DeserializeSeed, Deserializer, MapAccess, SeqAccess, Visitor};
 
-use crate::protocol::{shown, Request, RunRequest, MAX_NAMES_SHOWN};
+use crate::protocol::{shown, MAX_NAMES_SHOWN};
+
+/// What a valid document asks for (a `Run`'s data is read by the fast path).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub(crate) enum Asks {
+    /// `{"Ping":..}`
+    Ping,
+    /// `{"Kill":..}`
+    Kill,
+    /// `{"Run":{..}}`, valid
+    Run,
+}
 
 /// The first fault found in a well-formed document, if any.
 #[derive(Default)]
@@ -23,10 +35,6 @@ impl Faults {
         if first.is_none() {
             *first = Some(message);
         }
-    }
-
-    fn any(&self) -> bool {
-        self.0.borrow().is_some()
     }
 
     pub(crate) fn take(&self) -> Option<String> {
@@ -140,21 +148,21 @@ impl Number<'_> {
     }
 }
 
-/// An array of numbers (or null: not given).
+/// An array of numbers (or null: not given): `Some(())` when given; the numbers are checked, not stored.
 struct Vector<'a> {
     faults: &'a Faults,
     name: &'a str,
 }
 
 impl<'de> DeserializeSeed<'de> for Vector<'_> {
-    type Value = Option<Vec<f64>>;
+    type Value = Option<()>;
     fn deserialize<D: Deserializer<'de>>(self, de: D) -> Result<Self::Value, D::Error> {
         de.deserialize_any(self)
     }
 }
 
 impl<'de> Visitor<'de> for Vector<'_> {
-    type Value = Option<Vec<f64>>;
+    type Value = Option<()>;
     fn expecting(&self, f: &mut fmt::Formatter) -> fmt::Result {
         f.write_str("an array of numbers")
     }
@@ -162,22 +170,18 @@ impl<'de> Visitor<'de> for Vector<'_> {
         Ok(None)
     }
     fn visit_seq<A: SeqAccess<'de>>(self, mut seq: A) -> Result<Self::Value, A::Error> {
-        let mut out = Vec::with_capacity(seq.size_hint().unwrap_or(0).min(1 << 16));
         let mut index = 0;
-        while let Some(x) = seq.next_element_seed(Number {
-            faults: self.faults,
-            name: self.name,
-            index,
-        })? {
-            if let Some(x) = x {
-                // Memory stays the text's once a fault is known: the request will not be solved.
-                if !self.faults.any() {
-                    out.push(x);
-                }
-            }
+        while seq
+            .next_element_seed(Number {
+                faults: self.faults,
+                name: self.name,
+                index,
+            })?
+            .is_some()
+        {
             index += 1;
         }
-        Ok(Some(out))
+        Ok(Some(()))
     }
     fn visit_bool<E>(self, _: bool) -> Result<Self::Value, E> {
         self.wrong("a boolean")
@@ -201,7 +205,7 @@ impl<'de> Visitor<'de> for Vector<'_> {
 }
 
 impl Vector<'_> {
-    fn wrong<E>(&self, found: &str) -> Result<Option<Vec<f64>>, E> {
+    fn wrong<E>(&self, found: &str) -> Result<Option<()>, E> {
         self.faults.record(format!(
             "wrong type of '{}': expected an array of numbers, found {found}",
             self.name
@@ -214,8 +218,8 @@ impl Vector<'_> {
 struct RunBody<'a>(&'a Faults);
 
 impl<'de> DeserializeSeed<'de> for RunBody<'_> {
-    type Value = RunRequest;
-    fn deserialize<D: Deserializer<'de>>(self, de: D) -> Result<RunRequest, D::Error> {
+    type Value = ();
+    fn deserialize<D: Deserializer<'de>>(self, de: D) -> Result<(), D::Error> {
         de.deserialize_any(self)
     }
 }
@@ -228,13 +232,12 @@ const RUN_FIELDS: [&str; 4] = [
 ];
 
 impl<'de> Visitor<'de> for RunBody<'_> {
-    type Value = RunRequest;
+    type Value = ();
     fn expecting(&self, f: &mut fmt::Formatter) -> fmt::Result {
         f.write_str("an object")
     }
-    fn visit_map<A: MapAccess<'de>>(self, mut map: A) -> Result<RunRequest, A::Error> {
+    fn visit_map<A: MapAccess<'de>>(self, mut map: A) -> Result<(), A::Error> {
         let faults = self.0;
-        let mut run = RunRequest::default();
         let mut seen = [false; 4];
         let mut have_parameter = false;
         while let Some(key) = map.next_key::<std::borrow::Cow<'de, str>>()? {
@@ -254,58 +257,49 @@ impl<'de> Visitor<'de> for RunBody<'_> {
             let name = RUN_FIELDS[i];
             match i {
                 3 => {
-                    // A wrong type is named here; Penalty checks the value of a number.
-                    let c = map.next_value_seed(PenaltyOrType(faults))?;
-                    run.initial_penalty = c;
+                    map.next_value_seed(PenaltyOrType(faults))?;
                 }
                 _ => {
-                    let v = map.next_value_seed(Vector { faults, name })?;
-                    match i {
-                        0 => {
-                            have_parameter |= v.is_some();
-                            run.parameter = v.unwrap_or_default();
-                        }
-                        1 => run.initial_guess = v,
-                        _ => run.initial_lagrange_multipliers = v,
-                    }
+                    let given = map.next_value_seed(Vector { faults, name })?;
+                    have_parameter |= i == 0 && given.is_some();
                 }
             }
         }
         if !have_parameter {
             faults.record("missing field 'parameter' in Run".to_string());
         }
-        Ok(run)
+        Ok(())
     }
-    fn visit_seq<A: SeqAccess<'de>>(self, seq: A) -> Result<RunRequest, A::Error> {
+    fn visit_seq<A: SeqAccess<'de>>(self, seq: A) -> Result<(), A::Error> {
         let Found(what) = Kind.visit_seq(seq)?;
         self.wrong(what)
     }
-    fn visit_bool<E>(self, _: bool) -> Result<RunRequest, E> {
+    fn visit_bool<E>(self, _: bool) -> Result<(), E> {
         self.wrong("a boolean")
     }
-    fn visit_i64<E>(self, _: i64) -> Result<RunRequest, E> {
+    fn visit_i64<E>(self, _: i64) -> Result<(), E> {
         self.wrong("a number")
     }
-    fn visit_u64<E>(self, _: u64) -> Result<RunRequest, E> {
+    fn visit_u64<E>(self, _: u64) -> Result<(), E> {
         self.wrong("a number")
     }
-    fn visit_f64<E>(self, _: f64) -> Result<RunRequest, E> {
+    fn visit_f64<E>(self, _: f64) -> Result<(), E> {
         self.wrong("a number")
     }
-    fn visit_str<E>(self, _: &str) -> Result<RunRequest, E> {
+    fn visit_str<E>(self, _: &str) -> Result<(), E> {
         self.wrong("a string")
     }
-    fn visit_unit<E>(self) -> Result<RunRequest, E> {
+    fn visit_unit<E>(self) -> Result<(), E> {
         self.wrong("null")
     }
 }
 
 impl RunBody<'_> {
-    fn wrong<E>(&self, found: &str) -> Result<RunRequest, E> {
+    fn wrong<E>(&self, found: &str) -> Result<(), E> {
         self.0.record(format!(
             "wrong type of 'Run': expected an object with a 'parameter' array, found {found}"
         ));
-        Ok(RunRequest::default())
+        Ok(())
     }
 }
 
@@ -374,18 +368,18 @@ impl PenaltyOrType<'_> {
 pub(crate) struct RequestSeed<'a>(pub(crate) &'a Faults);
 
 impl<'de> DeserializeSeed<'de> for RequestSeed<'_> {
-    type Value = Option<Request>;
-    fn deserialize<D: Deserializer<'de>>(self, de: D) -> Result<Option<Request>, D::Error> {
+    type Value = Option<Asks>;
+    fn deserialize<D: Deserializer<'de>>(self, de: D) -> Result<Option<Asks>, D::Error> {
         de.deserialize_any(self)
     }
 }
 
 impl<'de> Visitor<'de> for RequestSeed<'_> {
-    type Value = Option<Request>;
+    type Value = Option<Asks>;
     fn expecting(&self, f: &mut fmt::Formatter) -> fmt::Result {
         f.write_str("an object with one key (Run, Ping or Kill)")
     }
-    fn visit_map<A: MapAccess<'de>>(self, mut map: A) -> Result<Option<Request>, A::Error> {
+    fn visit_map<A: MapAccess<'de>>(self, mut map: A) -> Result<Option<Asks>, A::Error> {
         let faults = self.0;
         let mut keys: Vec<String> = Vec::new();
         let mut first = String::new();
@@ -396,9 +390,11 @@ impl<'de> Visitor<'de> for RequestSeed<'_> {
             if count == 1 {
                 first = key.to_string();
                 request = match key.as_ref() {
-                    "Ping" => map.next_value::<Skip>().map(|_| Some(Request::Ping))?,
-                    "Kill" => map.next_value::<Skip>().map(|_| Some(Request::Kill))?,
-                    "Run" => Some(Request::Run(map.next_value_seed(RunBody(faults))?)),
+                    "Ping" => map.next_value::<Skip>().map(|_| Some(Asks::Ping))?,
+                    "Kill" => map.next_value::<Skip>().map(|_| Some(Asks::Kill))?,
+                    "Run" => map
+                        .next_value_seed(RunBody(faults))
+                        .map(|()| Some(Asks::Run))?,
                     other => {
                         map.next_value::<Skip>()?;
                         keys.push(shown(other));
@@ -431,32 +427,32 @@ impl<'de> Visitor<'de> for RequestSeed<'_> {
         }
         Ok(request)
     }
-    fn visit_seq<A: SeqAccess<'de>>(self, seq: A) -> Result<Option<Request>, A::Error> {
+    fn visit_seq<A: SeqAccess<'de>>(self, seq: A) -> Result<Option<Asks>, A::Error> {
         let Found(what) = Kind.visit_seq(seq)?;
         Ok(self.wrong(what))
     }
-    fn visit_bool<E: de::Error>(self, _: bool) -> Result<Option<Request>, E> {
+    fn visit_bool<E: de::Error>(self, _: bool) -> Result<Option<Asks>, E> {
         Ok(self.wrong("a boolean"))
     }
-    fn visit_i64<E: de::Error>(self, _: i64) -> Result<Option<Request>, E> {
+    fn visit_i64<E: de::Error>(self, _: i64) -> Result<Option<Asks>, E> {
         Ok(self.wrong("a number"))
     }
-    fn visit_u64<E: de::Error>(self, _: u64) -> Result<Option<Request>, E> {
+    fn visit_u64<E: de::Error>(self, _: u64) -> Result<Option<Asks>, E> {
         Ok(self.wrong("a number"))
     }
-    fn visit_f64<E: de::Error>(self, _: f64) -> Result<Option<Request>, E> {
+    fn visit_f64<E: de::Error>(self, _: f64) -> Result<Option<Asks>, E> {
         Ok(self.wrong("a number"))
     }
-    fn visit_str<E: de::Error>(self, _: &str) -> Result<Option<Request>, E> {
+    fn visit_str<E: de::Error>(self, _: &str) -> Result<Option<Asks>, E> {
         Ok(self.wrong("a string"))
     }
-    fn visit_unit<E: de::Error>(self) -> Result<Option<Request>, E> {
+    fn visit_unit<E: de::Error>(self) -> Result<Option<Asks>, E> {
         Ok(self.wrong("null"))
     }
 }
 
 impl RequestSeed<'_> {
-    fn wrong(&self, found: &str) -> Option<Request> {
+    fn wrong(&self, found: &str) -> Option<Asks> {
         self.0.record(format!(
             "wrong type of request: expected an object with one key (Run, Ping or Kill), found {found}"
         ));
