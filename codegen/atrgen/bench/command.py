@@ -19,8 +19,18 @@ __all__ = ["bench_group"]
               help="Where the benchmarked crates are generated (CRATES/bench/, CRATES/bench_open/).")
 @click.option("--quick", is_flag=True, help="Every 10th problem of the workload, no cold-cache build timing.")
 @click.option("--no-open", is_flag=True, help="Leave Optimization Engine out (it needs opengen and a cargo build).")
+@click.option(
+    "--workload",
+    type=click.Choice(["case2", "binding"]),
+    default="case2",
+    show_default=True,
+    help="case2: the recorded case-2 closed loop; binding: starts a few mm off the formation and the "
+    "thesis-start closed loop, where the distance band is active.",
+)
 @click.pass_context
-def bench_group(ctx: click.Context, out_dir: Path, crates_dir: Path, quick: bool, no_open: bool) -> None:
+def bench_group(
+    ctx: click.Context, out_dir: Path, crates_dir: Path, quick: bool, no_open: bool, workload: str
+) -> None:
     """Benchmark the generated two-robot solver against IPOPT, sqpmethod, alpaqa and Optimization Engine.
 
     Every solver replays the same recorded workload (the case-2 closed loop with noise), warm- and
@@ -38,10 +48,22 @@ def bench_group(ctx: click.Context, out_dir: Path, crates_dir: Path, quick: bool
         return
     from atrgen.bench.harness import CRATE_NAME, run_bench
 
-    run_bench(out_dir, quick=quick, include_open=not no_open, log=lambda line: click.echo(line, err=True),
-              crate_dir=crates_dir / "bench" / CRATE_NAME, open_dir=crates_dir / "bench_open",
-              table_out=click.echo)
+    params = meta = None
+    if workload == "binding":
+        from atrgen.bench.binding import binding_workload
 
+        params, meta = binding_workload()
+    run_bench(
+        out_dir,
+        quick=quick,
+        include_open=not no_open,
+        params=params,
+        workload_meta=meta,
+        log=lambda line: click.echo(line, err=True),
+        crate_dir=crates_dir / "bench" / CRATE_NAME,
+        open_dir=crates_dir / "bench_open",
+        table_out=click.echo,
+    )
 
 @bench_group.command("latency")
 @click.argument("crate", required=False, type=click.Path(path_type=Path), default=Path("generated/atr_formation"))

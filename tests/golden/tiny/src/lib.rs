@@ -51,6 +51,7 @@ pub fn default_settings() -> Settings {
         max_inner_iterations: 500_usize,
         max_duration: std::time::Duration::from_secs_f64(5.0_f64),
         lbfgs_memory: 10_usize,
+        exact_penalty: false,
     }
 }
 
@@ -116,7 +117,11 @@ fn work_sizes(
     // SAFETY: the `_work` functions only write the four integers they are given pointers to.
     let rc = unsafe { work(&mut arg, &mut res, &mut iw, &mut w) };
     for (got, want) in [arg, res, iw, w].into_iter().zip(expected) {
-        let got = if rc == 0 { usize::try_from(got).unwrap_or(0) } else { 0 };
+        let got = if rc == 0 {
+            usize::try_from(got).unwrap_or(0)
+        } else {
+            0
+        };
         check_len(what, want, got)?;
     }
     Ok((expected[2], expected[3]))
