@@ -53,8 +53,9 @@ def test_instances_bind_and_both_kinds_occur(references) -> None:
 
 
 def test_band_violation_is_the_distance_outside_the_band() -> None:
-    np.testing.assert_allclose(band_violation(np.array([0.5, 0.506, 0.49, 0.495]), 0.5, 0.005),
-                               [0.0, 0.001, 0.005, 0.0], atol=1e-15)
+    np.testing.assert_allclose(
+        band_violation(np.array([0.5, 0.506, 0.49, 0.495]), 0.5, 0.005), [0.0, 0.001, 0.005, 0.0], atol=1e-15
+    )
     with pytest.raises(ConfigError, match="count: got 0"):
         generate_instances(count=0)
 

@@ -39,11 +39,8 @@ def tiny_workload(n: int, seed: int = 3) -> np.ndarray:
 # -- statistics ---------------------------------------------------------------------------------------
 
 
-
 def _unicycle_pair(x: ca.SX, u: ca.SX) -> ca.SX:
-    return ca.vertcat(
-        u[0] * ca.cos(x[2]), u[0] * ca.sin(x[2]), u[1], u[2] * ca.cos(x[5]), u[2] * ca.sin(x[5]), u[3]
-    )
+    return ca.vertcat(u[0] * ca.cos(x[2]), u[0] * ca.sin(x[2]), u[1], u[2] * ca.cos(x[5]), u[2] * ca.sin(x[5]), u[3])
 
 
 def _rk4(x: ca.SX, u: ca.SX, ts: float) -> ca.SX:
@@ -142,14 +139,23 @@ def test_table_shows_ratios_and_skipped_solvers() -> None:
     def summary(median: float, baseline: str) -> dict:
         t = {"median_us": median, "p90_us": median, "p99_us": median, "max_us": median}
         return {
-            "wall": t, "baseline": baseline, "ratio_to_baseline_median": median / 20.0,
-            "iterations": {"median": 4, "max": 7}, "exit_status": {"Converged": 9, "NotConvergedIterations": 1},
-            "accuracy": {"max_abs_rel_cost_gap": 1e-4, "p99_abs_rel_cost_gap": 5e-5, "max_distance_violation_m": -1e-3,
-                         "solves_within_tolerance": 10, "solves": 10},
+            "wall": t,
+            "baseline": baseline,
+            "ratio_to_baseline_median": median / 20.0,
+            "iterations": {"median": 4, "max": 7},
+            "exit_status": {"Converged": 9, "NotConvergedIterations": 1},
+            "accuracy": {
+                "max_abs_rel_cost_gap": 1e-4,
+                "p99_abs_rel_cost_gap": 5e-5,
+                "max_distance_violation_m": -1e-3,
+                "solves_within_tolerance": 10,
+                "solves": 10,
+            },
         }
 
-    table = harness.format_table({"atrgen": summary(20.0, "atrgen"), "ipopt": summary(5000.0, "atrgen")},
-                                 {"OpEn": "opengen not installed"})
+    table = harness.format_table(
+        {"atrgen": summary(20.0, "atrgen"), "ipopt": summary(5000.0, "atrgen")}, {"OpEn": "opengen not installed"}
+    )
     lines = table.strip().splitlines()
     assert lines[2].startswith("| atrgen | 20.0 |") and "| — |" in lines[2]
     assert "| 250.0 (vs atrgen) | 4 / 7 | 5.0e-05 / 1.0e-04 | -1.0000 |" in lines[3]
@@ -165,8 +171,15 @@ def test_workload_and_results_round_trip(tmp_path: Path) -> None:
     params = np.arange(12.0).reshape(3, 4)
     write_workload(tmp_path / "w.f64", params)
     np.testing.assert_array_equal(read_workload(tmp_path / "w.f64"), params)
-    res = Results(np.array([1e-5, 2e-5]), np.array([9e-6, 1.9e-5]), ["Converged", "NotConvergedIterations"],
-                  np.array([1, 2]), np.array([4, 500]), np.array([0.1, 0.2]), np.arange(6.0).reshape(2, 3))
+    res = Results(
+        np.array([1e-5, 2e-5]),
+        np.array([9e-6, 1.9e-5]),
+        ["Converged", "NotConvergedIterations"],
+        np.array([1, 2]),
+        np.array([4, 500]),
+        np.array([0.1, 0.2]),
+        np.arange(6.0).reshape(2, 3),
+    )
     write_results(tmp_path / "r.res", res)
     back = read_results(tmp_path / "r.res")
     assert back.exit_status == res.exit_status
@@ -289,15 +302,27 @@ def test_bench_json_has_every_solver(
 ) -> None:
     # Optimization Engine's build is too slow for the test suite: the harness must skip it, saying why.
     monkeypatch.setattr(opengen_peer, "available", lambda: False)
-    doc = harness.run_bench(tmp_path / "out", crate_dir=atr_formation_crate, params=tiny_workload(6),
-                            measure_builds=False, log=lambda line: None)
+    doc = harness.run_bench(
+        tmp_path / "out",
+        crate_dir=atr_formation_crate,
+        params=tiny_workload(6),
+        measure_builds=False,
+        log=lambda line: None,
+    )
     data = json.loads((tmp_path / "out" / "bench.json").read_text())
     assert data["runs"] == json.loads(json.dumps(doc["runs"]))
     expected = {
-        "atrgen in-process warm", "atrgen in-process cold", f"atrgen in-process warm tol {harness.TIGHT_TOLERANCE:g}",
-        "atrgen TCP persistent", "atrgen TCP one-shot",
-        "casadi ipopt warm", "casadi ipopt cold", "casadi sqpmethod warm", "casadi sqpmethod cold",
-        "casadi alpaqa warm", "casadi alpaqa cold",
+        "atrgen in-process warm",
+        "atrgen in-process cold",
+        f"atrgen in-process warm tol {harness.TIGHT_TOLERANCE:g}",
+        "atrgen TCP persistent",
+        "atrgen TCP one-shot",
+        "casadi ipopt warm",
+        "casadi ipopt cold",
+        "casadi sqpmethod warm",
+        "casadi sqpmethod cold",
+        "casadi alpaqa warm",
+        "casadi alpaqa cold",
     }
     assert set(data["runs"]) == expected
     assert data["skipped"] == {"OpEn": "opengen not installed (pip install 'atrgen[bench]')"}

@@ -38,8 +38,10 @@ def _expected_parameter_length(binary: Path) -> int:
 def _versions(n: int, name: str = NAME) -> tuple[str, str]:
     """(crate version, runtime copy version) of the rendered formation crate with horizon n."""
     files = render_crate(formation_problem(FormationConfig(N=n)), BuildSettings(name=name, out_dir=Path("x"))).files
-    found = [re.search(r'^version = "([^"]+)"$', files[rel].decode(), re.MULTILINE) for rel in
-             ("Cargo.toml", "runtime/Cargo.toml")]
+    found = [
+        re.search(r'^version = "([^"]+)"$', files[rel].decode(), re.MULTILINE)
+        for rel in ("Cargo.toml", "runtime/Cargo.toml")
+    ]
     assert all(found), found
     return found[0].group(1), found[1].group(1)
 
@@ -53,6 +55,7 @@ def test_package_versions_carry_a_hash_of_the_packages_own_files(monkeypatch: py
     crate4, runtime4 = _versions(4)
     assert crate4 != crate3 and runtime4 == runtime3
     original = render_mod.runtime_files
+
     def changed() -> list[tuple[str, bytes]]:
         return [(rel, data + b"// changed\n" if rel == "src/lib.rs" else data) for rel, data in original()]
 

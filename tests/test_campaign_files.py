@@ -52,15 +52,21 @@ def test_estimate_error_grows_linearly_with_the_noise_scale():
 
 def test_run_key_names_what_decides_the_outcome():
     a = RunSpec(case="1", seed=3, solver=CRATE_SOURCE, sim_options=(("noise_scale", 1.0),))
-    same = RunSpec(case="1", seed=3, solver=SolverSource(crate_dir="/elsewhere"), sim_options=(("noise_scale", 1.0),),
-                   labels=(("case", "one"),))
+    same = RunSpec(
+        case="1",
+        seed=3,
+        solver=SolverSource(crate_dir="/elsewhere"),
+        sim_options=(("noise_scale", 1.0),),
+        labels=(("case", "one"),),
+    )
     assert a.key() == same.key() and len(a.key()) == 20  # where the solver runs and table labels do not count
     for other in (
         RunSpec(case="1", seed=4, solver=CRATE_SOURCE, sim_options=(("noise_scale", 1.0),)),
         RunSpec(case="2", seed=3, solver=CRATE_SOURCE, sim_options=(("noise_scale", 1.0),)),
         RunSpec(case="1", seed=3, solver=CRATE_SOURCE, sim_options=(("noise_scale", 2.0),)),
-        RunSpec(case="1", seed=3, solver=CRATE_SOURCE, sim_options=(("noise_scale", 1.0),),
-                config=FormationConfig(q=50.0)),
+        RunSpec(
+            case="1", seed=3, solver=CRATE_SOURCE, sim_options=(("noise_scale", 1.0),), config=FormationConfig(q=50.0)
+        ),
         RunSpec(case="1", seed=3, controller="ipopt", sim_options=(("noise_scale", 1.0),)),
     ):
         assert other.key() != a.key()
@@ -127,14 +133,17 @@ config = "strong.toml"
         ("[grid]\nnoise_scale = 2.0\n", "grid.noise_scale: got 2.0, expected a non-empty list"),
         ("[grid]\nnoise_scale = [1.0, -1.0]\n", "grid.noise_scale: got -1.0, expected a number > 0"),
         ("[grid]\nspeed = [1]\n", "grid.speed: unknown setting"),
-        ("[defaults]\ncase = \"3\"\n", "defaults.case: got '3', expected 1, 2 or an existing"),
-        ("[[settings]]\ncontroller = \"acados\"\n", "settings[0].controller: got 'acados', expected tcp or ipopt"),
-        ("[[settings]]\nconfig = \"none.toml\"\n", "settings[0].config: got 'none.toml', expected an existing"),
+        ('[defaults]\ncase = "3"\n', "defaults.case: got '3', expected 1, 2 or an existing"),
+        ('[[settings]]\ncontroller = "acados"\n', "settings[0].controller: got 'acados', expected tcp or ipopt"),
+        ('[[settings]]\nconfig = "none.toml"\n', "settings[0].config: got 'none.toml', expected an existing"),
         ("seeds = [1, 1]\n", "seeds: got [1, 1], expected each seed once"),
         ("seeds = [1]\nruns = 2\n", "seeds: given together with runs/seed"),
         ("runs = 0\n", "runs: got 0, expected an integer >= 1"),
-        ("[[settings]]\ndisturbance = [\"push 1cm\"]\n", "--disturbance 'push 1cm': kind 'push 1cm', expected push or slip"),
-        ("name = \"open\n", "is not valid TOML"),
+        (
+            '[[settings]]\ndisturbance = ["push 1cm"]\n',
+            "--disturbance 'push 1cm': kind 'push 1cm', expected push or slip",
+        ),
+        ('name = "open\n', "is not valid TOML"),
         ("name = 3\n", "name: got 3, expected a string"),
     ],
 )
@@ -171,10 +180,22 @@ def test_result_log_appends_once_per_key_and_drops_a_cut_line(tmp_path):
 
 def test_per_run_csv_loads_with_numpy_as_numbers(tmp_path):
     runs = [
-        {"seed": 0, "reached_goal": True, "max_traj_error_m": [0.1, 0.2], "solve_time_ms": {"p99": 0.5},
-         "exit_status": {"Converged": 10}, "trajectory": "case 1 (straight line)"},
-        {"seed": 1, "reached_goal": False, "max_traj_error_m": [0.3, float("nan")], "solve_time_ms": {"p99": 0.25},
-         "exit_status": {"Converged": 8, "NotConvergedIterations": 2}, "trajectory": "x"},
+        {
+            "seed": 0,
+            "reached_goal": True,
+            "max_traj_error_m": [0.1, 0.2],
+            "solve_time_ms": {"p99": 0.5},
+            "exit_status": {"Converged": 10},
+            "trajectory": "case 1 (straight line)",
+        },
+        {
+            "seed": 1,
+            "reached_goal": False,
+            "max_traj_error_m": [0.3, float("nan")],
+            "solve_time_ms": {"p99": 0.25},
+            "exit_status": {"Converged": 8, "NotConvergedIterations": 2},
+            "trajectory": "x",
+        },
     ]
     assert flatten(runs[0])["max_traj_error_m_2"] == 0.2
     path = write_csv(tmp_path / "runs.csv", runs, first=("seed",))

@@ -34,8 +34,9 @@ def outcome(metrics: dict) -> dict:
 def short_csv(tmp_path_factory):
     """150 steps (1.5 s) straight up, the two robots l apart: a run takes a fraction of a second."""
     v = speed_profile(150, 0.2, n_accel=40, n_decel=60)
-    traj = formation_from_leader(leader_trajectory(v, 0.01, lambda s: np.full_like(s, math.pi / 2), (0.0, 0.0)),
-                                 0.5, "short line")
+    traj = formation_from_leader(
+        leader_trajectory(v, 0.01, lambda s: np.full_like(s, math.pi / 2), (0.0, 0.0)), 0.5, "short line"
+    )
     rows = [",".join(CSV_COLUMNS)]
     for k in range(traj.n_steps):
         cells = {f"{f}{j + 1}": getattr(traj, f)[k, j] for f in ("X", "Y", "phi", "v", "omega") for j in (0, 1)}
@@ -48,8 +49,10 @@ def short_csv(tmp_path_factory):
 @pytest.fixture(scope="module")
 def sweep(short_csv):
     path = short_csv.parent / "sweep.toml"
-    path.write_text('name = "test sweep"\nruns = 2\n[defaults]\ncase = "short.csv"\nlocalisation_steps = 20\n'
-                    "[grid]\nnoise_scale = [0.5, 1.0, 3.0]\n")
+    path.write_text(
+        'name = "test sweep"\nruns = 2\n[defaults]\ncase = "short.csv"\nlocalisation_steps = 20\n'
+        "[grid]\nnoise_scale = [0.5, 1.0, 3.0]\n"
+    )
     return path
 
 
@@ -89,12 +92,14 @@ def test_jobs_give_the_serial_figures_with_a_server_per_worker(atr_formation_cra
 
     cfg = FormationConfig()
     source = SolverSource.for_crate(atr_formation_crate)
-    specs = [RunSpec(case=str(short_csv), seed=s, solver=source, sim_options=(("localisation_steps", 20),))
-             for s in range(3)]
+    specs = [
+        RunSpec(case=str(short_csv), seed=s, solver=source, sim_options=(("localisation_steps", 20),)) for s in range(3)
+    ]
     parallel = dict(run_specs(specs, jobs=2))
     with SolverServer(atr_formation_crate) as srv, SolverClient(srv.host, srv.port, timeout=10.0) as client:
-        serial = simulate_runs(load_trajectory(short_csv), TcpController(client, cfg), cfg, seed=0, runs=3,
-                               localisation_steps=20)
+        serial = simulate_runs(
+            load_trajectory(short_csv), TcpController(client, cfg), cfg, seed=0, runs=3, localisation_steps=20
+        )
     assert [outcome(parallel[i]["metrics"]) for i in range(3)] == [outcome(r.metrics()) for r in serial]
     # Two workers, each with its own server process started once for all its runs.
     assert len({parallel[i]["worker"] for i in range(3)}) == 2
@@ -104,8 +109,10 @@ def test_ipopt_runs_in_workers_give_the_serial_figures(short_csv):
     from atrgen.sim.controllers import IpoptController
     from atrgen.sim.trajectories import load_trajectory
 
-    specs = [RunSpec(case=str(short_csv), seed=s, controller="ipopt", sim_options=(("localisation_steps", 0),))
-             for s in (3, 4)]
+    specs = [
+        RunSpec(case=str(short_csv), seed=s, controller="ipopt", sim_options=(("localisation_steps", 0),))
+        for s in (3, 4)
+    ]
     parallel = dict(run_specs(specs, jobs=2))
     serial = simulate_runs(load_trajectory(short_csv), IpoptController(), seed=3, runs=2, localisation_steps=0)
     assert [outcome(parallel[i]["metrics"]) for i in range(2)] == [outcome(r.metrics()) for r in serial]
@@ -117,16 +124,37 @@ def test_cli_sim_jobs_2_writes_the_serial_metrics_and_a_per_run_csv(atr_formatio
         docs = []
         for jobs in ("1", "2"):
             out = tmp_path / f"jobs{jobs}"
-            res = CliRunner().invoke(atrgen, ["sim", "--case", str(short_csv), "--server", f"{srv.host}:{srv.port}",
-                                              "--runs", "3", "--seed", "5", "--jobs", jobs, "--noise-scale", "2",
-                                              "--quiet", "--out", str(out)])
+            res = CliRunner().invoke(
+                atrgen,
+                [
+                    "sim",
+                    "--case",
+                    str(short_csv),
+                    "--server",
+                    f"{srv.host}:{srv.port}",
+                    "--runs",
+                    "3",
+                    "--seed",
+                    "5",
+                    "--jobs",
+                    jobs,
+                    "--noise-scale",
+                    "2",
+                    "--quiet",
+                    "--out",
+                    str(out),
+                ],
+            )
             assert res.exit_code == 0, res.output
             docs.append(json.loads((out / "metrics.json").read_text()))
     serial, parallel = docs
     assert [r["seed"] for r in parallel["per_run"]] == [5, 6, 7]
     assert [outcome(r) for r in parallel["per_run"]] == [outcome(r) for r in serial["per_run"]]
-    assert parallel["max_distance_error_m"] == serial["max_distance_error_m"] == max(
-        r["max_distance_error_m"] for r in serial["per_run"])
+    assert (
+        parallel["max_distance_error_m"]
+        == serial["max_distance_error_m"]
+        == max(r["max_distance_error_m"] for r in serial["per_run"])
+    )
     assert parallel["noise_scale"] == 2.0 and all(r["noise_scale"] == 2.0 for r in parallel["per_run"])
     table = np.genfromtxt(tmp_path / "jobs2" / "runs.csv", delimiter=",", names=True, dtype=None, encoding="utf-8")
     assert list(table["seed"]) == [5, 6, 7]
@@ -139,8 +167,9 @@ def test_cli_campaign_resumes_and_writes_tables_and_plots(sweep, atr_formation_c
     out.mkdir()
     # Start from the local campaign's record: nothing is left to run, the tables come from the record alone.
     (out / "runs.jsonl").write_text("".join(json.dumps(r) + "\n" for r in local_records.values()))
-    res = CliRunner().invoke(atrgen, ["campaign", str(sweep), "--crate", str(atr_formation_crate), "--jobs", "2",
-                                      "--out", str(out)])
+    res = CliRunner().invoke(
+        atrgen, ["campaign", str(sweep), "--crate", str(atr_formation_crate), "--jobs", "2", "--out", str(out)]
+    )
     assert res.exit_code == 0, res.output
     assert "6 of 6 runs already in" in res.output and "noise_scale=3.0" in res.output
     assert len((out / "runs.jsonl").read_text().splitlines()) == 6
@@ -168,9 +197,13 @@ def test_dask_cluster_gives_the_local_figures_and_survives_a_killed_worker(
     planned, local_records, sweep, atr_formation_crate, tmp_path
 ):
     import distributed  # in the test extra: a missing one fails here, it is never skipped
-    with distributed.LocalCluster(n_workers=3, threads_per_worker=1, processes=True, host="127.0.0.1",
-                                  dashboard_address=None, silence_logs=50) as cluster, \
-            distributed.Client(cluster) as client:
+
+    with (
+        distributed.LocalCluster(
+            n_workers=3, threads_per_worker=1, processes=True, host="127.0.0.1", dashboard_address=None, silence_logs=50
+        ) as cluster,
+        distributed.Client(cluster) as client,
+    ):
         log = ResultLog(tmp_path / "runs.jsonl")
         killed: dict[str, object] = {}
 
@@ -188,8 +221,20 @@ def test_dask_cluster_gives_the_local_figures_and_survives_a_killed_worker(
         assert killed and ran == len(planned)
         # The command line, given the scheduler's address, runs the same campaign there.
         out = tmp_path / "cli"
-        res = CliRunner().invoke(atrgen, ["campaign", str(sweep), "--crate", str(atr_formation_crate), "--cluster",
-                                          cluster.scheduler_address, "--quiet", "--out", str(out)])
+        res = CliRunner().invoke(
+            atrgen,
+            [
+                "campaign",
+                str(sweep),
+                "--crate",
+                str(atr_formation_crate),
+                "--cluster",
+                cluster.scheduler_address,
+                "--quiet",
+                "--out",
+                str(out),
+            ],
+        )
         assert res.exit_code == 0, res.output
         assert f"on Dask cluster {cluster.scheduler_address}" not in res.output  # --quiet: no bar
         cli_records = ResultLog(out / "runs.jsonl").records

@@ -119,8 +119,14 @@ def test_a_simulation_that_does_not_reach_its_goal_exits_1(tmp_path: Path, monke
     server = StandStillServer(n_u=40)
     try:
         result = _cli(
-            "sim", "--case", str(case), "--server", f"127.0.0.1:{server.port}", "--no-noise",
-            "--out", str(tmp_path / "sim"),
+            "sim",
+            "--case",
+            str(case),
+            "--server",
+            f"127.0.0.1:{server.port}",
+            "--no-noise",
+            "--out",
+            str(tmp_path / "sim"),
         )
     finally:
         server.close()

@@ -41,14 +41,17 @@ def _straight_csv(path: Path, rows: int = 60, ts: float = 0.01, speed: float = 0
 def test_build_shows_cargo_progress_and_is_silent_with_quiet(tmp_path: Path, require_cargo: str) -> None:
     (tmp_path / "rosen.py").write_text(ROSEN)
     runner = CliRunner()
-    loud = runner.invoke(atrgen, ["build", str(tmp_path / "rosen.py"), "--name", "rosen_progress",
-                                  "--out", str(tmp_path / "loud")])
+    loud = runner.invoke(
+        atrgen, ["build", str(tmp_path / "rosen.py"), "--name", "rosen_progress", "--out", str(tmp_path / "loud")]
+    )
     assert loud.exit_code == 0, loud.output
     assert "cargo build (release) of rosen_progress" in loud.stderr
     assert "Compiling rosen_progress" in loud.stderr and "Finished" in loud.stderr, loud.stderr
     assert loud.stdout == f"server: {tmp_path / 'loud' / 'bin' / 'rosen_progress-server'}\n"
-    quiet = runner.invoke(atrgen, ["build", str(tmp_path / "rosen.py"), "--name", "rosen_quiet", "--quiet",
-                                   "--out", str(tmp_path / "quiet")])
+    quiet = runner.invoke(
+        atrgen,
+        ["build", str(tmp_path / "rosen.py"), "--name", "rosen_quiet", "--quiet", "--out", str(tmp_path / "quiet")],
+    )
     assert quiet.exit_code == 0, quiet.output
     assert quiet.stderr == ""
     assert quiet.stdout == f"server: {tmp_path / 'quiet' / 'bin' / 'rosen_quiet-server'}\n"
@@ -71,15 +74,31 @@ def test_sim_prints_a_line_per_run_and_nothing_with_quiet(tmp_path: Path) -> Non
     assert json.loads((tmp_path / "quiet" / "metrics.json").read_text())["per_run"]
 
 
-@pytest.mark.parametrize("jobs, started", [("1", "case 1, ipopt: run 1/5, step 0/"),
-                                            ("2", "case 1, ipopt: 5 runs on 2 workers")])
+@pytest.mark.parametrize(
+    "jobs, started", [("1", "case 1, ipopt: run 1/5, step 0/"), ("2", "case 1, ipopt: 5 runs on 2 workers")]
+)
 def test_ctrl_c_ends_an_ipopt_simulation_with_exit_code_130(tmp_path: Path, jobs: str, started: str) -> None:
     # Case 1 with five runs takes far longer than this test waits: only Ctrl-C can end it early. With one job
     # IPOPT runs in this process (where CasADi would swallow the KeyboardInterrupt), with two in workers.
-    cmd = [sys.executable, "-m", "atrgen", "sim", "--case", "1", "--controller", "ipopt", "--runs", "5",
-           "--jobs", jobs, "--out", str(tmp_path / "out")]
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            env={**os.environ, "PYTHONUNBUFFERED": "1"})
+    cmd = [
+        sys.executable,
+        "-m",
+        "atrgen",
+        "sim",
+        "--case",
+        "1",
+        "--controller",
+        "ipopt",
+        "--runs",
+        "5",
+        "--jobs",
+        jobs,
+        "--out",
+        str(tmp_path / "out"),
+    ]
+    proc = subprocess.Popen(
+        cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env={**os.environ, "PYTHONUNBUFFERED": "1"}
+    )
     try:
         assert proc.stderr is not None
         first = proc.stderr.readline()  # the first progress line: the closed loop (and IPOPT) is running
@@ -97,8 +116,10 @@ def test_ctrl_c_ends_an_ipopt_simulation_with_exit_code_130(tmp_path: Path, jobs
     assert not (tmp_path / "out" / "metrics.json").exists()
 
 
-def test_sim_uses_the_crate_as_built_and_rebuilds_only_for_config(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
-                                                                    ) -> None:
+def test_sim_uses_the_crate_as_built_and_rebuilds_only_for_config(
+    tmp_path: Path,
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
     from atrgen.console import Console
     from atrgen.formation import FormationConfig
     from atrgen.sim.command import _formation_config
@@ -112,8 +133,10 @@ def test_sim_uses_the_crate_as_built_and_rebuilds_only_for_config(tmp_path: Path
     console.echo = lines.append  # type: ignore[method-assign]
     cfg = _formation_config(None, True, console)
     assert cfg.N == 15 and cfg.solver.max_outer_iterations == 20
-    assert lines == ["using generated/atr_formation as built (N = 15, Ts = 0.01, from its atrgen.json); "
-                     "pass --config to simulate another configuration"]
+    assert lines == [
+        "using generated/atr_formation as built (N = 15, Ts = 0.01, from its atrgen.json); "
+        "pass --config to simulate another configuration"
+    ]
     (tmp_path / "n5.toml").write_text("N = 5\n")
     assert _formation_config(Path("n5.toml"), True, console).N == 5
     # no crate used (--server, or IPOPT only): the defaults
@@ -125,8 +148,22 @@ def test_sim_against_a_server_of_another_size_names_the_config(atr_formation_cra
 
     (tmp_path / "atr.toml").write_text("N = 15\n")
     with SolverServer(atr_formation_crate) as server:
-        result = CliRunner().invoke(atrgen, ["sim", "--case", "1", "--config", str(tmp_path / "atr.toml"),
-                                             "--server", f"127.0.0.1:{server.port}", "--out", str(tmp_path / "o")])
+        result = CliRunner().invoke(
+            atrgen,
+            [
+                "sim",
+                "--case",
+                "1",
+                "--config",
+                str(tmp_path / "atr.toml"),
+                "--server",
+                f"127.0.0.1:{server.port}",
+                "--out",
+                str(tmp_path / "o"),
+            ],
+        )
     assert result.exit_code == 2, result.output
-    assert (f"--server: 127.0.0.1:{server.port} expects 112 parameters (a two-robot solver with N = 10), but this "
-            "simulation sends 162 (N = 15); pass --config with the file the server was built from") in result.output
+    assert (
+        f"--server: 127.0.0.1:{server.port} expects 112 parameters (a two-robot solver with N = 10), but this "
+        "simulation sends 162 (N = 15); pass --config with the file the server was built from"
+    ) in result.output

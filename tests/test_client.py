@@ -198,7 +198,11 @@ def test_client_line_mode_framing(fake_server) -> None:
         # A reply split in two segments, followed at once by the next reply.
         text = json.dumps(REPLY).encode()
         conn.sendall(text[:10])
-        conn.sendall(text[10:] + b"\n" + b'{"type":"Error","code":3003,"message":"wrong length of parameter: provided 1, expected 3"}\n')
+        conn.sendall(
+            text[10:]
+            + b"\n"
+            + b'{"type":"Error","code":3003,"message":"wrong length of parameter: provided 1, expected 3"}\n'
+        )
         seen.append(_read_line(conn))
 
     port = fake_server(script)
@@ -332,7 +336,10 @@ def test_find_server_binary(tmp_path: Path) -> None:
 
 
 def test_server_that_dies_at_startup_reports_its_stderr(tmp_path: Path) -> None:
-    binary = _script(tmp_path / "dies-server", "import sys\nsys.stderr.write('cannot listen on 127.0.0.1:1: denied\\n')\nsys.exit(1)\n")
+    binary = _script(
+        tmp_path / "dies-server",
+        "import sys\nsys.stderr.write('cannot listen on 127.0.0.1:1: denied\\n')\nsys.exit(1)\n",
+    )
     with pytest.raises(AtrgenError) as err:
         SolverServer(binary, startup_timeout=5.0).start()
     assert "exited before listening (exit code 1)" in str(err.value)

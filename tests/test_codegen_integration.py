@@ -58,8 +58,15 @@ def solver_settings():
                           penalty_update_factor=5.0, max_outer_iterations=30, max_inner_iterations=20000)
 '''
 
-ALM_SETTINGS = SolverSettings(tolerance=1e-8, initial_tolerance=1e-4, delta_tolerance=1e-8, initial_penalty=10.0,
-                              penalty_update_factor=5.0, max_outer_iterations=60, max_inner_iterations=20000)
+ALM_SETTINGS = SolverSettings(
+    tolerance=1e-8,
+    initial_tolerance=1e-4,
+    delta_tolerance=1e-8,
+    initial_penalty=10.0,
+    penalty_update_factor=5.0,
+    max_outer_iterations=60,
+    max_inner_iterations=20000,
+)
 
 
 def alm_problem() -> Problem:
@@ -106,17 +113,23 @@ def one_shot(port: int, request: dict[str, Any]) -> dict[str, Any]:
     return json.loads(data)
 
 
-def ipopt(problem: Problem, p: np.ndarray, g: Any = None, lbg: Any = None, ubg: Any = None,
-          x0: np.ndarray | None = None) -> tuple[np.ndarray, float, np.ndarray]:
+def ipopt(
+    problem: Problem, p: np.ndarray, g: Any = None, lbg: Any = None, ubg: Any = None, x0: np.ndarray | None = None
+) -> tuple[np.ndarray, float, np.ndarray]:
     """Solve with IPOPT (tight tolerance); returns (u, cost, lam_g)."""
     nlp = {"x": problem.u, "p": problem.p, "f": problem.cost}
     if g is not None:
         nlp["g"] = g
-    solver = ca.nlpsol("ref", "ipopt", nlp, {"ipopt.print_level": 0, "print_time": 0, "ipopt.tol": 1e-12,
-                                             "ipopt.sb": "yes"})
+    solver = ca.nlpsol(
+        "ref", "ipopt", nlp, {"ipopt.print_level": 0, "print_time": 0, "ipopt.tol": 1e-12, "ipopt.sb": "yes"}
+    )
     u_set = problem.u_set
-    args: dict[str, Any] = {"x0": np.zeros(problem.n_u) if x0 is None else x0, "p": p,
-                            "lbx": u_set.xmin, "ubx": u_set.xmax}
+    args: dict[str, Any] = {
+        "x0": np.zeros(problem.n_u) if x0 is None else x0,
+        "p": p,
+        "lbx": u_set.xmin,
+        "ubx": u_set.xmax,
+    }
     if g is not None:
         args.update(lbg=lbg, ubg=ubg)
     r = solver(**args)
@@ -133,8 +146,9 @@ def rosen_crate(tmp_path_factory: pytest.TempPathFactory, require_cargo: str) ->
     root = tmp_path_factory.mktemp("rosen")
     (root / "rosen_problem.py").write_text(ROSEN_FILE)
     out = root / "crate"
-    result = CliRunner().invoke(atrgen, ["build", str(root / "rosen_problem.py"), "--name", "itest_rosen",
-                                         "--out", str(out)])
+    result = CliRunner().invoke(
+        atrgen, ["build", str(root / "rosen_problem.py"), "--name", "itest_rosen", "--out", str(out)]
+    )
     assert result.exit_code == 0, result.output
     assert f"server: {out / 'bin' / 'itest_rosen-server'}" in result.output
     assert "Compiling itest_rosen" in result.output or "Finished" in result.output  # progress was shown
@@ -189,8 +203,12 @@ def test_formation_solver_matches_ipopt(atr_formation_crate: Path, label: str, p
 def strong_formation_crate(tmp_path_factory: pytest.TempPathFactory, require_cargo: str) -> Path:
     """The thesis's penalty form of the two-ATR solver with a steeper penalty schedule, for cases where the
     distance band binds (the default ALM form is checked against IPOPT in test_band.py)."""
-    cfg = FormationConfig(distance_constraint="penalty", solver=SolverSettings(initial_penalty=100.0, penalty_update_factor=5.0,
-                                                max_outer_iterations=20, max_inner_iterations=2000))
+    cfg = FormationConfig(
+        distance_constraint="penalty",
+        solver=SolverSettings(
+            initial_penalty=100.0, penalty_update_factor=5.0, max_outer_iterations=20, max_inner_iterations=2000
+        ),
+    )
     out = tmp_path_factory.mktemp("strong") / "crate"
     build_crate(formation_problem(cfg), BuildSettings(name="itest_atr_strong", out_dir=out), cfg.solver)
     return out
@@ -209,8 +227,7 @@ def _binding_cases() -> list[tuple[str, np.ndarray]]:
 
 
 @pytest.mark.parametrize("label, p", _binding_cases(), ids=[c[0] for c in _binding_cases()])
-def test_formation_with_binding_distance_matches_ipopt(strong_formation_crate: Path, label: str,
-                                                       p: np.ndarray) -> None:
+def test_formation_with_binding_distance_matches_ipopt(strong_formation_crate: Path, label: str, p: np.ndarray) -> None:
     """The distance band is active: the penalty solution may violate it by ‖F2‖ ≤ delta_tolerance = 1e-4
     (in d², i.e. ~1e-4 m in d), so the cost may sit up to 0.2 % below IPOPT's and inputs differ by < 1e-2."""
     prob = formation_problem(distance_constraint="penalty")
@@ -282,7 +299,7 @@ def test_cargo_failure_shows_cargos_error_lines(tmp_path: Path, require_cargo: s
     build = BuildSettings(name="itest_broken", out_dir=tmp_path / "broken")
     write_crate(render_crate(alm_problem(), build), build.out_dir)
     lib = build.out_dir / "src" / "lib.rs"
-    lib.write_text(lib.read_text() + "\nfn broken() -> u32 { \"not a number\" }\n")
+    lib.write_text(lib.read_text() + '\nfn broken() -> u32 { "not a number" }\n')
     with pytest.raises(BuildError) as info:
         cargo_build(build.out_dir, build)
     text = str(info.value)
@@ -296,8 +313,11 @@ def test_cargo_failure_shows_cargos_error_lines(tmp_path: Path, require_cargo: s
     assert result.exit_code == 2
     assert "--target: got 'nonexistent-unknown-none', expected a Rust target triple" in result.output
     installed = subprocess.run(["rustc", "--print", "sysroot"], capture_output=True, text=True, check=True).stdout
-    missing = next(t for t in ("riscv32imc-unknown-none-elf", "mips64-openwrt-linux-musl", "aarch64-unknown-linux-gnu")
-                   if not (Path(installed.strip()) / "lib" / "rustlib" / t).is_dir())
+    missing = next(
+        t
+        for t in ("riscv32imc-unknown-none-elf", "mips64-openwrt-linux-musl", "aarch64-unknown-linux-gnu")
+        if not (Path(installed.strip()) / "lib" / "rustlib" / t).is_dir()
+    )
     result = CliRunner().invoke(atrgen, ["build", "--out", str(tmp_path / "t"), "--target", missing])
     assert result.exit_code == 2, result.output
     assert f"--target: got '{missing}', expected an installed target" in result.output
@@ -311,8 +331,10 @@ def test_generated_c_has_no_mutable_state(alm_crate: Path) -> None:
     """Reentrancy: the compiled C object has no writable data (no .data/.bss symbols)."""
     obj = alm_crate.parent / "functions.o"
     subprocess.run(["cc", "-O3", "-c", str(alm_crate / "c" / "itest_alm_functions.c"), "-o", str(obj)], check=True)
-    symbols = [ln.split() for ln in subprocess.run(["nm", str(obj)], check=True, capture_output=True,
-                                                    text=True).stdout.splitlines()]
+    symbols = [
+        ln.split()
+        for ln in subprocess.run(["nm", str(obj)], check=True, capture_output=True, text=True).stdout.splitlines()
+    ]
     kinds = {fields[-2] for fields in symbols if len(fields) >= 2}
     assert not kinds & {"D", "d", "B", "b", "C"}, symbols
     # every global symbol it defines carries the solver's prefix, so two solvers cannot clash
@@ -376,8 +398,9 @@ def test_two_solvers_link_into_one_binary(rosen_crate: Path, alm_crate: Path, tm
             println!("threads agree: {same}");
         }
         """)
-    exe = str(scratch_binary(tmp_path / "both", "itest_both", {"itest_rosen": rosen_crate, "itest_alm": alm_crate},
-                              main_rs))
+    exe = str(
+        scratch_binary(tmp_path / "both", "itest_both", {"itest_rosen": rosen_crate, "itest_alm": alm_crate}, main_rs)
+    )
     lines = subprocess.run([exe], check=True, capture_output=True, text=True).stdout.splitlines()
     assert lines[0].startswith("Converged") and lines[1].startswith("Converged"), lines
     assert lines[2] == "threads agree: true"
@@ -398,8 +421,9 @@ def test_crate_copied_elsewhere_builds_offline_with_vendored_deps(rosen_crate: P
     """--vendor, then the folder alone (no atrgen tree, empty CARGO_HOME, --offline) still builds."""
     problem_file = rosen_crate.parent / "rosen_problem.py"
     src = tmp_path / "vendored"
-    result = CliRunner().invoke(atrgen, ["build", str(problem_file), "--name", "itest_rosen", "--out", str(src),
-                                         "--no-build", "--vendor"])
+    result = CliRunner().invoke(
+        atrgen, ["build", str(problem_file), "--name", "itest_rosen", "--out", str(src), "--no-build", "--vendor"]
+    )
     assert result.exit_code == 0, result.output
     assert (src / ".cargo" / "config.toml").is_file()
     assert any(d.name.startswith("serde_json-") for d in (src / "vendor").iterdir())
@@ -493,8 +517,12 @@ def test_hostile_numbers_into_the_generated_solver_are_errors_not_panics(alm_cra
 
 
 def test_generated_crate_is_clippy_clean(alm_crate: Path) -> None:
-    out = subprocess.run(["cargo", "clippy", "--release", "--all-targets", "--", "-D", "warnings"], cwd=alm_crate,
-                         capture_output=True, text=True)
+    out = subprocess.run(
+        ["cargo", "clippy", "--release", "--all-targets", "--", "-D", "warnings"],
+        cwd=alm_crate,
+        capture_output=True,
+        text=True,
+    )
     assert out.returncode == 0, out.stderr[-4000:]
     # rustfmt-clean as generated, every file (the runtime and server copies included)
     fmt = subprocess.run(["cargo", "fmt", "--all", "--check"], cwd=alm_crate, capture_output=True, text=True)

@@ -54,8 +54,7 @@ CASES: list[tuple[str, Callable[[], C.Constraint]]] = [
     ("affine tiny row", lambda: C.AffineSpace([[1e-300, 0.0]], [0.0])),
     ("affine huge row", lambda: C.AffineSpace([[1e200, 1e200]], [0.0])),
     ("affine three rows", lambda: C.AffineSpace([[1.0, 1.0, 0.0], [1.0, 0.0, 1.0], [0.0, 1.0, 1.0]], [0.0] * 3)),
-    ("affine dependent in GS", lambda: C.AffineSpace([[1.0, 1.0, 0.0], [1.0, 0.0, 1.0], [0.0, 1.0, -1.0]],
-                                                      [0.0] * 3)),
+    ("affine dependent in GS", lambda: C.AffineSpace([[1.0, 1.0, 0.0], [1.0, 0.0, 1.0], [0.0, 1.0, -1.0]], [0.0] * 3)),
     ("product", lambda: C.CartesianProduct([2, 3, 6], [C.Ball2(1.0), C.Zero(), C.Simplex(2.0)])),
     ("product of any-length", lambda: C.CartesianProduct([1, 2], [C.NoConstraints(), C.BallInf(1.0)])),
     ("no constraints", lambda: C.NoConstraints()),
@@ -76,7 +75,8 @@ def test_every_set_python_accepts_rust_constructs(tmp_path: Path, repo_root: Pat
         for i, (_, expr) in enumerate(accepted)
     )
     calls = "\n".join(f'    report("{label}", case_{i}());' for i, (label, _) in enumerate(accepted))
-    main = textwrap.dedent("""\
+    main = (
+        textwrap.dedent("""\
         #![allow(clippy::approx_constant)]
         use atrgen_runtime::constraints::Constraint;
         use atrgen_runtime::SolverError;
@@ -87,9 +87,15 @@ def test_every_set_python_accepts_rust_constructs(tmp_path: Path, repo_root: Pat
                 Err(e) => println!("{label}: err {e}"),
             }
         }
-        """) + fns + "\nfn main() {\n" + calls + "\n}\n"
-    exe = scratch_binary(tmp_path / "sets", "itest_sets_parity", {"atrgen_runtime": repo_root / "solver_runtime"},
-                         main, release=False)
+        """)
+        + fns
+        + "\nfn main() {\n"
+        + calls
+        + "\n}\n"
+    )
+    exe = scratch_binary(
+        tmp_path / "sets", "itest_sets_parity", {"atrgen_runtime": repo_root / "solver_runtime"}, main, release=False
+    )
     out = subprocess.run([str(exe)], capture_output=True, text=True, check=True).stdout.splitlines()
     assert len(out) == len(accepted)
     rejected = [line for line in out if not line.endswith(": ok")]

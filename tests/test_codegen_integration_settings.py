@@ -22,8 +22,35 @@ from atrgen.settings import SolverSettings
 
 pytestmark = pytest.mark.cargo
 
-FLOATS = [-1.0, -0.0, 0.0, 5e-324, 1e-300, 1e-12, 4e-10, 5e-10, 6e-10, 1e-9, 1.5e-9, 1e-6, 1e-4, 0.1, 0.5,
-          1 - 1e-16, 1.0, 1 + 2.3e-16, 1.75, 10.0, 1e9 - 1e-6, 1e9, 1e9 + 1e-6, 1e300, math.inf, -math.inf, math.nan]
+FLOATS = [
+    -1.0,
+    -0.0,
+    0.0,
+    5e-324,
+    1e-300,
+    1e-12,
+    4e-10,
+    5e-10,
+    6e-10,
+    1e-9,
+    1.5e-9,
+    1e-6,
+    1e-4,
+    0.1,
+    0.5,
+    1 - 1e-16,
+    1.0,
+    1 + 2.3e-16,
+    1.75,
+    10.0,
+    1e9 - 1e-6,
+    1e9,
+    1e9 + 1e-6,
+    1e300,
+    math.inf,
+    -math.inf,
+    math.nan,
+]
 INTS = [0, 1, 2, 10, 1000, 1001, 1_000_000, 1_000_001, 100_000_000, 100_000_001]
 
 PROGRAM = """\
@@ -105,8 +132,13 @@ def _python_accepts(case: dict[str, Any]) -> bool:
 
 
 def test_python_and_rust_accept_the_same_settings(tmp_path: Path, repo_root: Path, require_cargo: str) -> None:
-    exe = scratch_binary(tmp_path / "parity", "itest_settings_parity",
-                         {"atrgen_runtime": repo_root / "solver_runtime"}, PROGRAM, release=False)
+    exe = scratch_binary(
+        tmp_path / "parity",
+        "itest_settings_parity",
+        {"atrgen_runtime": repo_root / "solver_runtime"},
+        PROGRAM,
+        release=False,
+    )
 
     cases = _cases()
     stdin = "".join(" ".join(_rust_text(c[f.name]) for f in fields(SolverSettings)) + "\n" for c in cases)
@@ -116,9 +148,13 @@ def test_python_and_rust_accept_the_same_settings(tmp_path: Path, repo_root: Pat
     # Python is stricter in one documented place only: a max_duration under 1 ns (Rust rounds it to
     # 0 or 1 ns, depending on how close it is to 0.5 ns), which Python rejects outright.
     sub_ns = [0.0 < c["max_duration"] < 1e-9 for c in cases]
-    disagree = [(c, v) for c, v, s in zip(cases, verdicts, sub_ns, strict=True)
-                if _python_accepts(c) != (v == "ok") and not (s and not _python_accepts(c))]
-    assert not disagree, "\n".join(f"python {'accepts' if _python_accepts(c) else 'rejects'}, rust {v}: {c}"
-                                   for c, v in disagree[:10])
+    disagree = [
+        (c, v)
+        for c, v, s in zip(cases, verdicts, sub_ns, strict=True)
+        if _python_accepts(c) != (v == "ok") and not (s and not _python_accepts(c))
+    ]
+    assert not disagree, "\n".join(
+        f"python {'accepts' if _python_accepts(c) else 'rejects'}, rust {v}: {c}" for c, v in disagree[:10]
+    )
     # the grid really probes both sides of every bound
     assert 0 < sum(v == "ok" for v in verdicts) < len(verdicts)

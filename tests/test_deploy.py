@@ -46,6 +46,7 @@ def _formation_crate_files(**build: object) -> dict[str, bytes]:
 
 # -- the crate's cargo configuration -----------------------------------------------------------------
 
+
 def test_crate_config_names_each_targets_linker_and_c_compiler() -> None:
     config = toml.loads(_formation_crate_files()[".cargo/config.toml"].decode())
     assert config["target"][AARCH64]["linker"] == "aarch64-linux-gnu-gcc"
@@ -77,8 +78,11 @@ def test_serve_refuses_a_binary_for_another_machine(tmp_path: Path) -> None:
     foreign = 40 if here == 183 else 183
     arm = _fake_elf(tmp_path / "atr-server", foreign)
     assert cross.elf_machine(arm) == foreign
-    with pytest.raises(ConfigError, match=rf"built for {cross.ELF_MACHINES[foreign]}, this machine is "
-                                          rf"{cross.ELF_MACHINES[here]}: copy it to the robot"):
+    with pytest.raises(
+        ConfigError,
+        match=rf"built for {cross.ELF_MACHINES[foreign]}, this machine is "
+        rf"{cross.ELF_MACHINES[here]}: copy it to the robot",
+    ):
         find_server_binary(arm)
     # a crate whose only build is a cross build has no server for `atrgen serve` / `sim`
     crate = tmp_path / "crate"
@@ -90,6 +94,7 @@ def test_serve_refuses_a_binary_for_another_machine(tmp_path: Path) -> None:
 
 # -- a missing piece of the toolchain is named before cargo runs ------------------------------------------
 
+
 def _build_output(tmp_path: Path, *args: str) -> tuple[int, str]:
     result = CliRunner().invoke(atrgen, ["build", "--out", str(tmp_path / "c"), *args])
     return result.exit_code, result.output
@@ -97,7 +102,9 @@ def _build_output(tmp_path: Path, *args: str) -> tuple[int, str]:
 
 def test_missing_cross_compiler_names_the_debian_package(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     real_which = shutil.which
-    monkeypatch.setattr(cross.shutil, "which", lambda name: None if name.endswith("linux-gnu-gcc") else real_which(name))
+    monkeypatch.setattr(
+        cross.shutil, "which", lambda name: None if name.endswith("linux-gnu-gcc") else real_which(name)
+    )
     monkeypatch.setattr(cross, "_has_std", lambda rustc, triple: True)
     monkeypatch.delenv(cross.linker_env_var(AARCH64), raising=False)
     code, out = _build_output(tmp_path, "--target", AARCH64)
@@ -110,13 +117,17 @@ def test_missing_cross_compiler_names_the_debian_package(tmp_path: Path, monkeyp
 def test_missing_c_library_names_the_debian_package(monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setattr(cross.shutil, "which", lambda name: f"/usr/bin/{name}")
     monkeypatch.setattr(cross, "_run", lambda cmd: "libc.a\n" if cmd[-1] == "-print-file-name=libc.a" else "/")
-    with pytest.raises(ConfigError, match=r"finds no C library for the target \(libc.a is missing\); "
-                                          r"`apt-get install libc6-dev-armhf-cross`"):
+    with pytest.raises(
+        ConfigError,
+        match=r"finds no C library for the target \(libc.a is missing\); "
+        r"`apt-get install libc6-dev-armhf-cross`",
+    ):
         cross.check_c_toolchain(ARMV7, static=True)
 
 
-def test_missing_rust_std_names_rustup_and_the_debian_packages(monkeypatch: pytest.MonkeyPatch,
-                                                               require_cargo: str) -> None:
+def test_missing_rust_std_names_rustup_and_the_debian_packages(
+    monkeypatch: pytest.MonkeyPatch, require_cargo: str
+) -> None:
     monkeypatch.setattr(cross, "_has_std", lambda rustc, triple: triple != ARMV7)
     with pytest.raises(ConfigError) as info:
         cross.find_rust_toolchain(ARMV7)
@@ -133,6 +144,7 @@ def test_unknown_target_without_a_linker_says_which_variable_to_set(monkeypatch:
 
 
 # -- the bundle -----------------------------------------------------------------------------------------
+
 
 def _bundle(tmp_path: Path, host: str = "127.0.0.1", static: bool = False) -> Path:
     crate = tmp_path / "crate"
@@ -163,8 +175,13 @@ def test_bundle_is_one_reproducible_archive(tmp_path: Path) -> None:
     assert first[4:8] == bytes(4)  # gzip header: no mtime
     folder = f"atr_formation-server-{AARCH64}"
     members = _members(archive)
-    assert sorted(members) == [folder, f"{folder}/README.md", f"{folder}/atr_formation-server",
-                               f"{folder}/atr_formation-server.service", f"{folder}/atrgen.json"]
+    assert sorted(members) == [
+        folder,
+        f"{folder}/README.md",
+        f"{folder}/atr_formation-server",
+        f"{folder}/atr_formation-server.service",
+        f"{folder}/atrgen.json",
+    ]
     assert members[f"{folder}/atr_formation-server"].mode == 0o755
     assert all(m.uid == 0 and m.gid == 0 and m.mtime == members[folder].mtime for m in members.values())
     assert _read(archive, f"{folder}/atrgen.json") == '{"name": "atr_formation"}\n'
@@ -174,9 +191,15 @@ def test_bundle_unit_is_hardened_and_binds_loopback(tmp_path: Path) -> None:
     archive = _bundle(tmp_path)
     folder = f"atr_formation-server-{AARCH64}"
     unit = _read(archive, f"{folder}/atr_formation-server.service")
-    for line in ("Restart=on-failure", "DynamicUser=yes", "NoNewPrivileges=yes", "ProtectSystem=strict",
-                 "CapabilityBoundingSet=", "IPAddressDeny=any",
-                 "ExecStart=/usr/local/bin/atr_formation-server --host 127.0.0.1 --port 8333 --log-level info"):
+    for line in (
+        "Restart=on-failure",
+        "DynamicUser=yes",
+        "NoNewPrivileges=yes",
+        "ProtectSystem=strict",
+        "CapabilityBoundingSet=",
+        "IPAddressDeny=any",
+        "ExecStart=/usr/local/bin/atr_formation-server --host 127.0.0.1 --port 8333 --log-level info",
+    ):
         assert line in unit.splitlines(), line
     readme = _read(archive, f"{folder}/README.md")
     assert "sudo systemctl enable --now atr_formation-server.service" in readme
@@ -188,8 +211,9 @@ def test_bundle_unit_is_hardened_and_binds_loopback(tmp_path: Path) -> None:
         pytest.skip(f"systemd-analyze not installed: the unit's exposure score is not checked; {ENABLE}")
     unit_file = tmp_path / "atr_formation-server.service"
     unit_file.write_text(unit)
-    out = subprocess.run([analyze, "security", "--offline=yes", "--threshold=20", str(unit_file)],
-                         capture_output=True, text=True)
+    out = subprocess.run(
+        [analyze, "security", "--offline=yes", "--threshold=20", str(unit_file)], capture_output=True, text=True
+    )
     score = re.search(r"Overall exposure level for \S+: ([0-9.]+) (\w+)", out.stdout)
     assert out.returncode == 0 and score, out.stdout + out.stderr
     assert float(score.group(1)) <= 2.0 and score.group(2) == "OK", score.group(0)
@@ -217,6 +241,7 @@ def test_bundle_options_need_bundle_and_a_build(tmp_path: Path) -> None:
 
 # -- rust-version ---------------------------------------------------------------------------------------
 
+
 def _version(text: str) -> tuple[int, ...]:
     return tuple(int(n) for n in text.split("."))
 
@@ -226,9 +251,22 @@ def test_declared_rust_version_covers_the_locked_dependencies(atr_formation_crat
     """The crate's rust-version is at least every locked dependency's; where rustup has a toolchain of
     exactly that version, the crate also builds with it (the code's own minimum)."""
     declared = toml.loads((atr_formation_crate / "Cargo.toml").read_text())["package"]["rust-version"]
-    meta = json.loads(subprocess.run([require_cargo, "metadata", "--format-version", "1", "--offline",
-                                      "--manifest-path", str(atr_formation_crate / "Cargo.toml")],
-                                     capture_output=True, text=True, check=True).stdout)
+    meta = json.loads(
+        subprocess.run(
+            [
+                require_cargo,
+                "metadata",
+                "--format-version",
+                "1",
+                "--offline",
+                "--manifest-path",
+                str(atr_formation_crate / "Cargo.toml"),
+            ],
+            capture_output=True,
+            text=True,
+            check=True,
+        ).stdout
+    )
     needed = {p["name"]: p["rust_version"] for p in meta["packages"] if p.get("rust_version")}
     assert {"serde", "serde_json", "cc"} <= set(needed)
     newest = max(needed.items(), key=lambda kv: _version(kv[1]))
@@ -236,11 +274,22 @@ def test_declared_rust_version_covers_the_locked_dependencies(atr_formation_crat
     rustup = shutil.which("rustup")
     toolchains = subprocess.run([rustup, "toolchain", "list"], capture_output=True, text=True).stdout if rustup else ""
     if any(line.startswith(f"{declared}-") for line in toolchains.splitlines()):
-        subprocess.run([require_cargo, f"+{declared}", "check", "--release", "--quiet", "--manifest-path",
-                        str(atr_formation_crate / "Cargo.toml")], check=True)
+        subprocess.run(
+            [
+                require_cargo,
+                f"+{declared}",
+                "check",
+                "--release",
+                "--quiet",
+                "--manifest-path",
+                str(atr_formation_crate / "Cargo.toml"),
+            ],
+            check=True,
+        )
 
 
 # -- end to end: cross build, qemu, compare with the native server ----------------------------------------
+
 
 def _require_cross(triple: str, static: bool) -> None:
     """Skip (laptop) or fail (CI) when the cross toolchain or qemu for `triple` is missing."""
@@ -272,8 +321,12 @@ class _Emulated:
     """The cross-built server under qemu-user on port 0."""
 
     def __init__(self, command: list[str]) -> None:
-        self.proc = subprocess.Popen(command + ["--port", "0", "--log-level", "warn"], stdin=subprocess.DEVNULL,
-                                     stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+        self.proc = subprocess.Popen(
+            command + ["--port", "0", "--log-level", "warn"],
+            stdin=subprocess.DEVNULL,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+        )
         lines: queue.Queue[bytes] = queue.Queue()
         assert self.proc.stdout is not None
         threading.Thread(target=lambda: lines.put(self.proc.stdout.readline()), daemon=True).start()
@@ -295,8 +348,9 @@ class _Emulated:
 
 @pytest.mark.cargo
 @pytest.mark.parametrize("triple,static", [(AARCH64, False), (ARMV7, True)], ids=["aarch64", "armv7-static"])
-def test_cross_built_server_matches_native_under_qemu(triple: str, static: bool, tmp_path: Path,
-                                                      atr_formation_crate: Path, require_cargo: str) -> None:
+def test_cross_built_server_matches_native_under_qemu(
+    triple: str, static: bool, tmp_path: Path, atr_formation_crate: Path, require_cargo: str
+) -> None:
     _require_cross(triple, static)
     target = cross.KNOWN_TARGETS[triple]
     out = tmp_path / "atr_formation"
@@ -329,14 +383,22 @@ def test_cross_built_server_matches_native_under_qemu(triple: str, static: bool,
         # the vendored folder builds by hand too, offline, with the linker from its own .cargo/config.toml
         toolchain = prepare_toolchain(BuildSettings(target=triple))
         assert toolchain is not None
-        subprocess.run([toolchain.cargo, "build", "--release", "--quiet", "--offline", "--target", triple],
-                       cwd=out, env={**os.environ, **toolchain.env}, check=True, timeout=1200)
+        subprocess.run(
+            [toolchain.cargo, "build", "--release", "--quiet", "--offline", "--target", triple],
+            cwd=out,
+            env={**os.environ, **toolchain.env},
+            check=True,
+            timeout=1200,
+        )
 
     params = _case2_workload(24)
     emulated = _Emulated(command)
     try:
-        with SolverServer(atr_formation_crate) as native, native.client(timeout=30.0) as here, \
-                SolverClient(emulated.host, emulated.port, timeout=120.0) as there:
+        with (
+            SolverServer(atr_formation_crate) as native,
+            native.client(timeout=30.0) as here,
+            SolverClient(emulated.host, emulated.port, timeout=120.0) as there,
+        ):
             assert there.ping()
             worst = 0.0
             for p in params:  # one connection each: warm starts chain the same way on both

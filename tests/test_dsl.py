@@ -106,13 +106,25 @@ def test_problem_rejects_bad_constraints() -> None:
     with pytest.raises(ConfigError, match=r"^Y: BallInf has dimension 3, expected 2"):
         prob.with_aug_lagrangian_constraints(u, C.Zero(), C.BallInf(5.0, [0, 0, 0]))
     # Y must be compact and convex (the multipliers are projected onto it)
-    for y in (C.NoConstraints(), C.Rectangle([-1.0, -1.0], [1.0, math.inf]), C.Rectangle([-1.0, -1.0], None),
-              C.Halfspace([1.0, 0.0], 1.0), C.Sphere2(1.0), C.FiniteSet([[0.0, 0.0], [1.0, 1.0]]),
-              C.CartesianProduct([1, 2], [C.BallInf(1.0), C.NoConstraints()])):
+    for y in (
+        C.NoConstraints(),
+        C.Rectangle([-1.0, -1.0], [1.0, math.inf]),
+        C.Rectangle([-1.0, -1.0], None),
+        C.Halfspace([1.0, 0.0], 1.0),
+        C.Sphere2(1.0),
+        C.FiniteSet([[0.0, 0.0], [1.0, 1.0]]),
+        C.CartesianProduct([1, 2], [C.BallInf(1.0), C.NoConstraints()]),
+    ):
         with pytest.raises(ConfigError, match=r"^Y: got .*, expected a convex, bounded set"):
             prob.with_aug_lagrangian_constraints(u, C.Zero(), y)
-    for y in (C.Rectangle([-1.0, -1.0], [1.0, 1.0]), C.Ball2(3.0), C.Ball1(1.0), C.Simplex(1.0), C.Zero(),
-              C.CartesianProduct([1, 2], [C.BallInf(1.0), C.Rectangle([0.0], [2.0])])):
+    for y in (
+        C.Rectangle([-1.0, -1.0], [1.0, 1.0]),
+        C.Ball2(3.0),
+        C.Ball1(1.0),
+        C.Simplex(1.0),
+        C.Zero(),
+        C.CartesianProduct([1, 2], [C.BallInf(1.0), C.Rectangle([0.0], [2.0])]),
+    ):
         assert prob.with_aug_lagrangian_constraints(u, C.Zero(), y).y_set == y
 
 
@@ -149,14 +161,19 @@ def test_problem_accepts_lists_and_mx() -> None:
         (lambda: C.FiniteSet([]), r"^FiniteSet.points: got no points"),
         (lambda: C.FiniteSet([[0, 1], [1]]), r"^FiniteSet.points\[1\]: got 1 values, expected 2"),
         (lambda: C.SecondOrderCone(-2), r"^SecondOrderCone.alpha: got -2.0, expected a number > 0"),
-        (lambda: C.AffineSpace([[1, 0], [2, 0]], [1, 2]),
-         r"^AffineSpace.rows\[1\]: got a row that is \(nearly\) zero or a combination of the rows before it, "
-         r"expected linearly independent"),
+        (
+            lambda: C.AffineSpace([[1, 0], [2, 0]], [1, 2]),
+            r"^AffineSpace.rows\[1\]: got a row that is \(nearly\) zero or a combination of the rows before it, "
+            r"expected linearly independent",
+        ),
         # the runtime's own Gram-Schmidt test (relative 1e-10), not a looser one: Rust would reject these
         (lambda: C.AffineSpace([[1, 0], [1, 1e-11]], [0, 0]), r"^AffineSpace.rows\[1\]: got a row that is"),
         (lambda: C.AffineSpace([[1e-300, 0]], [0]), r"^AffineSpace.rows\[0\]: got a row that is"),
-        (lambda: C.Halfspace([1e-300, 0], 1.0), r"^Halfspace.normal: got \[1e-300, 0.0\], expected a vector whose "
-                                                 r"squared norm is a finite nonzero double \(got 0.0\)"),
+        (
+            lambda: C.Halfspace([1e-300, 0], 1.0),
+            r"^Halfspace.normal: got \[1e-300, 0.0\], expected a vector whose "
+            r"squared norm is a finite nonzero double \(got 0.0\)",
+        ),
         (lambda: C.Halfspace([1e200], 1.0), r"^Halfspace.normal: got \[1e\+200\], .*\(got inf\)"),
         (lambda: C.AffineSpace([[1, 0]], [1, 2]), r"^AffineSpace.b: got 2 values, expected 1"),
         (lambda: C.AffineSpace([[1], [2], [3]], [1, 2, 3]), r"^AffineSpace.rows: got 3 rows of length 1"),
@@ -185,8 +202,16 @@ def test_sets_render_rust_and_report_dimensions() -> None:
     assert C.Sphere2(1.0).dimension() is None and not C.Sphere2(1.0).is_convex()
     assert "1e-300_f64" in C.Ball2(1e-300).render_rust()
     # every set renders a boxed expression; none depends on a template testing its class
-    for s in (C.NoConstraints(), C.Zero(), C.Ball1(2.0), C.BallInf(2.0, [1, 2]), C.Halfspace([1, 2], 3),
-              C.Simplex(2.0), C.SecondOrderCone(1.0), C.AffineSpace([[1, 1]], [1])):
+    for s in (
+        C.NoConstraints(),
+        C.Zero(),
+        C.Ball1(2.0),
+        C.BallInf(2.0, [1, 2]),
+        C.Halfspace([1, 2], 3),
+        C.Simplex(2.0),
+        C.SecondOrderCone(1.0),
+        C.AffineSpace([[1, 1]], [1]),
+    ):
         assert s.render_rust().startswith("Box::new(atrgen_runtime::constraints::")
 
 
@@ -232,12 +257,12 @@ def test_solver_settings_cross_checks_and_dict() -> None:
 def test_solver_settings_match_the_rust_fields(repo_root) -> None:
     """Same names and defaults as `atrgen_runtime::Settings` (the Rust file is parsed, not imported)."""
     src = (repo_root / "solver_runtime" / "src" / "settings.rs").read_text()
-    body = src[src.index("pub struct Settings {"):]
+    body = src[src.index("pub struct Settings {") :]
     body = body[: body.index("\n}")]
     rust_fields = [line.split(":")[0].strip()[4:] for line in body.splitlines() if line.strip().startswith("pub ")]
     py_fields = [name for name, _ in SolverSettings().rust_fields()]
     assert rust_fields[1:] == py_fields  # first "pub" line is the struct itself
-    default_block = src[src.index("impl Default for Settings"):]
+    default_block = src[src.index("impl Default for Settings") :]
     for name, value in SolverSettings().to_dict().items():
         if name == "max_duration":
             assert "max_duration: Duration::from_secs(5)" in default_block and value == 5.0
@@ -548,8 +573,13 @@ def test_ocp_exact_unicycle_discretisation() -> None:
         if w == 0.0:
             x = x + 0.2 * np.array([v * np.cos(x[2]), v * np.sin(x[2]), 0.0])
         else:
-            x = x + np.array([v / w * (np.sin(x[2] + w * 0.2) - np.sin(x[2])),
-                              v / w * (np.cos(x[2]) - np.cos(x[2] + w * 0.2)), w * 0.2])
+            x = x + np.array(
+                [
+                    v / w * (np.sin(x[2] + w * 0.2) - np.sin(x[2])),
+                    v / w * (np.cos(x[2]) - np.cos(x[2] + w * 0.2)),
+                    w * 0.2,
+                ]
+            )
     got = float(ca.Function("f", [prob.u, prob.p], [prob.cost])(u, [0.1, 0.2, 0.3]))
     assert got == pytest.approx(float(x @ x), rel=1e-12)
     with pytest.raises(ConfigError, match=r"'exact_unicycle' needs k stacked unicycles \(nx = 3k, nu = 2k\)"):

@@ -80,18 +80,23 @@ def test_problem_file_errors_exit_2_naming_the_problem(tmp_path: Path) -> None:
     cases = {
         "no_fn.py": ("x = 1\n", "has no function problem()"),
         # the user's own file and line, not just the exception
-        "raises.py": ("def problem():\n    raise RuntimeError('boom')\n",
-                      "problem() in"),
-        "raises_deeper.py": ("import math\n\ndef helper():\n    return math.sqrt(-1)\n\ndef problem():\n    return helper()\n",
-                             "ValueError: math domain error (at raises_deeper.py:4, in helper: return math.sqrt(-1))"),
+        "raises.py": ("def problem():\n    raise RuntimeError('boom')\n", "problem() in"),
+        "raises_deeper.py": (
+            "import math\n\ndef helper():\n    return math.sqrt(-1)\n\ndef problem():\n    return helper()\n",
+            "ValueError: math domain error (at raises_deeper.py:4, in helper: return math.sqrt(-1))",
+        ),
         "wrong.py": ("def problem():\n    return 42\n", "problem: got int, expected an atrgen Problem"),
         "syntax.py": ("def problem(:\n", "(at syntax.py:1)"),
         "import_raise.py": ("x = 1\ny = {}['missing']\n", "KeyError: 'missing' (at import_raise.py:2, in <module>"),
-        "ocp_raise.py": (GOOD_FILE.replace("x[0] ** 2 + u[0] ** 2", "1 / 0"),
-                         "lowering the optimal-control problem failed in a user function (dynamics, cost or "
-                         "constraint): ZeroDivisionError: division by zero (at ocp_raise.py:10, in <lambda>: "),
-        "settings_raise.py": (GOOD_FILE.replace("return SolverSettings(lbfgs_memory=3)", "raise ValueError('nope')"),
-                              "solver_settings() in"),
+        "ocp_raise.py": (
+            GOOD_FILE.replace("x[0] ** 2 + u[0] ** 2", "1 / 0"),
+            "lowering the optimal-control problem failed in a user function (dynamics, cost or "
+            "constraint): ZeroDivisionError: division by zero (at ocp_raise.py:10, in <lambda>: ",
+        ),
+        "settings_raise.py": (
+            GOOD_FILE.replace("return SolverSettings(lbfgs_memory=3)", "raise ValueError('nope')"),
+            "solver_settings() in",
+        ),
     }
     for name, (text, expected) in cases.items():
         path = tmp_path / name
@@ -149,21 +154,47 @@ def test_a_non_editable_install_renders_the_same_crate(tmp_path: Path, repo_root
     # From a copy without build output: setuptools reuses a checkout's build/lib, which can hold files a
     # later commit removed (a stale src/server.rs template once).
     source = tmp_path / "source"
-    shutil.copytree(repo_root, source, ignore=shutil.ignore_patterns(
-        ".git", ".venv", "build", "target", "generated", "out", "*.egg-info", "__pycache__", ".pytest_cache"))
+    shutil.copytree(
+        repo_root,
+        source,
+        ignore=shutil.ignore_patterns(
+            ".git", ".venv", "build", "target", "generated", "out", "*.egg-info", "__pycache__", ".pytest_cache"
+        ),
+    )
     site = tmp_path / "site"
-    subprocess.run([sys.executable, "-m", "pip", "install", "-q", "--no-deps", "--no-build-isolation",
-                    "--target", str(site), str(source)], check=True, capture_output=True)
+    subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "pip",
+            "install",
+            "-q",
+            "--no-deps",
+            "--no-build-isolation",
+            "--target",
+            str(site),
+            str(source),
+        ],
+        check=True,
+        capture_output=True,
+    )
     assert (site / "atrgen" / "templates" / "crate" / "src" / "lib.rs.jinja").is_file()
     assert (site / "atrgen" / "runtime" / "Cargo.toml").is_file()
     cwd = tmp_path / "elsewhere"
     cwd.mkdir()
     env = dict(os.environ, PYTHONPATH=str(site))
-    probe = subprocess.run([sys.executable, "-c", "import atrgen; print(atrgen.__file__)"], cwd=cwd, env=env,
-                           check=True, capture_output=True, text=True)
+    probe = subprocess.run(
+        [sys.executable, "-c", "import atrgen; print(atrgen.__file__)"],
+        cwd=cwd,
+        env=env,
+        check=True,
+        capture_output=True,
+        text=True,
+    )
     assert probe.stdout.strip().startswith(str(site))  # the installed copy, not the checkout
-    subprocess.run([sys.executable, "-m", "atrgen.cli", "build", "--no-build"], cwd=cwd, env=env, check=True,
-                   capture_output=True)
+    subprocess.run(
+        [sys.executable, "-m", "atrgen.cli", "build", "--no-build"], cwd=cwd, env=env, check=True, capture_output=True
+    )
     installed = cwd / "generated" / "atr_formation"
     code, out = _run("build", "--no-build", "--out", str(tmp_path / "editable"))
     assert code == 0, out

@@ -72,7 +72,9 @@ def test_rendered_files_match_golden() -> None:
     if meta_path.read_text().strip() != ca.__version__:
         pinned = PINNED  # the C text is CasADi's; compare it only with the version it was recorded with
     mismatched = [rel for rel in pinned if _unhashed((GOLDEN / rel).read_bytes()) != _unhashed(files[rel])]
-    assert not mismatched, f"rendered files differ from tests/golden/tiny: {mismatched} (ATRGEN_UPDATE_GOLDEN=1 refreshes)"
+    assert not mismatched, (
+        f"rendered files differ from tests/golden/tiny: {mismatched} (ATRGEN_UPDATE_GOLDEN=1 refreshes)"
+    )
 
 
 def test_every_generated_file_says_so_first() -> None:

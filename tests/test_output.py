@@ -59,10 +59,20 @@ def test_bench_terminal_table_is_aligned_text_that_explains_the_sign() -> None:
 
     def summary(median: float) -> dict[str, Any]:
         t = {"median_us": median, "p90_us": median, "p99_us": median, "max_us": median}
-        return {"wall": t, "baseline": "atrgen", "ratio_to_baseline_median": median / 20.0,
-                "iterations": {"median": 4, "max": 7}, "exit_status": {"Converged": 10},
-                "accuracy": {"max_abs_rel_cost_gap": 1e-4, "p99_abs_rel_cost_gap": 5e-5,
-                             "max_distance_violation_m": -2.5e-3, "solves_within_tolerance": 10, "solves": 10}}
+        return {
+            "wall": t,
+            "baseline": "atrgen",
+            "ratio_to_baseline_median": median / 20.0,
+            "iterations": {"median": 4, "max": 7},
+            "exit_status": {"Converged": 10},
+            "accuracy": {
+                "max_abs_rel_cost_gap": 1e-4,
+                "p99_abs_rel_cost_gap": 5e-5,
+                "max_distance_violation_m": -2.5e-3,
+                "solves_within_tolerance": 10,
+                "solves": 10,
+            },
+        }
 
     text = format_text_table({"atrgen": summary(20.0), "ipopt": summary(5000.0)}, {"OpEn": "not installed"})
     lines = text.splitlines()

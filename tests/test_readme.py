@@ -84,8 +84,9 @@ def test_server_line_and_latency_command_run_as_written(readme_dir: Path) -> Non
     from atrgen.client import request_one_shot
 
     (server_line,) = _shell_lines("generated/atr_formation/bin/")
-    proc = subprocess.Popen(shlex.split(server_line), cwd=readme_dir, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                            text=True)
+    proc = subprocess.Popen(
+        shlex.split(server_line), cwd=readme_dir, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
+    )
     try:
         assert proc.stdout is not None
         first = proc.stdout.readline()
@@ -98,16 +99,22 @@ def test_server_line_and_latency_command_run_as_written(readme_dir: Path) -> Non
             proc.kill()
             proc.wait()
     (latency_line,) = _shell_lines("atrgen bench latency")
-    run = subprocess.run([sys.executable, "-m", "atrgen", *shlex.split(latency_line)[1:]], cwd=readme_dir,
-                         capture_output=True, text=True, timeout=300)
+    run = subprocess.run(
+        [sys.executable, "-m", "atrgen", *shlex.split(latency_line)[1:]],
+        cwd=readme_dir,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert run.returncode == 0, run.stderr
     assert re.search(r"persistent line mode +2000 requests +median +\d+\.\d+ ms", run.stdout), run.stdout
 
 
 def test_toml_example_is_a_valid_formation_config(tmp_path: Path) -> None:
     (tmp_path / "atr.toml").write_text(_block_with("toml", "[solver]"), encoding="utf-8")
-    result = CliRunner().invoke(atrgen, ["build", "--config", str(tmp_path / "atr.toml"), "--no-build", "--out",
-                                         str(tmp_path / "atr")])
+    result = CliRunner().invoke(
+        atrgen, ["build", "--config", str(tmp_path / "atr.toml"), "--no-build", "--out", str(tmp_path / "atr")]
+    )
     assert result.exit_code == 0, result.output
     manifest = json.loads((tmp_path / "atr" / "atrgen.json").read_text())
     assert manifest["problem"]["formation"]["N"] == 15
@@ -117,8 +124,9 @@ def test_toml_example_is_a_valid_formation_config(tmp_path: Path) -> None:
 def test_rosen_example_lowers_and_renders(tmp_path: Path) -> None:
     source = _block_with("python", "def problem():")
     (tmp_path / "rosen.py").write_text(source, encoding="utf-8")
-    result = CliRunner().invoke(atrgen, ["build", str(tmp_path / "rosen.py"), "--name", "rosen", "--no-build",
-                                         "--out", str(tmp_path / "rosen")])
+    result = CliRunner().invoke(
+        atrgen, ["build", str(tmp_path / "rosen.py"), "--name", "rosen", "--no-build", "--out", str(tmp_path / "rosen")]
+    )
     assert result.exit_code == 0, result.output
     manifest = json.loads((tmp_path / "rosen" / "atrgen.json").read_text())
     assert manifest["dimensions"] == {"n_u": 2, "n_p": 2, "n_f1": 1, "n_f2": 1}

@@ -112,8 +112,9 @@ def reference(
         for chain in chains:
             for i, p in enumerate(chain):
                 lines.append(("warm " if i else "cold ") + " ".join(f"{b:016x}" for b in _bits(p)))
-        out = subprocess.run([str(binary)], input="\n".join(lines) + "\n", capture_output=True, text=True,
-                             check=True, timeout=300).stdout.splitlines()
+        out = subprocess.run(
+            [str(binary)], input="\n".join(lines) + "\n", capture_output=True, text=True, check=True, timeout=300
+        ).stdout.splitlines()
         results, k = [], 0
         for chain in chains:
             rows = []
@@ -207,8 +208,17 @@ def test_ping_in_both_forms(server: SolverServer) -> None:
 def test_reply_has_exactly_the_optimization_engine_fields(server: SolverServer, params: np.ndarray) -> None:
     reply = json.loads(_one_shot_raw(server.port, json.dumps({"Run": {"parameter": params[0].tolist()}}).encode()))
     assert list(reply) == [
-        "exit_status", "num_outer_iterations", "num_inner_iterations", "last_problem_norm_fpr",
-        "delta_y_norm_over_c", "f2_norm", "solve_time_ms", "penalty", "solution", "lagrange_multipliers", "cost",
+        "exit_status",
+        "num_outer_iterations",
+        "num_inner_iterations",
+        "last_problem_norm_fpr",
+        "delta_y_norm_over_c",
+        "f2_norm",
+        "solve_time_ms",
+        "penalty",
+        "solution",
+        "lagrange_multipliers",
+        "cost",
     ]
     assert reply["exit_status"] in ("Converged", "NotConvergedIterations", "NotConvergedOutOfTime")
 
@@ -234,8 +244,12 @@ def test_warm_start_lowers_the_iteration_count_and_explicit_fields_override(
         second = client.solve(params[0])
         assert second.num_inner_iterations < first.num_inner_iterations
         # Explicit initial values replace the warm start: back to the cold solve, bit for bit.
-        again = client.solve(params[0], initial_guess=np.zeros(dims["n_u"]), initial_y=np.zeros(dims["n_f1"]),
-                             initial_penalty=initial_penalty)
+        again = client.solve(
+            params[0],
+            initial_guess=np.zeros(dims["n_u"]),
+            initial_y=np.zeros(dims["n_f1"]),
+            initial_penalty=initial_penalty,
+        )
     assert _same(first, cold) and _same(again, cold)
     with SolverClient("127.0.0.1", server.port) as fresh:  # a new connection starts cold
         assert _same(fresh.solve(params[0]), cold)
@@ -252,35 +266,64 @@ def _bad_requests(dims: dict, p: np.ndarray) -> list[tuple[bytes, int, str]]:
     run = lambda **body: json.dumps({"Run": body}).encode()  # noqa: E731
     return [
         (run(parameter=[0.0] * 5), 3003, f"wrong length of parameter: provided 5, expected {n_p}"),
-        (run(parameter=p.tolist(), initial_guess=[0.0] * 3), 1600,
-         f"wrong length of initial_guess: provided 3, expected {n_u}"),
-        (run(parameter=p.tolist(), initial_lagrange_multipliers=[0.0] * (n_y + 2)), 1700,
-         f"wrong length of initial_lagrange_multipliers: provided {n_y + 2}, expected {n_y}"),
+        (
+            run(parameter=p.tolist(), initial_guess=[0.0] * 3),
+            1600,
+            f"wrong length of initial_guess: provided 3, expected {n_u}",
+        ),
+        (
+            run(parameter=p.tolist(), initial_lagrange_multipliers=[0.0] * (n_y + 2)),
+            1700,
+            f"wrong length of initial_lagrange_multipliers: provided {n_y + 2}, expected {n_y}",
+        ),
         # A huge parameter overflows the cost (a huge initial guess no longer does: it is projected onto U).
         (run(parameter=[1e300] * n_p), 2000, "solver failed: non-finite ..."),
         (b'{"Run":{"parameter":[1,2', 1000, "malformed JSON: the request ended before the document was complete ..."),
         (b'{"Run" "parameter"}', 1000, "malformed JSON: expected `:` at line 1 column 8"),
         (b'{"Run":{"parameter":[0.5\xff]}}', 1000, "request is not valid UTF-8: invalid byte at offset 24"),
-        (b'{"Run":{"parameter":[NaN]}}', 1000,
-         "non-finite number literal at line 1 column 22: "
-         "JSON numbers must be finite (NaN and Infinity are not JSON)"),
+        (
+            b'{"Run":{"parameter":[NaN]}}',
+            1000,
+            "non-finite number literal at line 1 column 22: "
+            "JSON numbers must be finite (NaN and Infinity are not JSON)",
+        ),
         (b'{"Run":{"parameter":[1,-Infinity]}}', 1000, "non-finite number literal at line 1 column ..."),
         (b'{"Run":{"parameter":[1e999]}}', 1000, "non-finite number in the request (number out of range ..."),
-        (b'{"Run":{"parameter":"abc"}}', 1000, "wrong type of 'parameter': expected an array of numbers, found a string"),
+        (
+            b'{"Run":{"parameter":"abc"}}',
+            1000,
+            "wrong type of 'parameter': expected an array of numbers, found a string",
+        ),
         (b'{"Run":{"parameter":[1,true]}}', 1000, "wrong type of 'parameter[1]': expected a number, found a boolean"),
-        (run(parameter=p.tolist(), initial_penalty="high"), 1000,
-         "wrong type of 'initial_penalty': expected a number, found a string"),
-        (run(parameter=p.tolist(), initial_penalty=-1.0), 1000,
-         "invalid 'initial_penalty': provided -1, expected a positive finite number"),
-        (run(parameter=p.tolist(), initial_y=[]), 1000,
-         "unknown field 'initial_y' in Run: "
-         "expected parameter, initial_guess, initial_lagrange_multipliers or initial_penalty"),
+        (
+            run(parameter=p.tolist(), initial_penalty="high"),
+            1000,
+            "wrong type of 'initial_penalty': expected a number, found a string",
+        ),
+        (
+            run(parameter=p.tolist(), initial_penalty=-1.0),
+            1000,
+            "invalid 'initial_penalty': provided -1, expected a positive finite number",
+        ),
+        (
+            run(parameter=p.tolist(), initial_y=[]),
+            1000,
+            "unknown field 'initial_y' in Run: "
+            "expected parameter, initial_guess, initial_lagrange_multipliers or initial_penalty",
+        ),
         (b'{"Run":{}}', 1000, "missing field 'parameter' in Run"),
         (b'{"Run":[1,2]}', 1000, "wrong type of 'Run': expected an object with a 'parameter' array, found an array"),
         (b'{"Solve":1}', 1000, "unknown request 'Solve': expected Run, Ping or Kill"),
-        (b'{"Ping":1,"Run":{}}', 1000,
-         'a request is an object with exactly one key (Run, Ping or Kill), found 2 keys ["Ping", "Run"]'),
-        (b"[1,2,3]", 1000, "wrong type of request: expected an object with one key (Run, Ping or Kill), found an array"),
+        (
+            b'{"Ping":1,"Run":{}}',
+            1000,
+            'a request is an object with exactly one key (Run, Ping or Kill), found 2 keys ["Ping", "Run"]',
+        ),
+        (
+            b"[1,2,3]",
+            1000,
+            "wrong type of request: expected an object with one key (Run, Ping or Kill), found an array",
+        ),
         (b"42", 1000, "wrong type of request: expected an object with one key (Run, Ping or Kill), found a number"),
     ]
 
@@ -323,7 +366,9 @@ def test_client_raises_solver_error_with_code_and_message(server: SolverServer, 
         with pytest.raises(SolverError) as err:
             client.solve(np.zeros(dims["n_p"] + 1))
         assert (err.value.code, err.value.message) == (
-            3003, f"wrong length of parameter: provided {dims['n_p'] + 1}, expected {dims['n_p']}")
+            3003,
+            f"wrong length of parameter: provided {dims['n_p'] + 1}, expected {dims['n_p']}",
+        )
         assert client.ping()  # the connection stays usable after an error reply
 
 
@@ -395,8 +440,9 @@ def test_latency_command_prints_median_and_p99_of_both_forms(server: SolverServe
 
     from atrgen.cli import atrgen
 
-    result = CliRunner().invoke(atrgen, ["bench", "latency", "--port", str(server.port), "--requests", "20",
-                                         "--warmup", "2"])
+    result = CliRunner().invoke(
+        atrgen, ["bench", "latency", "--port", str(server.port), "--requests", "20", "--warmup", "2"]
+    )
     assert result.exit_code == 0, result.output
     lines = result.stdout.splitlines()
     for form in ("persistent line mode", "one-shot (OpEn form)"):
@@ -465,9 +511,12 @@ def test_timeouts_and_the_connection_limit(crate: Path, params: np.ndarray, cold
     with SolverServer(crate, request_timeout_s=0.3, idle_timeout_s=0.6, max_connections=2) as srv:
         partial = Line(srv.port)
         partial.send(b'{"Ping":')
-        _check_error(json.loads(partial.line()), 1000,
-                     "request timed out: 8 bytes received without a newline or end of stream within 0.3 s; "
-                     "end a request with a newline (line mode) or half-close after it (one-shot)")
+        _check_error(
+            json.loads(partial.line()),
+            1000,
+            "request timed out: 8 bytes received without a newline or end of stream within 0.3 s; "
+            "end a request with a newline (line mode) or half-close after it (one-shot)",
+        )
         assert partial.closed()
         partial.close()
 
@@ -545,8 +594,13 @@ def test_port_in_use_is_a_clear_startup_error(crate: Path, server: SolverServer)
 def test_server_module_unit_tests_pass(crate: Path, require_cargo: str) -> None:
     # The copy of atrgen_server inside the generated crate, with its own unit tests.
     name = json.loads((crate / "atrgen.json").read_text())["name"]
-    done = subprocess.run([require_cargo, "test", "--release", "--quiet", "-p", f"{name}_server"], cwd=crate,
-                          capture_output=True, text=True, timeout=590)
+    done = subprocess.run(
+        [require_cargo, "test", "--release", "--quiet", "-p", f"{name}_server"],
+        cwd=crate,
+        capture_output=True,
+        text=True,
+        timeout=590,
+    )
     assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
     assert "test result: ok" in done.stdout
 
@@ -557,8 +611,12 @@ def test_atrgen_serve_runs_the_built_server_in_the_foreground(crate: Path) -> No
 
     atrgen = shutil.which("atrgen", path=str(Path(sys.executable).parent))
     assert atrgen is not None, "the atrgen console script is not installed next to this Python"
-    process = subprocess.Popen([atrgen, "serve", str(crate), "--port", "0", "--log-level", "error"],
-                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    process = subprocess.Popen(
+        [atrgen, "serve", str(crate), "--port", "0", "--log-level", "error"],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     try:
         assert process.stdout is not None
         first = process.stdout.readline()
@@ -580,6 +638,7 @@ def test_optimization_engine_python_client_works_unchanged(
 ) -> None:
     """opengen's own TCP client (one-shot form) against an atrgen server (opengen is a test dependency)."""
     from opengen.tcp import optimizer_tcp_manager as tcp
+
     manager = tcp.OptimizerTcpManager(ip="127.0.0.1", port=server.port)
     assert manager.ping() == {"Pong": 1}
     response = manager.call(params[0].tolist())
@@ -589,7 +648,10 @@ def test_optimization_engine_python_client_works_unchanged(
     assert len(status.lagrange_multipliers) == dims["n_f1"] and status.cost >= 0.0
     bad = manager.call([0.0] * 3)
     assert not bad.is_ok()
-    assert (bad.get().code, bad.get().message) == (3003, f"wrong length of parameter: provided 3, expected {dims['n_p']}")
+    assert (bad.get().code, bad.get().message) == (
+        3003,
+        f"wrong length of parameter: provided 3, expected {dims['n_p']}",
+    )
     guess = manager.call(params[0].tolist(), initial_guess=[0.0] * 2)
     assert not guess.is_ok() and guess.get().code == 1600
     with SolverServer(crate) as own:  # Kill through opengen stops the server with exit code 0

@@ -51,11 +51,15 @@ def test_pretty_printed_one_shot_requests_get_one_answer(server: SolverServer, p
     assert json.loads(reply)["exit_status"] == "Converged"  # one document, not 118 errors
 
 
-def test_documents_spanning_lines_and_several_per_line_are_answered_in_order(server: SolverServer,
-                                                                              p: list[float]) -> None:
+def test_documents_spanning_lines_and_several_per_line_are_answered_in_order(
+    server: SolverServer, p: list[float]
+) -> None:
     with socket.create_connection(("127.0.0.1", server.port), timeout=15.0) as sock:
-        sock.sendall(b'{\n "Ping": 1\n}\n' + json.dumps({"Run": {"parameter": p}}, indent=1).encode()
-                     + b'\n{"Ping":1} {"Jump":1}\n{"Ping":1}\n')
+        sock.sendall(
+            b'{\n "Ping": 1\n}\n'
+            + json.dumps({"Run": {"parameter": p}}, indent=1).encode()
+            + b'\n{"Ping":1} {"Jump":1}\n{"Ping":1}\n'
+        )
         got, buffer = [], b""
         while len(got) < 5:
             buffer += sock.recv(65536)
@@ -77,13 +81,17 @@ def test_a_broken_line_is_answered_at_once_and_the_next_line_still_served(server
     assert second == {"Pong": 1}
 
 
-@pytest.mark.parametrize("body, message", [
-    ('{"Run":{"parameter":[1,2,3,4,5],"parameter":%s}}', "duplicate key 'parameter' in Run"),
-    ('{"Run":{"parameter":%s,"initial_penalty":5,"initial_penalty":-1}}', "duplicate key 'initial_penalty' in Run"),
-    ('{"Run":{"parameter":%s},"Run":{"parameter":%s}}', "duplicate key 'Run' in the request"),
-])
-def test_duplicate_keys_are_a_1000_naming_the_key(server: SolverServer, p: list[float], body: str,
-                                                  message: str) -> None:
+@pytest.mark.parametrize(
+    "body, message",
+    [
+        ('{"Run":{"parameter":[1,2,3,4,5],"parameter":%s}}', "duplicate key 'parameter' in Run"),
+        ('{"Run":{"parameter":%s,"initial_penalty":5,"initial_penalty":-1}}', "duplicate key 'initial_penalty' in Run"),
+        ('{"Run":{"parameter":%s},"Run":{"parameter":%s}}', "duplicate key 'Run' in the request"),
+    ],
+)
+def test_duplicate_keys_are_a_1000_naming_the_key(
+    server: SolverServer, p: list[float], body: str, message: str
+) -> None:
     text = body.replace("%s", json.dumps(p))
     reply = json.loads(_one_shot(server.port, text.encode()))
     assert reply == {"type": "Error", "code": 1000, "message": message}
@@ -129,8 +137,9 @@ def _peak_rss_kib(pid: int) -> int:
 
 
 @pytest.mark.parametrize("kind, bound_mib", [("malformed", 64), ("wrong-type", 64), ("valid", 32)])
-def test_peak_memory_under_a_flood_of_64_clients(atr_formation_crate: Path, p: list[float], kind: str,
-                                                 bound_mib: int) -> None:
+def test_peak_memory_under_a_flood_of_64_clients(
+    atr_formation_crate: Path, p: list[float], kind: str, bound_mib: int
+) -> None:
     """64 clients at once: ~1 MiB of malformed JSON each (a syntax fault somewhere, or a wrong type at the end),
     or a stream of valid Runs each; the server's VmHWM bounded."""
     rng = np.random.default_rng(5)
@@ -192,8 +201,11 @@ def test_one_peer_cannot_hold_every_slot(atr_formation_crate: Path) -> None:
                 sock.sendall(b'{"Ping":1}\n')
                 assert sock.recv(100) == b'{"Pong":1}\n'
             refused = json.loads(_one_shot(srv.port, b'{"Ping":1}'))
-            assert refused == {"type": "Error", "code": 1000,
-                               "message": "server busy: 2 connections open from 127.0.0.1, the limit per peer is 2"}
+            assert refused == {
+                "type": "Error",
+                "code": 1000,
+                "message": "server busy: 2 connections open from 127.0.0.1, the limit per peer is 2",
+            }
         finally:
             for sock in held:
                 sock.close()

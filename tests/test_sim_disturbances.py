@@ -98,7 +98,9 @@ def test_push_moves_the_truth_and_not_the_odometry():
 def test_slip_moves_the_odometry_and_not_the_truth():
     traj = straight_line(n_steps=400)
     clean = simulate(traj, ReferenceFollower(), seed=2)
-    slipped = simulate(traj, ReferenceFollower(), seed=2, disturbances=["slip:robot=1,wheel=both,size=0.01,duration=0.1,step=200"])
+    slipped = simulate(
+        traj, ReferenceFollower(), seed=2, disturbances=["slip:robot=1,wheel=both,size=0.01,duration=0.1,step=200"]
+    )
     np.testing.assert_array_equal(slipped.states, clean.states)
     # The estimate of robot 1 runs ~1 cm ahead (+Y) after the slip, less what the camera pulled back.
     ahead = slipped.filtered[211, 1] - clean.filtered[211, 1]
@@ -207,7 +209,9 @@ def test_robust_estimator_without_disturbance_changes_nothing():
 
 def test_truth_to_controller_gives_the_truth_and_still_runs_the_filter():
     traj = straight_line(n_steps=300)
-    r = simulate(traj, ReferenceFollower(), seed=0, truth_to_controller=True, disturbances=["push:robot=1,size=0.01,step=100"])
+    r = simulate(
+        traj, ReferenceFollower(), seed=0, truth_to_controller=True, disturbances=["push:robot=1,size=0.01,step=100"]
+    )
     np.testing.assert_array_equal(r.estimates, r.states)
     assert r.filtered is not None and 0 < r.metrics()["max_estimate_error_m"][0] < 0.02
     assert r.metrics()["truth_to_controller"] is True
@@ -241,7 +245,9 @@ def test_cli_sim_with_disturbances_writes_their_metrics_rows_and_plots(tmp_path)
     traj = straight_line(n_steps=300)
     rows = [",".join(CSV_COLUMNS)]
     for k in range(traj.n_steps):
-        rows.append(",".join(repr(float(getattr(traj, f)[k, j])) for j in (0, 1) for f in ("X", "Y", "phi", "v", "omega")))
+        rows.append(
+            ",".join(repr(float(getattr(traj, f)[k, j])) for j in (0, 1) for f in ("X", "Y", "phi", "v", "omega"))
+        )
     path = tmp_path / "line.csv"
     path.write_text("\n".join(rows) + "\n")
     out = tmp_path / "out"

@@ -51,9 +51,7 @@ def test_default_ds_is_the_position_increment_with_full_covariances(seed):
     Ps = [P0.copy() for _ in range(n)]
     for _ in range(10):
         # Increments that drive a few cm and turn by up to a radian (the turn must not count).
-        dx = np.column_stack(
-            [rng.uniform(-0.05, 0.05, n), rng.uniform(-0.05, 0.05, n), rng.uniform(-1.0, 1.0, n)]
-        )
+        dx = np.column_stack([rng.uniform(-0.05, 0.05, n), rng.uniform(-0.05, 0.05, n), rng.uniform(-1.0, 1.0, n)])
         z = np.array([xs[i] + dx[i] for i in range(n)]) + rng.normal(scale=0.01, size=(n, 3))
         kf.predict(dx)
         for i in range(n):

@@ -33,8 +33,18 @@ from atrgen.problem import Problem
 from atrgen.render import RenderedCrate, read_manifest, render_crate, write_crate
 from atrgen.settings import BuildSettings, SolverSettings
 
-__all__ = ["BuildResult", "build_crate", "cargo_build", "cargo_vendor", "server_binary_path", "as_problem",
-           "check_target_installed", "cargo_target", "prepare_toolchain", "default_cargo_target_dir"]
+__all__ = [
+    "BuildResult",
+    "build_crate",
+    "cargo_build",
+    "cargo_vendor",
+    "server_binary_path",
+    "as_problem",
+    "check_target_installed",
+    "cargo_target",
+    "prepare_toolchain",
+    "default_cargo_target_dir",
+]
 
 Echo = Callable[[str], None]
 # cargo status lines worth showing while it runs (the rest is noise or goes into the error report).
@@ -66,8 +76,10 @@ def as_problem(obj: Any, where: str = "problem") -> Problem:
         except Exception as err:  # the dynamics and costs are user callbacks; they may raise anything
             from atrgen.problems import describe_user_error
 
-            raise ConfigError(f"{where}: lowering the optimal-control problem failed in a user function "
-                              f"(dynamics, cost or constraint): {describe_user_error(err)}") from None
+            raise ConfigError(
+                f"{where}: lowering the optimal-control problem failed in a user function "
+                f"(dynamics, cost or constraint): {describe_user_error(err)}"
+            ) from None
     if isinstance(obj, Problem):
         return obj
     raise ConfigError(f"{where}: got {type(obj).__name__}, expected an atrgen Problem or OptimalControlProblem")
@@ -172,7 +184,9 @@ def build_crate(
     return BuildResult(crate_dir, binary, False, changed, rendered.input_hash, archive)
 
 
-def _bundle(crate_dir: Path, binary: Path, build: BuildSettings, bundle: BundleSettings | None, say: Echo) -> Path | None:
+def _bundle(
+    crate_dir: Path, binary: Path, build: BuildSettings, bundle: BundleSettings | None, say: Echo
+) -> Path | None:
     if bundle is None:
         return None
     archive = write_bundle(crate_dir, binary, build, bundle)
@@ -211,9 +225,9 @@ def _cargo() -> str:
     return cargo
 
 
-def _run_streaming(cmd: list[str], cwd: Path, echo: Echo,
-                   extra_env: dict[str, str] | None = None,
-                   progress: Echo | None = None) -> tuple[int, list[str], list[str]]:
+def _run_streaming(
+    cmd: list[str], cwd: Path, echo: Echo, extra_env: dict[str, str] | None = None, progress: Echo | None = None
+) -> tuple[int, list[str], list[str]]:
     """Run `cmd`, echoing cargo's status lines from stderr and handing its progress bar to `progress`.
 
     Returns (code, stdout lines, stderr lines without the progress bar).
@@ -266,8 +280,13 @@ def _error_report(err_lines: list[str], limit: int = 80) -> str:
     return "\n".join(tail)
 
 
-def cargo_build(crate_dir: Path, build: BuildSettings, echo: Echo | None = None,
-                toolchain: RustToolchain | None = None, progress: Echo | None = None) -> Path:
+def cargo_build(
+    crate_dir: Path,
+    build: BuildSettings,
+    echo: Echo | None = None,
+    toolchain: RustToolchain | None = None,
+    progress: Echo | None = None,
+) -> Path:
     """`cargo build` the crate; returns the path of the `NAME-server` executable cargo produced.
 
     The build runs in `default_cargo_target_dir()`, shared by every crate (each crate's version carries
@@ -284,16 +303,26 @@ def cargo_build(crate_dir: Path, build: BuildSettings, echo: Echo | None = None,
             env["RUSTFLAGS"] = os.environ["RUSTFLAGS"] + " " + _STATIC_FLAGS
         else:
             env[linker_env_var(target).replace("_LINKER", "_RUSTFLAGS")] = _STATIC_FLAGS
-    cmd = [toolchain.cargo if toolchain else _cargo(), "build", "--manifest-path", str(crate_dir / "Cargo.toml"), "--bins",
-           "--message-format=json-render-diagnostics"]
+    cmd = [
+        toolchain.cargo if toolchain else _cargo(),
+        "build",
+        "--manifest-path",
+        str(crate_dir / "Cargo.toml"),
+        "--bins",
+        "--message-format=json-render-diagnostics",
+    ]
     if not build.debug:
         cmd.append("--release")
     if target:
         cmd += ["--target", target]
     if _vendored(crate_dir):
         cmd.append("--offline")
-    what = ", ".join([build.profile] + ([target] if target else []) + (["static"] if build.static else [])
-                     + ([f"rustc {toolchain.version} {toolchain.rustc}"] if toolchain and toolchain.env else []))
+    what = ", ".join(
+        [build.profile]
+        + ([target] if target else [])
+        + (["static"] if build.static else [])
+        + ([f"rustc {toolchain.version} {toolchain.rustc}"] if toolchain and toolchain.env else [])
+    )
     say(f"cargo build ({what}) of {build.name} ...")
     code, out_lines, err_lines = _run_streaming(cmd, crate_dir, say, env, progress)
     if code != 0:
@@ -308,8 +337,11 @@ def cargo_build(crate_dir: Path, build: BuildSettings, echo: Echo | None = None,
         if msg.get("reason") == "compiler-artifact" and msg.get("target", {}).get("name") == wanted:
             exe = msg.get("executable") or exe
     if not exe or not Path(exe).is_file():
-        raise BuildError(f"cargo build of {build.name!r} succeeded but produced no {wanted} executable", cmd,
-                         _error_report(err_lines))
+        raise BuildError(
+            f"cargo build of {build.name!r} succeeded but produced no {wanted} executable",
+            cmd,
+            _error_report(err_lines),
+        )
     return Path(exe)
 
 

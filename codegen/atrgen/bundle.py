@@ -128,26 +128,37 @@ def _arch_text(triple: str, binary: Path) -> str:
     return f"{triple} ({ELF_MACHINES.get(machine or -1, 'ELF machine ' + str(machine))})"
 
 
-def bundle_readme(name: str, triple: str, binary: Path, build: BuildSettings, bundle: BundleSettings,
-                  folder: str) -> str:
+def bundle_readme(
+    name: str, triple: str, binary: Path, build: BuildSettings, bundle: BundleSettings, folder: str
+) -> str:
     """Install and check instructions for the person at the robot."""
     service = _service_name(name)
     glibc = required_glibc(binary)
     if glibc is None:
         libc = "It is linked statically: it needs no C library on the board and runs on any Linux of this architecture."
     else:
-        libc = (f"It is linked dynamically against glibc and needs glibc >= {glibc} on the board (`ldd --version`; "
-                "Raspberry Pi OS Bookworm, Debian 12, Ubuntu 22.04 / JetPack 6 and newer have it). For an older "
-                "system build with `atrgen build --target ... --static --bundle`.")
+        libc = (
+            f"It is linked dynamically against glibc and needs glibc >= {glibc} on the board (`ldd --version`; "
+            "Raspberry Pi OS Bookworm, Debian 12, Ubuntu 22.04 / JetPack 6 and newer have it). For an older "
+            "system build with `atrgen build --target ... --static --bundle`."
+        )
     if bundle.loopback:
-        exposure = (f"The server listens on {bundle.host}:{bundle.port} only: programs on the robot can reach it, "
-                    "nothing on the network can (the unit also denies every other IP address).")
+        exposure = (
+            f"The server listens on {bundle.host}:{bundle.port} only: programs on the robot can reach it, "
+            "nothing on the network can (the unit also denies every other IP address)."
+        )
     else:
-        exposure = (f"The server listens on {bundle.host}:{bundle.port}. **Every machine that can reach this address "
-                    "can use it**: the protocol has no authentication or encryption, any client can make it solve "
-                    "(and use CPU time the controller needs) and `{{\"Kill\": 1}}` stops it (exit code 0, so systemd "
-                    "does not restart it). Bind 127.0.0.1 (the default) unless another computer must call the "
-                    "solver, and then allow only that computer in a firewall.").replace("{{", "{").replace("}}", "}")
+        exposure = (
+            (
+                f"The server listens on {bundle.host}:{bundle.port}. **Every machine that can reach this address "
+                "can use it**: the protocol has no authentication or encryption, any client can make it solve "
+                '(and use CPU time the controller needs) and `{{"Kill": 1}}` stops it (exit code 0, so systemd '
+                "does not restart it). Bind 127.0.0.1 (the default) unless another computer must call the "
+                "solver, and then allow only that computer in a firewall."
+            )
+            .replace("{{", "{")
+            .replace("}}", "}")
+        )
     return f"""# {name} solver server for {triple}
 
 {generated_banner("").strip()}
@@ -180,7 +191,7 @@ sudo systemctl enable --now {service}.service
 systemctl status {service}.service            # active (running)
 journalctl -u {service}.service -n 20         # "listening on {bundle.host}:{bundle.port}"
 # Ping from the robot (bash; one request line, one reply line): prints {{"Pong":1}}
-exec 3<>/dev/tcp/{'127.0.0.1' if bundle.loopback else bundle.host}/{bundle.port}; echo '{{"Ping":1}}' >&3; head -n 1 <&3; exec 3<&-
+exec 3<>/dev/tcp/{"127.0.0.1" if bundle.loopback else bundle.host}/{bundle.port}; echo '{{"Ping":1}}' >&3; head -n 1 <&3; exec 3<&-
 ```
 
 Before installing, `./{name}-server --port 0` in this folder must print `listening on 127.0.0.1:PORT`
@@ -208,12 +219,18 @@ def write_bundle(crate_dir: Path, binary: Path, build: BuildSettings, bundle: Bu
     manifest = (crate_dir / "atrgen.json").read_bytes()
     description = f"{build.name} NMPC solver"
     members = [
-        _member(f"{folder}/README.md",
-                bundle_readme(build.name, triple, binary, build, bundle, folder).encode("utf-8"), 0o644),
+        _member(
+            f"{folder}/README.md",
+            bundle_readme(build.name, triple, binary, build, bundle, folder).encode("utf-8"),
+            0o644,
+        ),
         _member(f"{folder}/atrgen.json", manifest, 0o644),
         _member(f"{folder}/{build.name}-server", Path(binary).read_bytes(), 0o755),
-        _member(f"{folder}/{_service_name(build.name)}.service",
-                systemd_unit(build.name, bundle, description).encode("utf-8"), 0o644),
+        _member(
+            f"{folder}/{_service_name(build.name)}.service",
+            systemd_unit(build.name, bundle, description).encode("utf-8"),
+            0o644,
+        ),
     ]
     archive = crate_dir / "dist" / f"{folder}.tar.gz"
     archive.parent.mkdir(parents=True, exist_ok=True)

@@ -97,7 +97,11 @@ def build_psi_grad(problem: Problem, name: str) -> ca.Function | None:
     grad = ca.gradient(problem.cost + 0.5 * c * ca.sumsqr(f2), u)
     try:
         return ca.Function(
-            f"{name}_psi_grad", [u, p, c], [problem.cost, f2, grad], ["u", "p", "c"], ["f", "f2", "grad"],
+            f"{name}_psi_grad",
+            [u, p, c],
+            [problem.cost, f2, grad],
+            ["u", "p", "c"],
+            ["f", "f2", "grad"],
             {"cse": True},
         )
     except RuntimeError as err:

@@ -59,27 +59,61 @@ def atrgen() -> None:
 
 @atrgen.command("build")
 @click.argument("problem", required=False, metavar="[PROBLEM]")
-@click.option("--config", "config_path", type=click.Path(exists=True, dir_okay=False, path_type=Path),
-              help="TOML file: for atr_formation its fields (N, Ts, q, qf, r, l, delta, v_max, w_max, "
-                   "discretisation, Q, Qf, R) and a [solver] table; for a PROBLEM file only [solver].")
+@click.option(
+    "--config",
+    "config_path",
+    type=click.Path(exists=True, dir_okay=False, path_type=Path),
+    help="TOML file: for atr_formation its fields (N, Ts, q, qf, r, l, delta, v_max, w_max, "
+    "discretisation, Q, Qf, R) and a [solver] table; for a PROBLEM file only [solver].",
+)
 @click.option("--name", help="Crate / binary name, lowercase snake_case [default: the problem's or the file's name].")
-@click.option("--out", "out_dir", type=click.Path(file_okay=False, path_type=Path),
-              help="Crate directory [default: generated/NAME].")
+@click.option(
+    "--out",
+    "out_dir",
+    type=click.Path(file_okay=False, path_type=Path),
+    help="Crate directory [default: generated/NAME].",
+)
 @click.option("--debug", is_flag=True, help="Build the debug profile instead of release.")
 @click.option("--no-build", is_flag=True, help="Only generate the crate; do not run cargo.")
-@click.option("--vendor", is_flag=True, help="Run `cargo vendor` so the crate builds offline (`cargo build --offline`).")
-@click.option("--target", help="Rust target triple to cross-compile for, e.g. aarch64-unknown-linux-gnu or "
-                                "armv7-unknown-linux-gnueabihf; the server goes to OUT/bin/TRIPLE/.")
-@click.option("--static", "static", is_flag=True,
-              help="Link the C library in (+crt-static): the server runs on any Linux of its architecture.")
-@click.option("--bundle", is_flag=True,
-              help="Also write OUT/dist/NAME-server-TRIPLE.tar.gz: server, hardened systemd unit, manifest, README.")
+@click.option(
+    "--vendor", is_flag=True, help="Run `cargo vendor` so the crate builds offline (`cargo build --offline`)."
+)
+@click.option(
+    "--target",
+    help="Rust target triple to cross-compile for, e.g. aarch64-unknown-linux-gnu or "
+    "armv7-unknown-linux-gnueabihf; the server goes to OUT/bin/TRIPLE/.",
+)
+@click.option(
+    "--static",
+    "static",
+    is_flag=True,
+    help="Link the C library in (+crt-static): the server runs on any Linux of its architecture.",
+)
+@click.option(
+    "--bundle",
+    is_flag=True,
+    help="Also write OUT/dist/NAME-server-TRIPLE.tar.gz: server, hardened systemd unit, manifest, README.",
+)
 @click.option("--host", default=None, help="Address the bundled service binds [default: 127.0.0.1, the robot only].")
-@click.option("--port", type=click.IntRange(1, 65535), default=None, help="Port of the bundled service [default: 8333].")
+@click.option(
+    "--port", type=click.IntRange(1, 65535), default=None, help="Port of the bundled service [default: 8333]."
+)
 @quiet_option
-def build_command(problem: str | None, config_path: Path | None, name: str | None, out_dir: Path | None,
-                  debug: bool, no_build: bool, vendor: bool, target: str | None, static: bool, bundle: bool,
-                  host: str | None, port: int | None, quiet: bool) -> None:
+def build_command(
+    problem: str | None,
+    config_path: Path | None,
+    name: str | None,
+    out_dir: Path | None,
+    debug: bool,
+    no_build: bool,
+    vendor: bool,
+    target: str | None,
+    static: bool,
+    bundle: bool,
+    host: str | None,
+    port: int | None,
+    quiet: bool,
+) -> None:
     """Generate a solver crate and build its server binary.
 
     PROBLEM is a built-in problem [default: atr_formation, the two-robot formation] or a Python
@@ -103,18 +137,29 @@ def build_command(problem: str | None, config_path: Path | None, name: str | Non
     console = Console(quiet)
     spec = problem_source(problem).load(read_config(config_path) if config_path else None)
     name = spec.default_name if name is None else name
-    settings = BuildSettings(name=name, out_dir=out_dir or Path("generated") / name, debug=debug, target=target,
-                             vendor=vendor, static=static)
+    settings = BuildSettings(
+        name=name, out_dir=out_dir or Path("generated") / name, debug=debug, target=target, vendor=vendor, static=static
+    )
     for flag, value in (("--host", host), ("--port", port)):
         if value is not None and not bundle:
-            raise ConfigError(f"{flag}: got {value!r}, but it is only used with --bundle (`atrgen serve --host` "
-                              "runs a server here)")
+            raise ConfigError(
+                f"{flag}: got {value!r}, but it is only used with --bundle (`atrgen serve --host` runs a server here)"
+            )
     from atrgen.bundle import BundleSettings
 
     bundle_settings = BundleSettings(host=host or "127.0.0.1", port=port or 8333) if bundle else None
-    result = build_crate(spec.problem, settings, spec.solver, no_build=no_build, description=spec.description,
-                         extra_manifest=spec.extra_manifest, notes=spec.notes, echo=console.echo,
-                         progress=console.progress, bundle=bundle_settings)
+    result = build_crate(
+        spec.problem,
+        settings,
+        spec.solver,
+        no_build=no_build,
+        description=spec.description,
+        extra_manifest=spec.extra_manifest,
+        notes=spec.notes,
+        echo=console.echo,
+        progress=console.progress,
+        bundle=bundle_settings,
+    )
     if result.binary is not None:
         click.echo(f"server: {result.binary}")
     else:
@@ -135,10 +180,20 @@ atrgen.add_command(campaign_command)
 @atrgen.command("serve")
 @click.argument("crate", required=False, type=click.Path(path_type=Path), default=Path("generated/atr_formation"))
 @click.option("--host", default="127.0.0.1", show_default=True, help="Address to bind.")
-@click.option("--port", type=click.IntRange(0, 65535), default=8333, show_default=True,
-              help="Port to bind; 0 picks a free one (the first stdout line says which).")
-@click.option("--log-level", type=click.Choice(["error", "warn", "info", "debug"]), default="info",
-              show_default=True, help="Verbosity of the server's stderr log.")
+@click.option(
+    "--port",
+    type=click.IntRange(0, 65535),
+    default=8333,
+    show_default=True,
+    help="Port to bind; 0 picks a free one (the first stdout line says which).",
+)
+@click.option(
+    "--log-level",
+    type=click.Choice(["error", "warn", "info", "debug"]),
+    default="info",
+    show_default=True,
+    help="Verbosity of the server's stderr log.",
+)
 @click.option("--max-request-bytes", type=click.IntRange(min=64), help="Largest request [default: 1048576].")
 def serve_command(crate: Path, host: str, port: int, log_level: str, max_request_bytes: int | None) -> None:
     """Run a built solver server in the foreground until Kill, Ctrl-C or SIGTERM.

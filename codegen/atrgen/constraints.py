@@ -174,9 +174,7 @@ class Rectangle(Constraint):
             raise ConfigError("Rectangle: got xmin=None and xmax=None, expected at least one bound")
         if xmin is not None and xmax is not None:
             if len(xmin) != len(xmax):
-                raise ConfigError(
-                    f"Rectangle.xmax: got {len(xmax)} values, expected {len(xmin)} (the length of xmin)"
-                )
+                raise ConfigError(f"Rectangle.xmax: got {len(xmax)} values, expected {len(xmin)} (the length of xmin)")
             for i, (lo, hi) in enumerate(zip(xmin, xmax, strict=True)):
                 if lo > hi:
                     raise ConfigError(f"Rectangle.xmin[{i}]: got {lo}, expected <= xmax[{i}] = {hi}")
@@ -280,8 +278,10 @@ class Halfspace(Constraint):
         # the runtime divides by |normal|^2, computed as below; it rejects one that under- or overflows
         normal_sq = _seq_sum(v * v for v in normal)
         if normal_sq == 0.0 or not math.isfinite(normal_sq):
-            raise ConfigError(f"Halfspace.normal: got {list(normal)}, expected a vector whose squared norm is a "
-                              f"finite nonzero double (got {normal_sq}); rescale the normal and the offset")
+            raise ConfigError(
+                f"Halfspace.normal: got {list(normal)}, expected a vector whose squared norm is a "
+                f"finite nonzero double (got {normal_sq}); rescale the normal and the offset"
+            )
         object.__setattr__(self, "normal", normal)
         object.__setattr__(self, "offset", _scalar("Halfspace.offset", self.offset))
 
@@ -370,9 +370,11 @@ class AffineSpace(Constraint):
         b = _floats("AffineSpace.b", self.b, length=len(rows))
         dependent = _first_dependent_row(rows)
         if dependent is not None:
-            raise ConfigError(f"AffineSpace.rows[{dependent}]: got a row that is (nearly) zero or a combination of the "
-                              "rows before it, "
-                              "expected linearly independent rows (full row rank, relative tolerance 1e-10)")
+            raise ConfigError(
+                f"AffineSpace.rows[{dependent}]: got a row that is (nearly) zero or a combination of the "
+                "rows before it, "
+                "expected linearly independent rows (full row rank, relative tolerance 1e-10)"
+            )
         object.__setattr__(self, "rows", rows)
         object.__setattr__(self, "b", b)
 
@@ -429,9 +431,7 @@ class CartesianProduct(Constraint):
         if not segs:
             raise ConfigError("CartesianProduct.segments: got no segments, expected at least one")
         if len(segs) != len(sets):
-            raise ConfigError(
-                f"CartesianProduct.sets: got {len(sets)} sets, expected {len(segs)} (one per segment)"
-            )
+            raise ConfigError(f"CartesianProduct.sets: got {len(sets)} sets, expected {len(segs)} (one per segment)")
         prev = 0
         for k, (end, s) in enumerate(zip(segs, sets, strict=True)):
             if not isinstance(end, int) or isinstance(end, bool) or end <= prev:

@@ -23,8 +23,20 @@ from typing import Literal
 
 from atrgen.errors import ConfigError
 
-__all__ = ["CrossTarget", "KNOWN_TARGETS", "RustToolchain", "cargo_config", "check_c_toolchain", "elf_interpreter", "elf_machine",
-           "find_rust_toolchain", "host_triple", "linker_env_var", "qemu_command", "required_glibc"]
+__all__ = [
+    "CrossTarget",
+    "KNOWN_TARGETS",
+    "RustToolchain",
+    "cargo_config",
+    "check_c_toolchain",
+    "elf_interpreter",
+    "elf_machine",
+    "find_rust_toolchain",
+    "host_triple",
+    "linker_env_var",
+    "qemu_command",
+    "required_glibc",
+]
 
 
 @dataclass(frozen=True)
@@ -45,12 +57,28 @@ class CrossTarget:
 KNOWN_TARGETS: dict[str, CrossTarget] = {
     t.triple: t
     for t in (
-        CrossTarget("aarch64-unknown-linux-gnu", "aarch64-linux-gnu-gcc", "gcc-aarch64-linux-gnu",
-                    "libc6-dev-arm64-cross", "arm64", "qemu-aarch64", "/usr/aarch64-linux-gnu", 183,
-                    "64-bit ARM: Raspberry Pi 3/4/5 with a 64-bit OS, Jetson, most current boards"),
-        CrossTarget("armv7-unknown-linux-gnueabihf", "arm-linux-gnueabihf-gcc", "gcc-arm-linux-gnueabihf",
-                    "libc6-dev-armhf-cross", "armhf", "qemu-arm", "/usr/arm-linux-gnueabihf", 40,
-                    "32-bit ARMv7 with hard float: Raspberry Pi 2/3/4 with a 32-bit OS, BeagleBone"),
+        CrossTarget(
+            "aarch64-unknown-linux-gnu",
+            "aarch64-linux-gnu-gcc",
+            "gcc-aarch64-linux-gnu",
+            "libc6-dev-arm64-cross",
+            "arm64",
+            "qemu-aarch64",
+            "/usr/aarch64-linux-gnu",
+            183,
+            "64-bit ARM: Raspberry Pi 3/4/5 with a 64-bit OS, Jetson, most current boards",
+        ),
+        CrossTarget(
+            "armv7-unknown-linux-gnueabihf",
+            "arm-linux-gnueabihf-gcc",
+            "gcc-arm-linux-gnueabihf",
+            "libc6-dev-armhf-cross",
+            "armhf",
+            "qemu-arm",
+            "/usr/arm-linux-gnueabihf",
+            40,
+            "32-bit ARMv7 with hard float: Raspberry Pi 2/3/4 with a 32-bit OS, BeagleBone",
+        ),
     )
 }
 
@@ -83,19 +111,20 @@ def cargo_config(banner: str, vendored: bool = False) -> str:
     """
     lines = [banner.rstrip("\n"), "# Cross builds: the linker and C compiler per target (Debian's cross packages).", ""]
     for t in KNOWN_TARGETS.values():
-        lines += [f"[target.{t.triple}]  # apt-get install {t.gcc_package} {t.libc_package}",
-                  f'linker = "{t.gcc}"', ""]
+        lines += [f"[target.{t.triple}]  # apt-get install {t.gcc_package} {t.libc_package}", f'linker = "{t.gcc}"', ""]
     lines.append("[env]  # the C compiler the `cc` crate uses for the CasADi code")
     for t in KNOWN_TARGETS.values():
         lines.append(f'CC_{t.triple.replace("-", "_")} = "{t.gcc}"')
     lines.append("# no fused multiply-add in the C code: the board computes the same bits as an x86-64 laptop")
     for t in KNOWN_TARGETS.values():
         lines.append(f'CFLAGS_{t.triple.replace("-", "_")} = "-ffp-contract=off"')
-    lines += ["",
-              "# New dependency versions are chosen to fit the crate's rust-version (cargo >= 1.84).",
-              "[resolver]",
-              'incompatible-rust-versions = "fallback"',
-              ""]
+    lines += [
+        "",
+        "# New dependency versions are chosen to fit the crate's rust-version (cargo >= 1.84).",
+        "[resolver]",
+        'incompatible-rust-versions = "fallback"',
+        "",
+    ]
     return "\n".join(lines) + (_VENDOR_SECTION if vendored else "")
 
 
@@ -166,16 +195,21 @@ def find_rust_toolchain(triple: str | None) -> RustToolchain | None:
         if os.environ.get("RUSTC") or not os.access(candidate, os.X_OK) or not _has_std(candidate, triple):
             continue
         sibling = Path(candidate).with_name("cargo")
-        return RustToolchain(str(sibling) if os.access(sibling, os.X_OK) else cargo, candidate,
-                             _version(candidate), candidate)
+        return RustToolchain(
+            str(sibling) if os.access(sibling, os.X_OK) else cargo, candidate, _version(candidate), candidate
+        )
     installed = _installed_targets(rustc)
     fix = f"run `rustup target add {triple}`"
     t = KNOWN_TARGETS.get(triple)
     if t is not None:
-        fix += (f", or with Debian's packages alone: `dpkg --add-architecture {t.debian_arch} && apt-get update && "
-                f"apt-get install rustc-web cargo-web libstd-rust-web-dev:{t.debian_arch}` (or .ci/install-cross.sh)")
-    raise ConfigError(f"--target: got {triple!r}, expected an installed target (Rust standard "
-                      f"libraries installed for {rustc}: {', '.join(installed) or 'none'}); {fix}")
+        fix += (
+            f", or with Debian's packages alone: `dpkg --add-architecture {t.debian_arch} && apt-get update && "
+            f"apt-get install rustc-web cargo-web libstd-rust-web-dev:{t.debian_arch}` (or .ci/install-cross.sh)"
+        )
+    raise ConfigError(
+        f"--target: got {triple!r}, expected an installed target (Rust standard "
+        f"libraries installed for {rustc}: {', '.join(installed) or 'none'}); {fix}"
+    )
 
 
 def _installed_targets(rustc: str) -> list[str]:
@@ -203,8 +237,10 @@ def check_c_toolchain(triple: str, static: bool = False) -> str | None:
         host = host_triple()
         if host is not None and triple.split("-")[0] == host.split("-")[0]:
             return None  # same architecture (e.g. a musl target): the host's linker can do it
-        raise ConfigError(f"--target: got {triple!r}, a target atrgen knows no C cross compiler for (known: "
-                          f"{', '.join(KNOWN_TARGETS)}); set {var}=<its gcc> and CC_{triple.replace('-', '_')}")
+        raise ConfigError(
+            f"--target: got {triple!r}, a target atrgen knows no C cross compiler for (known: "
+            f"{', '.join(KNOWN_TARGETS)}); set {var}=<its gcc> and CC_{triple.replace('-', '_')}"
+        )
     path = shutil.which(linker)
     if path is None:
         where = f" (from {var})" if os.environ.get(var) else ""
@@ -215,8 +251,9 @@ def check_c_toolchain(triple: str, static: bool = False) -> str | None:
         found = (_run([path, f"-print-file-name={name}"]) or "").strip()
         if not os.path.isabs(found) or not os.path.exists(found):
             hint = f"`apt-get install {t.libc_package}`" if t else "install the target's C library"
-            raise ConfigError(f"--target {triple}: {linker} finds no C library for the target ({name} is "
-                              f"missing); {hint}")
+            raise ConfigError(
+                f"--target {triple}: {linker} finds no C library for the target ({name} is missing); {hint}"
+            )
     return path
 
 
@@ -252,17 +289,23 @@ def elf_interpreter(path: Path) -> str | None:
     def word(at: int, size: int) -> int:
         return int.from_bytes(data[at : at + size], order)
 
-    phoff, phentsize, phnum = (word(32, 8), word(54, 2), word(56, 2)) if wide else (word(28, 4), word(42, 2), word(44, 2))
+    phoff, phentsize, phnum = (
+        (word(32, 8), word(54, 2), word(56, 2)) if wide else (word(28, 4), word(42, 2), word(44, 2))
+    )
     for k in range(phnum):
         header = phoff + k * phentsize
         if word(header, 4) == 3:  # PT_INTERP
-            offset, size = (word(header + 8, 8), word(header + 32, 8)) if wide else (word(header + 4, 4), word(header + 16, 4))
+            offset, size = (
+                (word(header + 8, 8), word(header + 32, 8)) if wide else (word(header + 4, 4), word(header + 16, 4))
+            )
             return data[offset : offset + size].rstrip(b"\0").decode()
     return None
 
 
 def required_glibc(path: Path) -> str | None:
     """The newest GLIBC_x.y symbol version a dynamic binary asks for, None for a static one."""
-    versions = {tuple(int(n) for n in m.split(b".")) for m in re.findall(rb"GLIBC_(2\.[0-9]+(?:\.[0-9]+)?)\x00",
-                                                                           Path(path).read_bytes())}
+    versions = {
+        tuple(int(n) for n in m.split(b"."))
+        for m in re.findall(rb"GLIBC_(2\.[0-9]+(?:\.[0-9]+)?)\x00", Path(path).read_bytes())
+    }
     return ".".join(map(str, max(versions))) if versions else None

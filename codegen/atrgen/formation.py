@@ -57,8 +57,15 @@ def formation_solver_settings(**overrides: Any) -> SolverSettings:
     binds (docs/BENCHMARKS.md, "Binding band"): the band is soft with an exact penalty (`exact_penalty`), the
     inner and constraint tolerances are tight enough for a band violation <= 1e-5 m and a cost within 1e-3 of
     IPOPT's, and the per-constraint penalties start at 1000 and grow tenfold, for at most 30 outer iterations."""
-    base: dict[str, Any] = dict(tolerance=1e-5, initial_tolerance=1e-5, delta_tolerance=5e-6, initial_penalty=1000.0,
-                penalty_update_factor=10.0, max_outer_iterations=30, exact_penalty=True)
+    base: dict[str, Any] = dict(
+        tolerance=1e-5,
+        initial_tolerance=1e-5,
+        delta_tolerance=5e-6,
+        initial_penalty=1000.0,
+        penalty_update_factor=10.0,
+        max_outer_iterations=30,
+        exact_penalty=True,
+    )
     base.update(overrides)
     return SolverSettings(**base)
 
@@ -325,5 +332,3 @@ def input_bounds(config: FormationConfig) -> Rectangle:
     """The input box of one stage: the problem's bound on every stage and the simulation's saturation."""
     b = (config.v_max, config.w_max, config.v_max, config.w_max)
     return Rectangle(tuple(-v for v in b), b)
-
-

@@ -22,8 +22,15 @@ from atrgen.constraints import CartesianProduct, Constraint, NoConstraints, Rect
 from atrgen.errors import ConfigError
 from atrgen.problem import Problem
 
-__all__ = ["OptimalControlProblem", "rk4_step", "euler_step", "unicycle_rhs", "exact_unicycle_step", "DISCRETISATIONS",
-           "is_symbolic"]
+__all__ = [
+    "OptimalControlProblem",
+    "rk4_step",
+    "euler_step",
+    "unicycle_rhs",
+    "exact_unicycle_step",
+    "DISCRETISATIONS",
+    "is_symbolic",
+]
 
 Vector = Any  # a CasADi SX/MX/DM column or a numpy array
 Dynamics = Callable[[Vector, Vector], Vector]
@@ -147,8 +154,11 @@ class UnicycleRk4:
             s2, c2 = s1 * ca_ + c1 * sa, c1 * ca_ - s1 * sa  # heading phi + 2a (stage 4, next step)
             # x + ts/6 (k1 + 2 k2 + 2 k3 + k4), stages 2 and 3 being equal for a unicycle
             phi_next = phi + ts / 6 * (w + 2 * w + 2 * w + w)
-            rows += [X + ts / 6 * (v * c0 + 4 * (v * c1) + v * c2), Y + ts / 6 * (v * s0 + 4 * (v * s1) + v * s2),
-                     phi_next]
+            rows += [
+                X + ts / 6 * (v * c0 + 4 * (v * c1) + v * c2),
+                Y + ts / 6 * (v * s0 + 4 * (v * s1) + v * s2),
+                phi_next,
+            ]
             carried.append((phi_next, s2, c2))
         self._carried = carried
         return ca.vertcat(*rows)
@@ -196,8 +206,10 @@ class OptimalControlProblem:
                 raise ConfigError(f"OptimalControlProblem.{name}: got {v!r}, expected an integer >= 1")
         if isinstance(self.n_params, bool) or not isinstance(self.n_params, int) or self.n_params < 0:
             raise ConfigError(f"OptimalControlProblem.n_params: got {self.n_params!r}, expected an integer >= 0")
-        if isinstance(self.ts, bool) or not isinstance(self.ts, (int, float)) or not (
-            math.isfinite(self.ts) and self.ts > 0
+        if (
+            isinstance(self.ts, bool)
+            or not isinstance(self.ts, (int, float))
+            or not (math.isfinite(self.ts) and self.ts > 0)
         ):
             raise ConfigError(f"OptimalControlProblem.ts: got {self.ts!r}, expected a number > 0")
         d = self.discretisation

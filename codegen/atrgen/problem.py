@@ -29,7 +29,9 @@ class Dimensions:
 def _check_symbol(name: str, x: object) -> ca.SX | ca.MX:
     """A column vector of purely symbolic CasADi entries (e.g. `SX.sym('u', n)`)."""
     if not isinstance(x, (ca.SX, ca.MX)):
-        raise ConfigError(f"{name}: got {type(x).__name__}, expected a CasADi SX or MX symbol (e.g. SX.sym('{name}', n))")
+        raise ConfigError(
+            f"{name}: got {type(x).__name__}, expected a CasADi SX or MX symbol (e.g. SX.sym('{name}', n))"
+        )
     if x.size2() != 1:
         raise ConfigError(f"{name}: got shape {x.shape}, expected a column vector (n, 1)")
     if x.numel() == 0 and name == "u":
@@ -102,8 +104,10 @@ class Problem:
             ca.Function("inputs", [u, p], [])
         except RuntimeError:
             # CasADi: "the input expressions are not independent" -- a symbol used twice
-            raise ConfigError(f"u, p: got {u} and {p}, expected distinct symbols (none repeated within u, "
-                              "none shared between u and p)") from None
+            raise ConfigError(
+                f"u, p: got {u} and {p}, expected distinct symbols (none repeated within u, "
+                "none shared between u and p)"
+            ) from None
         cost = _as_expr("cost", self.cost, u)
         if cost.numel() != 1:
             raise ConfigError(f"cost: got shape {cost.shape}, expected a scalar (1, 1)")
@@ -130,7 +134,9 @@ class Problem:
         _check_depends_only("F2", expr, self.u, self.p)
         return replace(self, f2=expr)
 
-    def with_aug_lagrangian_constraints(self, f1: object, c_set: Constraint, y_set: Constraint | None = None) -> Problem:
+    def with_aug_lagrangian_constraints(
+        self, f1: object, c_set: Constraint, y_set: Constraint | None = None
+    ) -> Problem:
         """Set F1(u, p) in C (replacing any earlier F1), handled by the augmented Lagrangian method.
 
         `c_set` must be convex. `y_set` bounds the multipliers (convex and bounded); by default a
@@ -154,8 +160,9 @@ class Problem:
         y_set.check_dimension(expr.numel(), "Y")
         # the multiplier update projects onto Y; its convergence theory needs Y convex and compact
         if not (y_set.is_convex() and y_set.is_bounded()):
-            raise ConfigError(f"Y: got {y_set!r}, expected a convex, bounded set (e.g. BallInf(1e12) or a finite "
-                              "Rectangle)")
+            raise ConfigError(
+                f"Y: got {y_set!r}, expected a convex, bounded set (e.g. BallInf(1e12) or a finite Rectangle)"
+            )
         return replace(self, f1=expr, c_set=c_set, y_set=y_set)
 
     # -- queries ----------------------------------------------------------------------------

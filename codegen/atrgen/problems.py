@@ -242,8 +242,10 @@ def problem_source(problem: str | None) -> BuiltinProblem | ProblemFile:
     if path.is_file():
         return ProblemFile(path)
     if path.suffix == ".py" or len(path.parts) > 1:
-        raise ConfigError(f"PROBLEM: got {problem!r}, which does not exist; expected an existing Python file "
-                          f"defining problem() or a built-in problem ({', '.join(sorted(_BUILTIN))})")
+        raise ConfigError(
+            f"PROBLEM: got {problem!r}, which does not exist; expected an existing Python file "
+            f"defining problem() or a built-in problem ({', '.join(sorted(_BUILTIN))})"
+        )
     raise ConfigError(
         f"PROBLEM: got {problem!r}, expected a built-in problem ({', '.join(sorted(_BUILTIN))}) "
         f"or an existing Python file defining problem()"

@@ -29,8 +29,18 @@ from atrgen.errors import CodegenError, ConfigError
 from atrgen.problem import Problem
 from atrgen.settings import BuildSettings, SolverSettings
 
-__all__ = ["RenderedCrate", "render_crate", "write_crate", "MANIFEST", "read_manifest", "template_files", "runtime_files",
-           "server_files", "runtime_copy", "server_copy"]
+__all__ = [
+    "RenderedCrate",
+    "render_crate",
+    "write_crate",
+    "MANIFEST",
+    "read_manifest",
+    "template_files",
+    "runtime_files",
+    "server_files",
+    "runtime_copy",
+    "server_copy",
+]
 
 MANIFEST = "atrgen.json"
 #: The generated crate's version; `render_crate` appends `+<IDENTITY_HEX hex digits of its files' hash>`.
@@ -117,16 +127,20 @@ def _renamed_manifest(text: str, lib: str, name: str, build_metadata: str) -> st
     pattern = re.compile(rf'^name\s*=\s*"{lib}"\s*$', re.MULTILINE)
     version = re.compile(r'^version\s*=\s*"([0-9A-Za-z.\-]+)"\s*$', re.MULTILINE)
     if not pattern.search(text) or not version.search(text) or re.search(r"^\[lib\]", text, re.MULTILINE):
-        raise CodegenError(f'{lib} Cargo.toml: expected name = "{lib}", a version without build '
-                           'metadata and no [lib] section')
+        raise CodegenError(
+            f'{lib} Cargo.toml: expected name = "{lib}", a version without build metadata and no [lib] section'
+        )
     renamed = pattern.sub(f'name = "{name}_{suffix}"', text, count=1)
     if build_metadata:
         renamed = version.sub(lambda m: f'version = "{m.group(1)}+{build_metadata}"', renamed, count=1)
     # The [workspace] section (with the comment lines just above it) runs to the next section or the end.
-    renamed = re.sub(r'(?:^#[^\n]*\n)*^\[workspace\]\n(?:^(?!\[)[^\n]*(?:\n|\Z))*', "", renamed, flags=re.MULTILINE)
-    renamed = re.sub(r'^atrgen_runtime = \{ path = "\.\." \}$',
-                     f'atrgen_runtime = {{ path = "../runtime", package = "{name}_runtime" }}', renamed,
-                     flags=re.MULTILINE)
+    renamed = re.sub(r"(?:^#[^\n]*\n)*^\[workspace\]\n(?:^(?!\[)[^\n]*(?:\n|\Z))*", "", renamed, flags=re.MULTILINE)
+    renamed = re.sub(
+        r'^atrgen_runtime = \{ path = "\.\." \}$',
+        f'atrgen_runtime = {{ path = "../runtime", package = "{name}_runtime" }}',
+        renamed,
+        flags=re.MULTILINE,
+    )
     header = f"{generated_banner('#')}: copy of {lib} with the package renamed for {name}\n"
     return header + renamed.rstrip("\n") + f'\n\n[lib]\nname = "{lib}"\npath = "src/lib.rs"\n'
 
@@ -179,8 +193,15 @@ class RenderedCrate:
     manifest: dict[str, Any]
 
 
-def _context(problem: Problem, gen: GeneratedC, solver: SolverSettings, build: BuildSettings, bins: list[str],
-             description: str, notes: str) -> dict[str, Any]:
+def _context(
+    problem: Problem,
+    gen: GeneratedC,
+    solver: SolverSettings,
+    build: BuildSettings,
+    bins: list[str],
+    description: str,
+    notes: str,
+) -> dict[str, Any]:
     alm = None
     if problem.f1 is not None:
         assert problem.c_set is not None and problem.y_set is not None  # set together by with_aug_lagrangian
@@ -253,18 +274,29 @@ def render_crate(
     # own workspace root -- the same for two crates NAME in two directories -- and may then call the
     # second one fresh and hand over the first one's binary in a shared target dir. So each package's
     # version carries (as semver build metadata) a hash of its own files as rendered with the bare version.
-    runtime_tagged = {**_tagged_copies("runtime", runtime, build.name, "atrgen_runtime"),
-                      **_tagged_copies("server", server_files(), build.name, "atrgen_server")}
+    runtime_tagged = {
+        **_tagged_copies("runtime", runtime, build.name, "atrgen_runtime"),
+        **_tagged_copies("server", server_files(), build.name, "atrgen_server"),
+    }
 
     settings_json = json.dumps(
-        {"solver": solver.to_dict(), "name": build.name, "debug": build.debug, "target": build.target,
-         "vendor": build.vendor, "static": build.static, "extra": extra_manifest or {}},
+        {
+            "solver": solver.to_dict(),
+            "name": build.name,
+            "debug": build.debug,
+            "target": build.target,
+            "vendor": build.vendor,
+            "static": build.static,
+            "extra": extra_manifest or {},
+        },
         sort_keys=True,
     )
-    generated_c = {f"c/{gen.c_filename}": gen.c_source.encode("utf-8"),
-                   f"c/{gen.h_filename}": gen.header.encode("utf-8"),
-                   # cross targets' linkers (and vendor/ with --vendor), for cargo run in the crate by hand too
-                   ".cargo/config.toml": cargo_config(generated_banner("#"), build.vendor).encode("utf-8")}
+    generated_c = {
+        f"c/{gen.c_filename}": gen.c_source.encode("utf-8"),
+        f"c/{gen.h_filename}": gen.header.encode("utf-8"),
+        # cross targets' linkers (and vendor/ with --vendor), for cargo run in the crate by hand too
+        ".cargo/config.toml": cargo_config(generated_banner("#"), build.vendor).encode("utf-8"),
+    }
     bare = {**_render_templates(templates, {**ctx, "crate_version": CRATE_VERSION}), **generated_c, **runtime_tagged}
     crate_version = f"{CRATE_VERSION}+{_files_hash(bare, settings_json)[:IDENTITY_HEX]}"
     files = {**_render_templates(templates, {**ctx, "crate_version": crate_version}), **generated_c, **runtime_tagged}

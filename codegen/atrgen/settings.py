@@ -81,7 +81,12 @@ class SolverSettings:
         _float_in("initial_penalty", self.initial_penalty, 0.0, inf, lo_open=True, hi_open=True)
         _float_in("penalty_update_factor", self.penalty_update_factor, 1.0, inf, lo_open=True, hi_open=True)
         _float_in(
-            "sufficient_decrease_coefficient", self.sufficient_decrease_coefficient, 0.0, 1.0, lo_open=True, hi_open=True
+            "sufficient_decrease_coefficient",
+            self.sufficient_decrease_coefficient,
+            0.0,
+            1.0,
+            lo_open=True,
+            hi_open=True,
         )
         _int_in("max_outer_iterations", self.max_outer_iterations, 1, 1_000_000)
         _int_in("max_inner_iterations", self.max_inner_iterations, 1, 100_000_000)
@@ -150,16 +155,28 @@ class BuildSettings:
         name = self.name
         if not isinstance(name, str) or not _NAME_RE.match(name):
             raise ConfigError(
-                f"BuildSettings.name: got {name!r}, expected a lowercase snake_case Rust identifier "
-                "([a-z][a-z0-9_]*)"
+                f"BuildSettings.name: got {name!r}, expected a lowercase snake_case Rust identifier ([a-z][a-z0-9_]*)"
             )
         if name in RUST_KEYWORDS or keyword.iskeyword(name):
             raise ConfigError(f"BuildSettings.name: got {name!r}, expected a name that is not a Rust/Python keyword")
         if len(name) > 64:
             raise ConfigError(f"BuildSettings.name: got {len(name)} characters, expected at most 64")
         # the crate's own dependencies (and std's crates): a crate named like one has two of them in scope
-        if name in {"atrgen_runtime", "runtime", "server", "std", "core", "alloc", "proc_macro", "test", "serde",
-                    "serde_json", "serde_derive", "serde_core", "cc"}:
+        if name in {
+            "atrgen_runtime",
+            "runtime",
+            "server",
+            "std",
+            "core",
+            "alloc",
+            "proc_macro",
+            "test",
+            "serde",
+            "serde_json",
+            "serde_derive",
+            "serde_core",
+            "cc",
+        }:
             raise ConfigError(f"BuildSettings.name: got {name!r}, expected a name that does not clash with a crate")
         if not isinstance(self.out_dir, (str, Path)):
             raise ConfigError(f"BuildSettings.out_dir: got {self.out_dir!r}, expected a path")

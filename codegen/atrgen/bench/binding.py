@@ -42,8 +42,9 @@ class BindingInstance:
     speed: float  # reference speed of the formation's centre [m/s]
 
 
-def _reference(cfg: Any, rng: np.random.Generator, angle: float, speed: float, turn_rate: float) -> tuple[
-        np.ndarray, np.ndarray]:
+def _reference(
+    cfg: Any, rng: np.random.Generator, angle: float, speed: float, turn_rate: float
+) -> tuple[np.ndarray, np.ndarray]:
     """xref (N+1, 6), uref (N, 4) of a rigid formation whose centre moves on an arc."""
     n, ts, l = cfg.N, cfg.Ts, cfg.l  # noqa: E741
     x, y, th = rng.uniform(-2, 2), rng.uniform(-2, 2), rng.uniform(-math.pi, math.pi)
@@ -63,8 +64,9 @@ def _reference(cfg: Any, rng: np.random.Generator, angle: float, speed: float, t
     return xref, uref
 
 
-def generate_instances(config: Any = None, count: int = 200, seed: int = 0, infeasible_share: float = 0.3) -> list[
-        BindingInstance]:
+def generate_instances(
+    config: Any = None, count: int = 200, seed: int = 0, infeasible_share: float = 0.3
+) -> list[BindingInstance]:
     """`count` binding instances, about `infeasible_share` of them infeasible at the first stages."""
     from atrgen.formation import FormationConfig, pack_parameters
 
@@ -95,8 +97,15 @@ def generate_instances(config: Any = None, count: int = 200, seed: int = 0, infe
         x0[[0, 1, 3, 4]] += rng.normal(0.0, 0.0003, 4)
         x0[[2, 5]] += rng.normal(0.0, 0.01, 2)
         d0 = math.hypot(x0[0] - x0[3], x0[1] - x0[4])
-        out.append(BindingInstance(pack_parameters(x0, xref, uref), "infeasible" if infeasible else "feasible",
-                                   d0 - cfg.l, float(angle), float(speed)))
+        out.append(
+            BindingInstance(
+                pack_parameters(x0, xref, uref),
+                "infeasible" if infeasible else "feasible",
+                d0 - cfg.l,
+                float(angle),
+                float(speed),
+            )
+        )
         del k
     return out
 
@@ -129,18 +138,30 @@ class IpoptReference:
         self.problem = bp
         n = cfg.N
         u, p = bp.u, bp.p
-        opts = {"print_time": False, "ipopt": {"print_level": 0, "tol": 1e-12, "acceptable_tol": 1e-10,
-                                               "constr_viol_tol": 1e-10, "max_iter": 3000, "sb": "yes"}}
+        opts = {
+            "print_time": False,
+            "ipopt": {
+                "print_level": 0,
+                "tol": 1e-12,
+                "acceptable_tol": 1e-10,
+                "constr_viol_tol": 1e-10,
+                "max_iter": 3000,
+                "sb": "yes",
+            },
+        }
         self._hard = ca.nlpsol("band_hard", "ipopt", {"x": u, "p": p, "f": bp.cost, "g": bp.dist_sq}, opts)
         d = ca.sqrt(bp.dist_sq)
         s = ca.SX.sym("s", n)
         w = ca.vertcat(u, s)
         # |d_i - l| <= delta + s_i as two rows: d_i - l - s_i <= delta and d_i - l + s_i >= -delta
         g_slack = ca.vertcat(d - cfg.l - s, d - cfg.l + s)
-        self._phase1 = ca.nlpsol("band_least_violation", "ipopt",
-                                 {"x": w, "p": p, "f": ca.sum1(s), "g": g_slack}, opts)
-        self._phase2 = ca.nlpsol("band_least_violation_cost", "ipopt",
-                                 {"x": w, "p": p, "f": bp.cost, "g": ca.vertcat(g_slack, ca.sum1(s))}, opts)
+        self._phase1 = ca.nlpsol("band_least_violation", "ipopt", {"x": w, "p": p, "f": ca.sum1(s), "g": g_slack}, opts)
+        self._phase2 = ca.nlpsol(
+            "band_least_violation_cost",
+            "ipopt",
+            {"x": w, "p": p, "f": bp.cost, "g": ca.vertcat(g_slack, ca.sum1(s))},
+            opts,
+        )
         self._metrics = bp.metrics_function()
         self.n = n
 
@@ -181,8 +202,9 @@ class IpoptReference:
         g1hi = np.concatenate([np.full(n, cfg.delta), np.full(n, np.inf)])
         r1 = self._phase1(x0=w0, p=p, lbx=wlo, ubx=whi, lbg=g1lo, ubg=g1hi)
         least = float(r1["f"])
-        r2 = self._phase2(x0=r1["x"], p=p, lbx=wlo, ubx=whi, lbg=np.append(g1lo, 0.0),
-                          ubg=np.append(g1hi, least + 1e-9))
+        r2 = self._phase2(
+            x0=r1["x"], p=p, lbx=wlo, ubx=whi, lbg=np.append(g1lo, 0.0), ubg=np.append(g1hi, least + 1e-9)
+        )
         u = np.asarray(r2["x"], dtype=float).reshape(-1)[: 4 * n]
         cost, dist, viol = self.evaluate(u, p)
         if not self._phase2.stats()["success"] or viol.sum() > least + 1e-6:
@@ -223,8 +245,9 @@ def judge(reference: ReferenceSolution, exit_status: str, cost: float, violation
     if reference.feasible:
         ok = converged and float(violation.max()) <= FEASIBLE_VIOLATION_TOLERANCE and gap <= FEASIBLE_COST_TOLERANCE
     else:
-        ok = (converged and excess <= INFEASIBLE_EXCESS_TOLERANCE
-              and float(violation[-1]) <= FEASIBLE_VIOLATION_TOLERANCE)
+        ok = (
+            converged and excess <= INFEASIBLE_EXCESS_TOLERANCE and float(violation[-1]) <= FEASIBLE_VIOLATION_TOLERANCE
+        )
     return Verdict(reference.feasible, converged, float(violation.max()), excess, float(violation[-1]), gap, ok)
 
 
@@ -245,12 +268,19 @@ def binding_workload(seed: int = 0) -> tuple[np.ndarray, dict[str, Any]]:
     cfg = FormationConfig()
     insts = generate_instances(cfg, BINDING_INSTANCES, seed=seed)
     rec = RecordingController(IpoptController(cfg))
-    simulate(thesis_case(2, ts=cfg.Ts, distance=cfg.l), rec, cfg, seed=seed, noise=True, localisation_steps=0,
-             max_steps=THESIS_START_STEPS)
+    simulate(
+        thesis_case(2, ts=cfg.Ts, distance=cfg.l),
+        rec,
+        cfg,
+        seed=seed,
+        noise=True,
+        localisation_steps=0,
+        max_steps=THESIS_START_STEPS,
+    )
     params = np.vstack([np.array([i.p for i in insts]), np.array(rec.params)])
     meta = {
         "source": "atrgen.bench.binding.binding_workload: generated binding instances + the thesis-start closed "
-                  "loop (case 2, localisation_steps=0, IPOPT controller)",
+        "loop (case 2, localisation_steps=0, IPOPT controller)",
         "workload": "binding",
         "seed": seed,
         "instances": BINDING_INSTANCES,

@@ -96,14 +96,22 @@ def main(argv: list[str] | None = None) -> None:
     ways[f"jobs {args.workers} (process pool)"] = (args.workers, lambda s: list(pool.map(_worker_run, s)))
 
     t0 = time.perf_counter()
-    cluster = distributed.LocalCluster(n_workers=args.workers, threads_per_worker=1, processes=True,
-                                       host="127.0.0.1", dashboard_address=None, silence_logs=50)
+    cluster = distributed.LocalCluster(
+        n_workers=args.workers,
+        threads_per_worker=1,
+        processes=True,
+        host="127.0.0.1",
+        dashboard_address=None,
+        silence_logs=50,
+    )
     client = distributed.Client(cluster)
     warm = _specs(case, source, 10_000, args.workers)
     client.gather(client.map(_worker_run, warm, pure=False))
     startup[f"Dask LocalCluster, {args.workers} workers"] = time.perf_counter() - t0
     ways[f"Dask LocalCluster, {args.workers} workers"] = (
-        args.workers, lambda s: client.gather(client.map(_worker_run, s, pure=False)))
+        args.workers,
+        lambda s: client.gather(client.map(_worker_run, s, pure=False)),
+    )
 
     rates: dict[str, list[float]] = {name: [] for name in ways}
     cpu: dict[str, float] = {name: 0.0 for name in ways}
@@ -122,16 +130,22 @@ def main(argv: list[str] | None = None) -> None:
         close_solvers()
 
     load = os.getloadavg()
-    print(f"case {args.case}, {args.runs} runs per batch, {args.rounds} rounds, {os.cpu_count()} cores, "
-          f"load average {load[0]:.1f} / {load[1]:.1f} / {load[2]:.1f}")
+    print(
+        f"case {args.case}, {args.runs} runs per batch, {args.rounds} rounds, {os.cpu_count()} cores, "
+        f"load average {load[0]:.1f} / {load[1]:.1f} / {load[2]:.1f}"
+    )
     base = statistics.median(rates["jobs 1 (one process)"])
     total = args.runs * args.rounds
-    print(f"{'way':34} | {'workers':>7} | {'runs/s':>7} | {'per worker':>10} | {'vs jobs 1':>9} | {'start-up s':>10}"
-          f" | {'CPU s/run':>9} | runs/s of each round")
+    print(
+        f"{'way':34} | {'workers':>7} | {'runs/s':>7} | {'per worker':>10} | {'vs jobs 1':>9} | {'start-up s':>10}"
+        f" | {'CPU s/run':>9} | runs/s of each round"
+    )
     for name, (workers, _) in ways.items():
         rate = statistics.median(rates[name])
-        print(f"{name:34} | {workers:7d} | {rate:7.3f} | {rate / workers:10.3f} | {rate / base:9.2f} | "
-              f"{startup[name]:10.2f} | {cpu[name] / total:9.3f} | {' '.join(f'{x:.3f}' for x in rates[name])}")
+        print(
+            f"{name:34} | {workers:7d} | {rate:7.3f} | {rate / workers:10.3f} | {rate / base:9.2f} | "
+            f"{startup[name]:10.2f} | {cpu[name] / total:9.3f} | {' '.join(f'{x:.3f}' for x in rates[name])}"
+        )
 
 
 if __name__ == "__main__":

@@ -12,11 +12,22 @@ __all__ = ["bench_group"]
 
 
 @click.group("bench", invoke_without_command=True)
-@click.option("--out", "out_dir", type=click.Path(file_okay=False, path_type=Path), default=Path("out/bench"),
-              show_default=True, help="Directory for bench.json, bench.md, bench_times.png and the workload.")
-@click.option("--crates", "crates_dir", type=click.Path(file_okay=False, path_type=Path),
-              default=Path("generated"), show_default=True,
-              help="Where the benchmarked crates are generated (CRATES/bench/, CRATES/bench_open/).")
+@click.option(
+    "--out",
+    "out_dir",
+    type=click.Path(file_okay=False, path_type=Path),
+    default=Path("out/bench"),
+    show_default=True,
+    help="Directory for bench.json, bench.md, bench_times.png and the workload.",
+)
+@click.option(
+    "--crates",
+    "crates_dir",
+    type=click.Path(file_okay=False, path_type=Path),
+    default=Path("generated"),
+    show_default=True,
+    help="Where the benchmarked crates are generated (CRATES/bench/, CRATES/bench_open/).",
+)
 @click.option("--quick", is_flag=True, help="Every 10th problem of the workload, no cold-cache build timing.")
 @click.option("--no-open", is_flag=True, help="Leave Optimization Engine out (it needs opengen and a cargo build).")
 @click.option(
@@ -28,9 +39,7 @@ __all__ = ["bench_group"]
     "thesis-start closed loop, where the distance band is active.",
 )
 @click.pass_context
-def bench_group(
-    ctx: click.Context, out_dir: Path, crates_dir: Path, quick: bool, no_open: bool, workload: str
-) -> None:
+def bench_group(ctx: click.Context, out_dir: Path, crates_dir: Path, quick: bool, no_open: bool, workload: str) -> None:
     """Benchmark the generated two-robot solver against IPOPT, sqpmethod, alpaqa and Optimization Engine.
 
     Every solver replays the same recorded workload (the case-2 closed loop with noise), warm- and
@@ -65,20 +74,30 @@ def bench_group(
         table_out=click.echo,
     )
 
+
 @bench_group.command("latency")
 @click.argument("crate", required=False, type=click.Path(path_type=Path), default=Path("generated/atr_formation"))
 @click.option("--host", default="127.0.0.1", show_default=True, help="Host of a running server (with --port).")
 @click.option("--port", type=click.IntRange(1, 65535), help="Measure the server already listening on this port.")
-@click.option("--requests", type=click.IntRange(min=1), default=2000, show_default=True,
-              help="Measured requests per form.")
-@click.option("--warmup", type=click.IntRange(min=0), default=100, show_default=True,
-              help="Unmeasured requests first.")
-@click.option("--poll-s", type=click.FloatRange(0, 1), default=0.0005, show_default=True,
-              help="Client busy-poll per reply, seconds; 0 blocks at once.")
-@click.option("--server-poll-us", type=click.IntRange(min=0),
-              help="--poll-us of the server started here [default: the server's own, 200].")
-def latency_command(crate: Path, host: str, port: int | None, requests: int, warmup: int, poll_s: float,
-                    server_poll_us: int | None) -> None:
+@click.option(
+    "--requests", type=click.IntRange(min=1), default=2000, show_default=True, help="Measured requests per form."
+)
+@click.option("--warmup", type=click.IntRange(min=0), default=100, show_default=True, help="Unmeasured requests first.")
+@click.option(
+    "--poll-s",
+    type=click.FloatRange(0, 1),
+    default=0.0005,
+    show_default=True,
+    help="Client busy-poll per reply, seconds; 0 blocks at once.",
+)
+@click.option(
+    "--server-poll-us",
+    type=click.IntRange(min=0),
+    help="--poll-us of the server started here [default: the server's own, 200].",
+)
+def latency_command(
+    crate: Path, host: str, port: int | None, requests: int, warmup: int, poll_s: float, server_poll_us: int | None
+) -> None:
     """Round trip of a two-robot solver server: median and p99, persistent line mode and one-shot.
 
     With CRATE (a built crate directory or server binary) [default: generated/atr_formation] the

@@ -20,7 +20,6 @@ if TYPE_CHECKING:
     from atrgen.formation import FormationConfig
 
 
-
 @dataclass(frozen=True)
 class BenchProblem:
     """min cost(u, p) s.t. umin <= u <= umax and the distance band at every predicted stage.
@@ -86,8 +85,17 @@ def from_formation(config: FormationConfig | None = None) -> BenchProblem:
     umin = np.asarray(u_set.xmin, dtype=np.float64)
     umax = np.asarray(u_set.xmax, dtype=np.float64)
     return BenchProblem(
-        prob.u, prob.p, prob.cost, prob.f2_expr(), ca.vertcat(*dist_sq), umin, umax,
-        float(cfg.l), float(cfg.delta), int(cfg.N), "atrgen.formation.formation_problem",
+        prob.u,
+        prob.p,
+        prob.cost,
+        prob.f2_expr(),
+        ca.vertcat(*dist_sq),
+        umin,
+        umax,
+        float(cfg.l),
+        float(cfg.delta),
+        int(cfg.N),
+        "atrgen.formation.formation_problem",
     )
 
 

@@ -115,8 +115,15 @@ def build_atrgen(crate_dir: Path, log: Log, target_dir: Path | None = None) -> d
 def _bench_binary(crate_dir: Path) -> Path:
     """Path of `NAME-bench` (cargo already built it with `--bins`; this call is a no-op build)."""
     cmd = [
-        "cargo", "build", "--release", "--quiet", "--manifest-path", str(Path(crate_dir).resolve() / "Cargo.toml"),
-        "--bin", f"{CRATE_NAME}-bench", "--message-format=json",
+        "cargo",
+        "build",
+        "--release",
+        "--quiet",
+        "--manifest-path",
+        str(Path(crate_dir).resolve() / "Cargo.toml"),
+        "--bin",
+        f"{CRATE_NAME}-bench",
+        "--message-format=json",
     ]
     proc = subprocess.run(cmd, capture_output=True, text=True)
     if proc.returncode != 0:
@@ -148,7 +155,9 @@ def replay_binary(
 
 
 def replay_interleaved(
-    jobs: list[tuple[Run, Path, str, tuple[str, ...]]], workload: Path, work_dir: Path,
+    jobs: list[tuple[Run, Path, str, tuple[str, ...]]],
+    workload: Path,
+    work_dir: Path,
     repeats: int | None = None,
 ) -> dict[str, dict[str, Any]]:
     """Replay every in-process job `repeats` times, round-robin, and keep each solve's median time.
@@ -172,8 +181,9 @@ def replay_interleaved(
         first = passes[run.name][0]
         wall = np.median(np.array([r.wall_s for r in passes[run.name]]), axis=0)
         own = np.median(np.array([r.solver_s for r in passes[run.name]]), axis=0)
-        run.results = Results(wall, own, first.exit_status, first.outer_iterations, first.inner_iterations,
-                              first.cost, first.solutions)
+        run.results = Results(
+            wall, own, first.exit_status, first.outer_iterations, first.inner_iterations, first.cost, first.solutions
+        )
     return summaries
 
 
@@ -303,8 +313,16 @@ def summarize(runs: list[Run], problem: BenchProblem, params: np.ndarray, refere
 
 #: Column headers of the results table (Markdown escapes the pipes in `|rel. cost gap|` itself).
 TABLE_COLUMNS = (
-    "run", "median µs", "p90 µs", "p99 µs", "max µs", "× atrgen (median)", "iterations (median / max)",
-    "|rel. cost gap| p99 / max", "max dist. violation [mm] (< 0: inside the band by)", "within tol.",
+    "run",
+    "median µs",
+    "p90 µs",
+    "p99 µs",
+    "max µs",
+    "× atrgen (median)",
+    "iterations (median / max)",
+    "|rel. cost gap| p99 / max",
+    "max dist. violation [mm] (< 0: inside the band by)",
+    "within tol.",
     "not converged",
 )
 
@@ -317,13 +335,21 @@ def _table_rows(summary: dict[str, Any], skipped: dict[str, str]) -> list[list[s
         ratio = s["ratio_to_baseline_median"]
         ratio_txt = "—" if name == s["baseline"] else f"{ratio:.1f} (vs {s['baseline']})"
         not_conv = sum(v for k, v in s["exit_status"].items() if k != "Converged")
-        rows.append([
-            name, f"{w['median_us']:.1f}", f"{w['p90_us']:.1f}", f"{w['p99_us']:.1f}", f"{w['max_us']:.1f}",
-            ratio_txt, f"{it['median']:.0f} / {it['max']:.0f}",
-            f"{a['p99_abs_rel_cost_gap']:.1e} / {a['max_abs_rel_cost_gap']:.1e}",
-            f"{1e3 * a['max_distance_violation_m']:+.4f}", f"{a['solves_within_tolerance']}/{a['solves']}",
-            str(not_conv),
-        ])
+        rows.append(
+            [
+                name,
+                f"{w['median_us']:.1f}",
+                f"{w['p90_us']:.1f}",
+                f"{w['p99_us']:.1f}",
+                f"{w['max_us']:.1f}",
+                ratio_txt,
+                f"{it['median']:.0f} / {it['max']:.0f}",
+                f"{a['p99_abs_rel_cost_gap']:.1e} / {a['max_abs_rel_cost_gap']:.1e}",
+                f"{1e3 * a['max_distance_violation_m']:+.4f}",
+                f"{a['solves_within_tolerance']}/{a['solves']}",
+                str(not_conv),
+            ]
+        )
     for name, why in skipped.items():
         rows.append([name, f"skipped: {why}"] + [""] * (len(TABLE_COLUMNS) - 2))
     return rows
@@ -341,8 +367,10 @@ def format_text_table(summary: dict[str, Any], skipped: dict[str, str]) -> str:
     """The same table for a terminal: columns aligned, numbers right-aligned, no Markdown."""
     rows = _table_rows(summary, skipped)
     cells = [list(TABLE_COLUMNS)] + rows
-    widths = [max(len(row[i]) for row in cells if not row[1].startswith("skipped") or i == 0)
-              for i in range(len(TABLE_COLUMNS))]
+    widths = [
+        max(len(row[i]) for row in cells if not row[1].startswith("skipped") or i == 0)
+        for i in range(len(TABLE_COLUMNS))
+    ]
 
     def line(row: list[str]) -> str:
         if row[1].startswith("skipped"):
@@ -462,8 +490,15 @@ def run_bench(
     for mode in ("warm", "cold"):
         run = Run(f"atrgen in-process {mode}", "atrgen", "in-process", mode, None, f"atrgen in-process {mode}")
         in_process.append((run, built["bench_binary"], mode, ()))
-    run = Run(f"atrgen in-process warm {tight}", "atrgen", "in-process", "warm", None,
-              f"atrgen in-process warm {tight}", f"inner tolerance {TIGHT_TOLERANCE:g} instead of 1e-4")
+    run = Run(
+        f"atrgen in-process warm {tight}",
+        "atrgen",
+        "in-process",
+        "warm",
+        None,
+        f"atrgen in-process warm {tight}",
+        f"inner tolerance {TIGHT_TOLERANCE:g} instead of 1e-4",
+    )
     in_process.append((run, built["bench_binary"], "warm", tight_args))
 
     ob = None
@@ -488,11 +523,25 @@ def run_bench(
         )
         extra["open_build"] = {"build_s": ob["build_s"] + ob_tight["build_s"], "cached": ob["cached"]}
         for mode in ("warm", "cold"):
-            run = Run(f"OpEn in-process {mode}", "OpEn", "in-process", mode, None, f"atrgen in-process {mode}",
-                      "warm: previous solution only (OpEn's server policy)")
+            run = Run(
+                f"OpEn in-process {mode}",
+                "OpEn",
+                "in-process",
+                mode,
+                None,
+                f"atrgen in-process {mode}",
+                "warm: previous solution only (OpEn's server policy)",
+            )
             in_process.append((run, ob["bench_binary"], mode, ()))
-        run = Run(f"OpEn in-process warm {tight}", "OpEn", "in-process", "warm", None,
-                  f"atrgen in-process warm {tight}", f"generated with tolerance {TIGHT_TOLERANCE:g}")
+        run = Run(
+            f"OpEn in-process warm {tight}",
+            "OpEn",
+            "in-process",
+            "warm",
+            None,
+            f"atrgen in-process warm {tight}",
+            f"generated with tolerance {TIGHT_TOLERANCE:g}",
+        )
         in_process.append((run, ob_tight["bench_binary"], "warm", ()))
 
     log(f"in-process replays ({IN_PROCESS_REPEATS} interleaved passes each) ...")
@@ -504,8 +553,17 @@ def run_bench(
 
     log("atrgen over TCP ...")
     res, memory = replay_tcp_persistent(built["server_binary"], params, problem.n_u)
-    runs.append(Run("atrgen TCP persistent", "atrgen", "tcp-persistent", "warm", res, "atrgen TCP persistent",
-                    "Python client, line mode; server-side warm start"))
+    runs.append(
+        Run(
+            "atrgen TCP persistent",
+            "atrgen",
+            "tcp-persistent",
+            "warm",
+            res,
+            "atrgen TCP persistent",
+            "Python client, line mode; server-side warm start",
+        )
+    )
     extra["server_memory_bytes"] = memory
     from atrgen.client import SolverServer
 
@@ -517,18 +575,37 @@ def run_bench(
                 extra["open_server_memory_bytes"] = vm_status(pid)
         else:
             res, open_res = replay_tcp_one_shot(server.port, params, problem.n_u), None
-    runs.append(Run("atrgen TCP one-shot", "atrgen", "tcp-one-shot", "warm", res, "atrgen TCP one-shot",
-                    "new connection per solve, previous solution as initial_guess; interleaved with OpEn's"))
+    runs.append(
+        Run(
+            "atrgen TCP one-shot",
+            "atrgen",
+            "tcp-one-shot",
+            "warm",
+            res,
+            "atrgen TCP one-shot",
+            "new connection per solve, previous solution as initial_guess; interleaved with OpEn's",
+        )
+    )
     if open_res is not None:
-        runs.append(Run("OpEn TCP one-shot", "OpEn", "tcp-one-shot", "warm", open_res, "atrgen TCP one-shot",
-                        "its only form; previous solution as initial_guess; interleaved with atrgen's"))
+        runs.append(
+            Run(
+                "OpEn TCP one-shot",
+                "OpEn",
+                "tcp-one-shot",
+                "warm",
+                open_res,
+                "atrgen TCP one-shot",
+                "its only form; previous solution as initial_guess; interleaved with atrgen's",
+            )
+        )
 
     for peer in casadi_peers.PEERS:
         for mode in ("warm", "cold"):
             log(f"CasADi {peer.name} {mode} ...")
             res = casadi_peers.replay(problem, peer, params, warm=(mode == "warm"))
-            runs.append(Run(f"casadi {peer.name} {mode}", peer.name, "casadi-nlpsol", mode, res,
-                            f"atrgen in-process {mode}"))
+            runs.append(
+                Run(f"casadi {peer.name} {mode}", peer.name, "casadi-nlpsol", mode, res, f"atrgen in-process {mode}")
+            )
 
     if measure_builds:
         extra["build_times"] = measure_build_times(work, cold=not quick, log=log)

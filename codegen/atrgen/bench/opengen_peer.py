@@ -157,8 +157,13 @@ def _fingerprint(problem: BenchProblem, settings: dict[str, Any]) -> str:
     return h.hexdigest()
 
 
-def build(problem: BenchProblem, settings: dict[str, Any], build_dir: Path, name: str = OPEN_NAME,
-          log: Callable[[str], None] = print) -> dict[str, Any]:
+def build(
+    problem: BenchProblem,
+    settings: dict[str, Any],
+    build_dir: Path,
+    name: str = OPEN_NAME,
+    log: Callable[[str], None] = print,
+) -> dict[str, Any]:
     """Generate and build the OpEn solver, its TCP server and the in-process replay program.
 
     `settings` uses atrgen's `SolverSettings` field names. Skipped when the inputs' hash has not

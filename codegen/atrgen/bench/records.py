@@ -24,7 +24,14 @@ from atrgen.errors import ConfigError
 WORKLOAD_MAGIC = b"ATRWKLD1"
 RESULTS_MAGIC = b"ATRRES01"
 RECORD_FIELDS = (
-    "wall_s", "solver_s", "exit_code", "outer_iterations", "inner_iterations", "cost", "f2_norm", "penalty",
+    "wall_s",
+    "solver_s",
+    "exit_code",
+    "outer_iterations",
+    "inner_iterations",
+    "cost",
+    "f2_norm",
+    "penalty",
 )
 EXIT_NAMES = {0: "Converged", 1: "NotConvergedIterations", 2: "NotConvergedOutOfTime", 3: "Error"}
 EXIT_CODES = {name: code for code, name in EXIT_NAMES.items()}

@@ -59,8 +59,10 @@ def _check_runs_here(binary: Path) -> None:
 
     mine, theirs = elf_machine(Path(sys.executable).resolve()), elf_machine(binary)
     if mine is not None and theirs is not None and mine != theirs:
-        raise ConfigError(f"server binary {binary} is built for {ELF_MACHINES.get(theirs, theirs)}, this machine "
-                          f"is {ELF_MACHINES.get(mine, mine)}: copy it to the robot (`atrgen build --bundle`)")
+        raise ConfigError(
+            f"server binary {binary} is built for {ELF_MACHINES.get(theirs, theirs)}, this machine "
+            f"is {ELF_MACHINES.get(mine, mine)}: copy it to the robot (`atrgen build --bundle`)"
+        )
 
 
 def _manifest_dimensions(crate_dir_or_binary: str | os.PathLike[str]) -> dict[str, int] | None:

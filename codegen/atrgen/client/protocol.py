@@ -146,7 +146,9 @@ def _vector_array(name: str, value: ArrayLike) -> NDArray[np.float64]:
         # Booleans, strings and complex numbers would convert silently (True -> 1.0, "2" -> 2.0, 1+1j -> 1.0);
         # the server rejects the first two, so the client does too.
         if raw.dtype.kind not in "iufO":
-            kind = {"b": "booleans", "U": "strings", "S": "bytes", "c": "complex numbers"}.get(raw.dtype.kind, raw.dtype)
+            kind = {"b": "booleans", "U": "strings", "S": "bytes", "c": "complex numbers"}.get(
+                raw.dtype.kind, raw.dtype
+            )
             raise ConfigError(f"{name} = {value!r:.200}: expected a 1-D sequence of numbers, got {kind}")
         array = raw.astype(np.float64, copy=False)
     except (TypeError, ValueError) as exc:

@@ -131,7 +131,7 @@ def _check_value(name: str, value: Any, where: str, base: Path) -> Any:
         if value == "":
             return ""
         if not isinstance(value, str) or not (base / value).is_file():
-            raise ConfigError(f"{field}: got {value!r}, expected an existing formation TOML file or \"\"")
+            raise ConfigError(f'{field}: got {value!r}, expected an existing formation TOML file or ""')
         return str((base / value).resolve())
     if name == "disturbance":
         if not isinstance(value, list) or not all(isinstance(t, str) for t in value):
@@ -153,8 +153,11 @@ def _seeds(data: Mapping[str, Any]) -> tuple[int, ...]:
         if "runs" in data or "seed" in data:
             raise ConfigError("seeds: given together with runs/seed, expected one way of naming the seeds")
         seeds = data["seeds"]
-        if not isinstance(seeds, list) or not seeds or any(isinstance(s, bool) or not isinstance(s, int) or s < 0
-                                                           for s in seeds):
+        if (
+            not isinstance(seeds, list)
+            or not seeds
+            or any(isinstance(s, bool) or not isinstance(s, int) or s < 0 for s in seeds)
+        ):
             raise ConfigError(f"seeds: got {seeds!r}, expected a non-empty list of integers >= 0")
         if len(set(seeds)) != len(seeds):
             raise ConfigError(f"seeds: got {seeds!r}, expected each seed once")
@@ -312,8 +315,9 @@ class ResultLog:
                 record = json.loads(line)
                 key = record["key"]
             except (ValueError, KeyError, TypeError):
-                raise ConfigError(f"{self.path}: line {number} is not a run record; move the file away to start "
-                                  f"the campaign afresh") from None
+                raise ConfigError(
+                    f"{self.path}: line {number} is not a run record; move the file away to start the campaign afresh"
+                ) from None
             self.records.setdefault(key, record)
 
     def __contains__(self, key: str) -> bool:
@@ -359,8 +363,12 @@ def run_campaign(
     outcomes: Iterator[tuple[int, Any]] = run_specs([p.spec for p in todo], jobs=jobs, cluster=cluster)
     try:
         for i, outcome in outcomes:
-            record = {"key": outcome["key"], "label": dict(todo[i].label), "metrics": outcome["metrics"],
-                      "worker": outcome["worker"]}
+            record = {
+                "key": outcome["key"],
+                "label": dict(todo[i].label),
+                "metrics": outcome["metrics"],
+                "worker": outcome["worker"],
+            }
             if log.add(record):
                 done += 1
             if on_record is not None:

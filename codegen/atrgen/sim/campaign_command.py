@@ -46,8 +46,10 @@ def _check_crate_matches(crate: Path, cfg: Any) -> None:
         or manifest.get("solver_settings") != plain(cfg.solver.to_dict())
         or n_p != cfg.n_parameters
     ):
-        raise ConfigError(f"--crate: {str(crate)!r} was not built from the built-in formation config, expected one "
-                          f"made by a plain `atrgen build`")
+        raise ConfigError(
+            f"--crate: {str(crate)!r} was not built from the built-in formation config, expected one "
+            f"made by a plain `atrgen build`"
+        )
 
 
 def _solvers(campaign: Any, crate: Path | None, console: Console) -> dict[str, Any]:
@@ -136,7 +138,9 @@ def campaign_command(
         click.echo(f"{campaign.name}: {already} of {len(planned)} runs already in {log.path}, resuming", err=True)
     interrupted = False
     with click.progressbar(
-        length=len(planned), label=f"{campaign.name}: {len(planned)} runs on {where}", file=io.StringIO() if quiet else sys.stderr,
+        length=len(planned),
+        label=f"{campaign.name}: {len(planned)} runs on {where}",
+        file=io.StringIO() if quiet else sys.stderr,
         show_eta=True,
     ) as bar:
         bar.update(already)
@@ -146,8 +150,11 @@ def campaign_command(
             interrupted = True
     summary, files = write_campaign_report(planned, log.records, out_dir, campaign.name)
     recorded = sum(p.spec.key() in log for p in planned)
-    click.echo(f"{campaign.name}: {recorded} of {len(planned)} runs recorded; wrote "
-               f"{', '.join(f.name for f in files)} in {out_dir}", err=True)
+    click.echo(
+        f"{campaign.name}: {recorded} of {len(planned)} runs recorded; wrote "
+        f"{', '.join(f.name for f in files)} in {out_dir}",
+        err=True,
+    )
     click.echo(format_summary(summary))
     if interrupted:
         click.echo("interrupted: run the same command again to run the rest", err=True)

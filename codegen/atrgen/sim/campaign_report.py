@@ -108,14 +108,19 @@ def format_summary(rows: Sequence[Mapping[str, Any]]) -> str:
         return str(v)
 
     body = [
-        [cell(key, r[key]) if key != "runs" else f"{r['runs']}/{r['runs_planned']}" for _, key in columns]
-        for r in rows
+        [cell(key, r[key]) if key != "runs" else f"{r['runs']}/{r['runs_planned']}" for _, key in columns] for r in rows
     ]
     widths = [max(len(h), *(len(b[i]) for b in body)) for i, (h, _) in enumerate(columns)]
-    lines = [" | ".join(h.ljust(w) if i == 0 else h.rjust(w) for i, ((h, _), w) in enumerate(zip(columns, widths, strict=True)))]
+    lines = [
+        " | ".join(
+            h.ljust(w) if i == 0 else h.rjust(w) for i, ((h, _), w) in enumerate(zip(columns, widths, strict=True))
+        )
+    ]
     lines.append("-+-".join("-" * w for w in widths))
     for b in body:
-        lines.append(" | ".join(c.ljust(w) if i == 0 else c.rjust(w) for i, (c, w) in enumerate(zip(b, widths, strict=True))))
+        lines.append(
+            " | ".join(c.ljust(w) if i == 0 else c.rjust(w) for i, (c, w) in enumerate(zip(b, widths, strict=True)))
+        )
     return "\n".join(lines)
 
 
@@ -151,8 +156,11 @@ def _boxplot(rows: Sequence[Mapping[str, Any]], path: Path, title: str) -> Path:
     names = list(dict.fromkeys(r["setting"] for r in rows))
     dist = [[_number(r["max_distance_error_m"]) * 1e3 for r in rows if r["setting"] == n] for n in names]
     traj = [
-        [max(_number(r["max_traj_error_m_1"]), _number(r["max_traj_error_m_2"])) * 1e3 for r in rows
-         if r["setting"] == n]
+        [
+            max(_number(r["max_traj_error_m_1"]), _number(r["max_traj_error_m_2"])) * 1e3
+            for r in rows
+            if r["setting"] == n
+        ]
         for n in names
     ]
     fig, axes = plt.subplots(1, 2, figsize=(max(8, 1.2 * len(names) + 4), 5))

@@ -157,9 +157,19 @@ def _parallel_runs(specs: list[Any], jobs: int, progress: _RunProgress) -> list[
     return results
 
 
-def _serial_runs(name: str, server: str | None, cfg: FormationConfig, traj: Any, seed: int, runs: int, noise: bool,
-                 sim_options: dict[str, Any], solve_penalty: float | None, console: Console,
-                 progress: _RunProgress) -> list[RunResult]:
+def _serial_runs(
+    name: str,
+    server: str | None,
+    cfg: FormationConfig,
+    traj: Any,
+    seed: int,
+    runs: int,
+    noise: bool,
+    sim_options: dict[str, Any],
+    solve_penalty: float | None,
+    console: Console,
+    progress: _RunProgress,
+) -> list[RunResult]:
     """The runs one after another in this process."""
     from atrgen.sim.controllers import IpoptController
     from atrgen.sim.runner import simulate_runs
@@ -169,8 +179,17 @@ def _serial_runs(name: str, server: str | None, cfg: FormationConfig, traj: Any,
             controller = stack.enter_context(_tcp_controller(server, cfg, console, solve_penalty))
         else:
             controller = IpoptController(cfg)
-        return simulate_runs(traj, controller, cfg, seed=seed, runs=runs, noise=noise, on_step=progress.on_step,
-                             on_run=progress.on_run, **sim_options)
+        return simulate_runs(
+            traj,
+            controller,
+            cfg,
+            seed=seed,
+            runs=runs,
+            noise=noise,
+            on_step=progress.on_step,
+            on_run=progress.on_run,
+            **sim_options,
+        )
 
 
 def _check_out_dir(path: Path) -> None:
@@ -412,4 +431,3 @@ def sim_command(
     failed = [label for label, agg in columns if not agg["reached_goal"]]
     if failed:
         raise click.ClickException(f"{', '.join(failed)}: did not reach the goal within the step cap")
-

@@ -62,7 +62,9 @@ class TcpController:
 
     name = "tcp"
 
-    def __init__(self, client: Any, config: FormationConfig | None = None, initial_penalty: float | None = None) -> None:
+    def __init__(
+        self, client: Any, config: FormationConfig | None = None, initial_penalty: float | None = None
+    ) -> None:
         """`initial_penalty`, when given, starts every solve's penalty there instead of at the previous
         solve's final penalty (the server's warm start), so a penalty raised by one infeasible step does not
         carry over to the next ones."""

@@ -342,4 +342,3 @@ def _run_on_dask(specs: Sequence[RunSpec], fn: Any, cluster: Any) -> Iterator[tu
     finally:
         if owned:
             client.close()
-

@@ -36,19 +36,26 @@ def plot_paths(result: RunResult, path: Path, n_snapshots: int = 7) -> Path:
     x = result.states
     fig, ax = plt.subplots(figsize=(8, 7))
     for j in (0, 1):
-        ax.plot(x[:, 3 * j], x[:, 3 * j + 1], "-", color=_ROBOT_COLOURS[j], lw=2.5, alpha=0.6, zorder=2,
-                label=f"ATR{j + 1}")
+        ax.plot(
+            x[:, 3 * j], x[:, 3 * j + 1], "-", color=_ROBOT_COLOURS[j], lw=2.5, alpha=0.6, zorder=2, label=f"ATR{j + 1}"
+        )
     # The references last and thin, so the paths that follow them closely do not hide them.
     for j in (0, 1):
-        ax.plot(traj.X[:, j], traj.Y[:, j], "--", color=_REF_COLOURS[j], lw=1.0, zorder=4,
-                label=f"reference T{j + 1}")
+        ax.plot(traj.X[:, j], traj.Y[:, j], "--", color=_REF_COLOURS[j], lw=1.0, zorder=4, label=f"reference T{j + 1}")
     theta = np.linspace(0.0, 2.0 * np.pi, 200)
     snaps = np.unique(np.linspace(0, x.shape[0] - 1, n_snapshots).astype(int))
     for n, k in enumerate(snaps):
-        ax.plot(x[k, 0] + result.distance * np.cos(theta), x[k, 1] + result.distance * np.sin(theta), ":",
-                color="grey", lw=0.8, zorder=1,
-                label=f"distance l = {result.distance} m from ATR1 (± {1e3 * result.delta:g} mm: "
-                      "error_distance.png)" if n == 0 else None)
+        ax.plot(
+            x[k, 0] + result.distance * np.cos(theta),
+            x[k, 1] + result.distance * np.sin(theta),
+            ":",
+            color="grey",
+            lw=0.8,
+            zorder=1,
+            label=f"distance l = {result.distance} m from ATR1 (± {1e3 * result.delta:g} mm: error_distance.png)"
+            if n == 0
+            else None,
+        )
         for j in (0, 1):
             ax.plot(*_triangle(x[k, 3 * j : 3 * j + 3], 0.06), color=_ROBOT_COLOURS[j], lw=1.0, zorder=3)
             r = min(k, traj.n_steps - 1)
@@ -149,7 +156,9 @@ def plot_disturbance(result: RunResult, index: int, path: Path, before_s: float 
     k_hi = min(hi, result.steps)
     tu = (np.arange(lo, k_hi) - d.step) * result.ts
     for j in (0, 1):
-        axes[1].step(tu, result.inputs[lo:k_hi, 2 * j], where="post", lw=0.9, color=_ROBOT_COLOURS[j], label=f"v{j + 1}")
+        axes[1].step(
+            tu, result.inputs[lo:k_hi, 2 * j], where="post", lw=0.9, color=_ROBOT_COLOURS[j], label=f"v{j + 1}"
+        )
         axes[2].step(
             tu, result.inputs[lo:k_hi, 2 * j + 1], where="post", lw=0.9, color=_ROBOT_COLOURS[j], label=f"ω{j + 1}"
         )

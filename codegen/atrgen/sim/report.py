@@ -68,7 +68,10 @@ _DISTURBANCE_ROWS: list[tuple[str, Any]] = [
     ("  back inside l ± delta after [s]", lambda d: _fmt_time(d["back_in_band_s"])),
     ("  trajectory errors under 1 cm after [s]", lambda d: _fmt_time(d["traj_back_under_1cm_s"])),
     ("  largest input change v / w", lambda d: _fmt_change(d["max_input_change"])),
-    ("  first detection / estimate halved [s]", lambda d: f"{_fmt_time(d['first_detection_s'])} / {_fmt_time(d['estimate_reflected_s'])}"),
+    (
+        "  first detection / estimate halved [s]",
+        lambda d: f"{_fmt_time(d['first_detection_s'])} / {_fmt_time(d['estimate_reflected_s'])}",
+    ),
     ("  steps not converged", lambda d: str(d["not_converged"])),
 ]
 
@@ -106,7 +109,9 @@ def format_table(columns: list[tuple[str, dict[str, Any]]], case: int | None) ->
             body.append([name] + [get(agg["disturbances"][i]) for _, agg in columns] + ["-" for _ in thesis])
     widths = [max(len(r[i]) for r in body + [["", *headers]]) for i in range(len(headers) + 1)]
     line = "-+-".join("-" * w for w in widths)
-    out = [" | ".join(h.rjust(w) if i else h.ljust(w) for i, (h, w) in enumerate(zip(["", *headers], widths, strict=True)))]
+    out = [
+        " | ".join(h.rjust(w) if i else h.ljust(w) for i, (h, w) in enumerate(zip(["", *headers], widths, strict=True)))
+    ]
     out.append(line)
     for r in body:
         out.append(" | ".join(c.rjust(w) if i else c.ljust(w) for i, (c, w) in enumerate(zip(r, widths, strict=True))))

@@ -454,7 +454,9 @@ def aggregate(results: list[RunResult]) -> dict[str, Any]:
         "max_input_change": [max(p["max_input_change"][j] for p in per) for j in range(4)],
         "detections": int(sum(len(p["detections"]) for p in per)),
         "false_detections": int(sum(p["false_detections"] for p in per)),
-        "disturbances": [_worst_disturbance([p["disturbances"][i] for p in per]) for i in range(len(per[0]["disturbances"]))],
+        "disturbances": [
+            _worst_disturbance([p["disturbances"][i] for p in per]) for i in range(len(per[0]["disturbances"]))
+        ],
     }
 
 
