@@ -33,6 +33,7 @@ def _shell_lines(prefix: str) -> list[str]:
     """Lines of the README's sh blocks that start with `prefix`, comments removed."""
     lines = []
     for block in _blocks("sh"):
+        block = block.replace("\\\n", " ")  # a command continued on the next line
         for line in block.splitlines():
             command = re.split(r"\s#\s", line, maxsplit=1)[0].strip()
             if command.startswith(prefix):
