@@ -1,7 +1,8 @@
 """Recovery from a 1 cm push in closed loop through generated solvers over TCP (bounds with margin, no timings).
 
 The recovery settings are README's "recovery" configuration: N = 50 (0.5 s horizon), R = diag(10, 1) per
-robot, and every solve starting at penalty 1e3 (`TcpController(initial_penalty=...)`, `--solve-penalty`).
+robot and the band's exact-penalty weight lowered to BAND_WEIGHT (default 1e5), so a push is corrected by a
+smooth turn instead of at the input bounds; each solve warm-starts as the server does (no `--solve-penalty`).
 """
 
 from __future__ import annotations
@@ -18,8 +19,8 @@ pytestmark = pytest.mark.cargo
 
 #: Robot 2 pushed 1 cm to its right, away from robot 1, while both drive straight side by side (case 2).
 PUSH = "push:robot=2,size=0.01,dir=-90,step=400"
-RECOVERY = FormationConfig(N=50, R=(10.0, 1.0, 10.0, 1.0))
-SOLVE_PENALTY = 1e3
+BAND_WEIGHT = 1e2
+RECOVERY = FormationConfig(N=50, R=(10.0, 1.0, 10.0, 1.0), band_penalty_weight=BAND_WEIGHT)
 #: The window measured: 4 s after the push (the run is cut there; the goal is not the point).
 STEPS = 800
 #: Exit statuses of a solve that ran (a "solver error" is anything else).
@@ -40,7 +41,7 @@ def recovery_server(tmp_path_factory, require_cargo):
 
 def _run(server, seed: int, **kwargs):
     with SolverClient(server.host, server.port, timeout=10.0) as client:
-        ctl = TcpController(client, RECOVERY, initial_penalty=SOLVE_PENALTY)
+        ctl = TcpController(client, RECOVERY)
         return simulate(thesis_case(2), ctl, RECOVERY, seed=seed, disturbances=[PUSH], max_steps=STEPS, **kwargs)
 
 
@@ -49,13 +50,14 @@ def test_with_the_truth_a_push_is_back_in_the_band_smoothly(recovery_server, see
     r = _run(recovery_server, seed, truth_to_controller=True)
     d = r.metrics()["disturbances"][0]
     assert d["max_distance_error_m"] == pytest.approx(0.01, abs=5e-4)
-    # Target 0.5 s; measured 0.39 s.
+    # Target 0.5 s; measured 0.40 s on seeds 0-2 (README).
     assert d["back_in_band_s"] is not None and d["back_in_band_s"] <= 0.5, d
-    assert d["traj_back_under_1cm_s"] is not None and d["traj_back_under_1cm_s"] <= 1.0, d
-    # No bang-bang: a full reverse would change v by 2 m/s and omega by 20 rad/s in one step (measured 0.09, 1.3).
+    assert d["traj_back_under_1cm_s"] is not None and d["traj_back_under_1cm_s"] <= 0.7, d  # measured 0.46
+    # No bang-bang: a full reverse would change v by 2 m/s and omega by 20 rad/s in one step (measured 0.035, 0.67).
     dv, dw = max(d["max_input_change"][0::2]), max(d["max_input_change"][1::2])
-    assert dv <= 0.3 and dw <= 3.0, d
-    assert max(d["max_abs_input"][0::2]) <= 0.6 and max(d["max_abs_input"][1::2]) <= 3.0, d
+    assert dv <= 0.1 and dw <= 1.0, d
+    # Far inside the bounds 1 m/s, 10 rad/s (measured |v| <= 0.27, |omega| <= 0.67).
+    assert max(d["max_abs_input"][0::2]) <= 0.4 and max(d["max_abs_input"][1::2]) <= 1.0, d
     assert set(r.exit_status) <= RAN
 
 
@@ -65,9 +67,11 @@ def test_with_the_robust_estimator_a_push_is_detected_and_recovered(recovery_ser
     m = r.metrics()
     d = m["disturbances"][0]
     assert d["first_detection_s"] is not None and d["first_detection_s"] <= 0.2, d
-    # Target 1 s, NOT met: measured up to 3.18 s over 10 seeds (README); the bound keeps what is reached.
-    assert d["back_in_band_s"] is not None and d["back_in_band_s"] <= 4.0, d
-    assert d["traj_back_under_1cm_s"] is not None and d["traj_back_under_1cm_s"] <= 2.0, d
+    # Target 1 s, NOT met on every seed: measured 0.31-2.18 s over 20 seeds, 15 of 20 within 1 s (seed 1: 2.18 s,
+    # seeds 0, 2: 0.73, 0.41 s; README); the bound keeps what is reached.
+    assert d["back_in_band_s"] is not None and d["back_in_band_s"] <= 3.0, d
+    # Target 2 s; measured <= 0.61 s over 20 seeds.
+    assert d["traj_back_under_1cm_s"] is not None and d["traj_back_under_1cm_s"] <= 1.0, d
     assert m["false_detections"] == 0, m["detections"]
     assert set(r.exit_status) <= RAN
 
