@@ -119,10 +119,7 @@ def test_ctrl_c_ends_an_ipopt_simulation_with_exit_code_130(tmp_path: Path, jobs
             proc.wait()
     assert code == EXIT_INTERRUPTED, rest
     assert "interrupted" in rest
-    if jobs == "1":
-        # Known gap: spawned workers still print their own KeyboardInterrupt traceback (sim/parallel.py does
-        # not make them ignore SIGINT); the command's exit code is right either way.
-        assert "Traceback" not in rest
+    assert "Traceback" not in rest  # neither this process nor a worker (they end quietly on SIGINT)
     assert not (tmp_path / "out" / "metrics.json").exists()
 
 

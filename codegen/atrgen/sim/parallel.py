@@ -314,7 +314,11 @@ def run_specs(
             close_solvers()
         return
     # spawn: a fresh interpreter per worker (no forked sockets, threads or server handles of this process).
-    pool = cf.ProcessPoolExecutor(max_workers=min(jobs, len(specs)), mp_context=multiprocessing.get_context("spawn"))
+    pool = cf.ProcessPoolExecutor(
+        max_workers=min(jobs, len(specs)),
+        mp_context=multiprocessing.get_context("spawn"),
+        initializer=_quit_quietly_on_interrupt,
+    )
     try:
         futures = {pool.submit(worker_fn, spec): i for i, spec in enumerate(specs)}
         for future in cf.as_completed(futures):
@@ -323,6 +327,15 @@ def run_specs(
         # Also on an error, Ctrl-C or a consumer that stops early: drop the queued runs, let the workers exit
         # (each stops its server on the way out).
         pool.shutdown(wait=True, cancel_futures=True)
+
+
+def _quit_quietly_on_interrupt() -> None:
+    """Worker initializer: a Ctrl-C (the terminal signals the whole process group) ends the worker at once, with
+    the parent's exit code and no traceback of its own; the parent reports the interruption, and the worker's
+    server goes with it (started under --pdeathsig)."""
+    import signal
+
+    signal.signal(signal.SIGINT, lambda _signum, _frame: os._exit(130))
 
 
 def _run_on_dask(specs: Sequence[RunSpec], fn: Any, cluster: Any) -> Iterator[tuple[int, Any]]:
