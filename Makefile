@@ -19,11 +19,13 @@ $(VENV)/.installed: pyproject.toml
 
 test: setup test-rust test-python
 
-# solver_runtime/ is a workspace: the optimizer (atrgen_runtime) and the server crate (server/).
+# solver_runtime/ is a workspace: the optimizer (atrgen_runtime), the server crate (server/) and the
+# Python bindings (python/, atrgen_python). The bindings have no Rust tests (a test binary would link
+# libpython): tests/test_inprocess.py builds and drives them from Python.
 test-rust:
 	cd solver_runtime && cargo fmt --all --check
 	cd solver_runtime && cargo clippy --workspace --all-targets --quiet -- -D warnings
-	cd solver_runtime && cargo test --workspace --quiet
+	cd solver_runtime && cargo test --workspace --exclude atrgen_python --quiet
 
 test-python: setup
 	$(PY) -m pytest -q

@@ -47,3 +47,17 @@ def atr_formation_crate(tmp_path_factory: pytest.TempPathFactory, require_cargo:
     result = build_crate(formation_problem(cfg), BuildSettings(name="atr_formation", out_dir=out), cfg.solver)
     assert result.binary is not None and result.binary.is_file()
     return out
+
+
+@pytest.fixture(scope="session")
+def atr_formation_python(atr_formation_crate: Path) -> Path:
+    """`atr_formation_crate` with its Python extension built too (`atrgen build --python`), once per session."""
+    from atrgen.build import build_crate
+    from atrgen.formation import FormationConfig, formation_problem
+    from atrgen.settings import BuildSettings
+
+    cfg = FormationConfig()
+    result = build_crate(formation_problem(cfg), BuildSettings(name="atr_formation", out_dir=atr_formation_crate),
+                         cfg.solver, python=True)
+    assert result.extension is not None and result.extension.is_file()
+    return atr_formation_crate

@@ -20,6 +20,7 @@ _EXPORTS = {
     "FormationConfig": "atrgen.formation",
     "formation_problem": "atrgen.formation",
     "build_crate": "atrgen.build",
+    "load_solver": "atrgen.inprocess",
     "AtrgenError": "atrgen.errors",
     "ConfigError": "atrgen.errors",
     "CodegenError": "atrgen.errors",

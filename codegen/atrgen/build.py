@@ -50,6 +50,7 @@ class BuildResult:
     skipped: bool  # True when nothing changed and the binary was already there
     changed_files: list[str] = field(default_factory=list)
     input_hash: str = ""
+    extension: Path | None = None  # DIR/lib/<identity>/NAME.abi3.so with python=True
 
 
 def as_problem(obj: Any, where: str = "problem") -> Problem:
@@ -82,9 +83,15 @@ def build_crate(
     extra_manifest: dict[str, Any] | None = None,
     notes: str = "",
     echo: Echo | None = None,
+    python: bool = False,
 ) -> BuildResult:
-    """Render the crate for `problem` into `build.out_dir` and (unless `no_build`) build its server."""
+    """Render the crate for `problem` into `build.out_dir` and (unless `no_build`) build its server;
+    with `python`, also its CPython extension module (see `atrgen.extension`)."""
     say = echo or (lambda _line: None)
+    if python and no_build:
+        raise ConfigError("--python: builds the extension module, so it cannot go with --no-build")
+    if python and build.target:
+        raise ConfigError(f"--python: builds for this machine's Python, so it cannot go with --target {build.target}")
     prob = as_problem(problem)
     if build.target and not no_build:
         check_target_installed(build.target)
@@ -100,7 +107,8 @@ def build_crate(
     binary_current = binary.is_file() and stamp.is_file() and stamp.read_text().strip() == rendered.input_hash
     if unchanged and (no_build or binary_current) and (not build.vendor or (crate_dir / "vendor").is_dir()):
         say(f"{crate_dir}: up to date (input hash {rendered.input_hash[:12]})")
-        return BuildResult(crate_dir, None if no_build else binary, True, [], rendered.input_hash)
+        extension = _extension(rendered, crate_dir, build, say) if python else None
+        return BuildResult(crate_dir, None if no_build else binary, True, [], rendered.input_hash, extension)
 
     changed = _write(rendered, crate_dir)
     say(f"generated {crate_dir} ({len(changed)} file(s) written)")
@@ -115,7 +123,14 @@ def build_crate(
     # rename over the old file: a server still running from it keeps its inode ("text file busy" otherwise)
     os.replace(tmp, binary)
     stamp.write_text(rendered.input_hash + "\n")
-    return BuildResult(crate_dir, binary, False, changed, rendered.input_hash)
+    extension = _extension(rendered, crate_dir, build, say) if python else None
+    return BuildResult(crate_dir, binary, False, changed, rendered.input_hash, extension)
+
+
+def _extension(rendered: RenderedCrate, crate_dir: Path, build: BuildSettings, say: Echo) -> Path:
+    from atrgen.extension import build_extension
+
+    return build_extension(crate_dir, build.name, rendered.manifest["crate_version"], debug=build.debug, echo=say)
 
 
 def _on_disk(rendered: RenderedCrate, crate_dir: Path) -> bool:
@@ -168,9 +183,10 @@ def _cargo() -> str:
     return cargo
 
 
-def _run_streaming(cmd: list[str], cwd: Path, echo: Echo) -> tuple[int, list[str], list[str]]:
+def _run_streaming(cmd: list[str], cwd: Path, echo: Echo,
+                   extra_env: dict[str, str] | None = None) -> tuple[int, list[str], list[str]]:
     """Run `cmd`, echoing cargo's progress lines from stderr; returns (code, stdout lines, stderr lines)."""
-    env = dict(os.environ)
+    env = {**os.environ, **(extra_env or {})}
     env.setdefault("CARGO_TERM_COLOR", "never")
     env["CARGO_TERM_PROGRESS_WHEN"] = "never"
     try:

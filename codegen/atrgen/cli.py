@@ -104,8 +104,11 @@ def _default_name(path: Path) -> str:
 @click.option("--no-build", is_flag=True, help="Only generate the crate; do not run cargo.")
 @click.option("--vendor", is_flag=True, help="Run `cargo vendor` so the crate builds offline (`cargo build --offline`).")
 @click.option("--target", help="Rust target triple to cross-compile for, e.g. aarch64-unknown-linux-gnu.")
+@click.option("--python", "python", is_flag=True,
+              help="Also build the crate as a Python extension module (OUT/lib/HASH/NAME.abi3.so) for "
+                   "atrgen.load_solver(OUT): the solver in this Python process, no TCP.")
 def build_command(problem: Path | None, config_path: Path | None, name: str | None, out_dir: Path | None,
-                  debug: bool, no_build: bool, vendor: bool, target: str | None) -> None:
+                  debug: bool, no_build: bool, vendor: bool, target: str | None, python: bool = False) -> None:
     """Generate a solver crate and build its server binary.
 
     Without PROBLEM: the built-in two-robot formation problem. PROBLEM may be a Python file
@@ -119,6 +122,7 @@ def build_command(problem: Path | None, config_path: Path | None, name: str | No
       atrgen build --config atr.toml --out /tmp/atr
       atrgen build rosenbrock.py --name rosenbrock --debug
       atrgen build --no-build --vendor --out robot/atr_formation   # copy to the robot, build offline
+      atrgen build --python        # then atrgen.load_solver("generated/atr_formation") in Python
     """
     from atrgen.build import build_crate
     from atrgen.settings import BuildSettings, SolverSettings
@@ -155,9 +159,11 @@ def build_command(problem: Path | None, config_path: Path | None, name: str | No
     settings = BuildSettings(name=name, out_dir=out_dir or Path("generated") / name, debug=debug, target=target,
                              vendor=vendor)
     result = build_crate(prob, settings, solver, no_build=no_build, description=description, extra_manifest=extra,
-                         notes=notes, echo=click.echo)
+                         notes=notes, echo=click.echo, python=python)
     if result.binary is not None:
         click.echo(f"server: {result.binary}")
+    if result.extension is not None:
+        click.echo(f"python: atrgen.load_solver({str(result.crate_dir)!r}) loads {result.extension}")
     else:
         click.echo(f"crate: {result.crate_dir} (not built; run `cargo build --release` there)")
 

@@ -27,7 +27,7 @@ from atrgen.problem import Problem
 from atrgen.settings import BuildSettings, SolverSettings
 
 __all__ = ["RenderedCrate", "render_crate", "write_crate", "MANIFEST", "read_manifest", "template_files", "runtime_files",
-           "server_files", "runtime_copy", "server_copy"]
+           "server_files", "python_files", "runtime_copy", "server_copy"]
 
 MANIFEST = "atrgen.json"
 #: The generated crate's version; `render_crate` appends `+<IDENTITY_HEX hex digits of its files' hash>`.
@@ -94,6 +94,11 @@ def server_files() -> list[tuple[str, bytes]]:
     return _crate_sources(_package_root("atrgen.runtime", "solver_runtime") / "server", "atrgen.runtime/server")
 
 
+def python_files() -> list[tuple[str, bytes]]:
+    """(relative path, bytes) of the Python bindings crate (`atrgen_python`), shipped as `atrgen.runtime`'s python/."""
+    return _crate_sources(_package_root("atrgen.runtime", "solver_runtime") / "python", "atrgen.runtime/python")
+
+
 def runtime_manifest(text: str, name: str, build_metadata: str = "") -> str:
     """The runtime's Cargo.toml with the package renamed to `NAME_runtime` (library still `atrgen_runtime`)
     and, given `build_metadata`, its version tagged `X.Y.Z+build_metadata`.
@@ -123,6 +128,9 @@ def _renamed_manifest(text: str, lib: str, name: str, build_metadata: str) -> st
     renamed = re.sub(r'(?:^#[^\n]*\n)*^\[workspace\]\n(?:^(?!\[)[^\n]*(?:\n|\Z))*', "", renamed, flags=re.MULTILINE)
     renamed = re.sub(r'^atrgen_runtime = \{ path = "\.\." \}$',
                      f'atrgen_runtime = {{ path = "../runtime", package = "{name}_runtime" }}', renamed,
+                     flags=re.MULTILINE)
+    renamed = re.sub(r'^atrgen_server = \{ path = "\.\./server" \}$',
+                     f'atrgen_server = {{ path = "../server", package = "{name}_server" }}', renamed,
                      flags=re.MULTILINE)
     header = f"{generated_banner('#')}: copy of {lib} with the package renamed for {name}\n"
     return header + renamed.rstrip("\n") + f'\n\n[lib]\nname = "{lib}"\npath = "src/lib.rs"\n'
@@ -251,7 +259,8 @@ def render_crate(
     # second one fresh and hand over the first one's binary in a shared target dir. So each package's
     # version carries (as semver build metadata) a hash of its own files as rendered with the bare version.
     runtime_tagged = {**_tagged_copies("runtime", runtime, build.name, "atrgen_runtime"),
-                      **_tagged_copies("server", server_files(), build.name, "atrgen_server")}
+                      **_tagged_copies("server", server_files(), build.name, "atrgen_server"),
+                      **_tagged_copies("python", python_files(), build.name, "atrgen_python")}
 
     settings_json = json.dumps(
         {"solver": solver.to_dict(), "name": build.name, "debug": build.debug, "target": build.target,
@@ -273,6 +282,9 @@ def render_crate(
         "atrgen_version": __version__,
         "name": build.name,
         "input_hash": input_hash,
+        # The package version, whose build metadata hashes the crate's sources; a Python extension built
+        # by `atrgen build --python` reports it, so `atrgen.load_solver` can tell a stale one.
+        "crate_version": crate_version,
         "dimensions": {"n_u": problem.n_u, "n_p": problem.n_p, "n_f1": problem.n_f1, "n_f2": problem.n_f2},
         "solver_settings": solver.to_dict(),
         "build": {"debug": build.debug, "target": build.target, "vendor": build.vendor},

@@ -3,6 +3,8 @@
 Runs (each a sequence of solves of the same problems, in the closed loop's order):
 
 * atrgen in-process, warm and cold: the generated crate's `NAME-bench` binary;
+* atrgen from Python, in-process: the crate's Python extension (`atrgen build --python`,
+  `atrgen.load_solver`), one `Solver` object (warm-started per object as the server per connection);
 * atrgen over TCP from Python: a persistent line-mode connection (`atrgen.client.SolverClient`, the server
   warm-starts within the connection) and the one-shot form (`solve_one_shot`, a new connection per solve,
   the previous solution sent as `initial_guess`);
@@ -105,10 +107,12 @@ def build_atrgen(crate_dir: Path, log: Log, target_dir: Path | None = None) -> d
             description="Two-ATR constant-distance NMPC (thesis approach C)",
             extra_manifest={"formation": {k: v for k, v in cfg.to_dict().items() if k != "solver"}},
             echo=lambda line: None,
+            python=True,
         )
         build_s = time.perf_counter() - t0
         bench_bin = _bench_binary(crate_dir)
-    return {"server_binary": result.binary, "bench_binary": bench_bin, "build_s": build_s, "skipped": result.skipped}
+    return {"server_binary": result.binary, "bench_binary": bench_bin, "build_s": build_s, "skipped": result.skipped,
+            "crate_dir": Path(crate_dir)}
 
 
 def _bench_binary(crate_dir: Path) -> Path:
@@ -217,6 +221,19 @@ def replay_tcp_persistent(server_binary: Path, params: np.ndarray, n_u: int) -> 
                 wall.append(time.perf_counter() - t0)
             memory = vm_status(server.process.pid) if server.process is not None else {}
     return _results_from_replies(replies, wall, n_u), memory
+
+
+def replay_python_in_process(crate_dir: Path, params: np.ndarray, n_u: int) -> Results:
+    """One `Solver` of the crate's Python extension, called as the closed loop calls the TCP client."""
+    from atrgen.inprocess import load_solver
+
+    solver = load_solver(crate_dir)
+    replies, wall = [], []
+    for p in params:
+        t0 = time.perf_counter()
+        replies.append(solver.solve(p))
+        wall.append(time.perf_counter() - t0)
+    return _results_from_replies(replies, wall, n_u)
 
 
 def replay_tcp_one_shot(port: int, params: np.ndarray, n_u: int) -> Results:
@@ -459,6 +476,11 @@ def run_bench(
     first = summaries.get(in_process[0][0].name, {})
     extra["cache_size_bytes"] = first.get("cache_size_bytes")
     extra["cache_size_floats"] = first.get("cache_size_floats")
+
+    log("atrgen from Python, in-process ...")
+    res = replay_python_in_process(built["crate_dir"], params, problem.n_u)
+    runs.append(Run("atrgen from Python, in-process", "atrgen", "python-in-process", "warm", res,
+                    "atrgen in-process warm", "the Python extension (atrgen build --python), one Solver object"))
 
     log("atrgen over TCP ...")
     res, memory = replay_tcp_persistent(built["server_binary"], params, problem.n_u)

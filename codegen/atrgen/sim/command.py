@@ -56,6 +56,28 @@ def _tcp_controller(ctx: click.Context, server: str | None, config_path: Path | 
         yield TcpController(client, cfg)
 
 
+@contextlib.contextmanager
+def _inprocess_controller(ctx: click.Context, config_path: Path | None, cfg: Any) -> Iterator[Any]:
+    """An InProcessController on the default solver's Python extension, built (if needed) here."""
+    from atrgen.cli import build_command
+    from atrgen.inprocess import load_solver
+    from atrgen.sim.controllers import InProcessController
+
+    ctx.invoke(
+        build_command,
+        problem=None,
+        config_path=config_path,
+        name=None,
+        out_dir=None,
+        debug=False,
+        no_build=False,
+        vendor=False,
+        target=None,
+        python=True,
+    )
+    yield InProcessController(load_solver(DEFAULT_CRATE), cfg)
+
+
 def _check_out_dir(path: Path) -> None:
     """Create `path` and make sure a file can be written in it (ConfigError naming --out otherwise)."""
     try:
@@ -80,10 +102,11 @@ def _check_out_dir(path: Path) -> None:
 @click.option(
     "--controller",
     "controllers",
-    type=click.Choice(["tcp", "ipopt"]),
+    type=click.Choice(["tcp", "inprocess", "ipopt"]),
     multiple=True,
-    help="tcp: the generated PANOC solver over TCP [default]; ipopt: CasADi/IPOPT with hard distance "
-    "constraints. Repeat to compare both in one table (each then writes OUT/NAME/).",
+    help="tcp: the generated PANOC solver over TCP [default]; inprocess: the same solver as a Python "
+    "extension in this process (built with `atrgen build --python` if needed); ipopt: CasADi/IPOPT with hard "
+    "distance constraints. Repeat to compare them in one table (each then writes OUT/NAME/).",
 )
 @click.option(
     "--server",
@@ -141,6 +164,7 @@ def sim_command(
     Examples:
       atrgen sim --case 2 --out out/demo            # builds and starts the default solver
       atrgen sim --case 1 --controller tcp --controller ipopt
+      atrgen sim --case 2 --controller inprocess   # no TCP: the solver runs in this process
       atrgen sim --case my_path.csv --server 127.0.0.1:8333 --runs 20 --seed 1
     """
     from atrgen.formation import FormationConfig
@@ -171,6 +195,8 @@ def sim_command(
         with contextlib.ExitStack() as stack:
             if name == "tcp":
                 controller = stack.enter_context(_tcp_controller(ctx, server, config_path, cfg))
+            elif name == "inprocess":
+                controller = stack.enter_context(_inprocess_controller(ctx, config_path, cfg))
             else:
                 controller = IpoptController(cfg)
             label = f"case {case_number}" if case_number else traj.name

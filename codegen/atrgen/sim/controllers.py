@@ -2,6 +2,8 @@
 
 * `TcpController`: the generated PANOC solver behind its TCP server (approach C); the server keeps a
   warm start per connection, so one controller = one connection.
+* `InProcessController`: the same solver as a Python extension in this process (`atrgen.load_solver`),
+  warm-started per object as the server does per connection; same requests, same answers, no TCP.
 * `IpoptController`: the baseline through CasADi and IPOPT with the same cost, dynamics and horizon,
   but the distance kept by HARD constraints ``(l - delta)^2 <= d_i^2 <= (l + delta)^2`` (the thesis's
   approach B), warm-started with the previous solution shifted by one stage.
@@ -32,7 +34,7 @@ from atrgen.formation import (
     unicycle_rhs,
 )
 
-__all__ = ["Controller", "TcpController", "IpoptController", "CONVERGED"]
+__all__ = ["Controller", "TcpController", "InProcessController", "IpoptController", "CONVERGED"]
 
 #: The exit status of a solve that met its tolerances (the server's word, used for IPOPT too).
 CONVERGED = "Converged"
@@ -86,6 +88,19 @@ class TcpController:
             "cost": float(getattr(result, "cost", math.nan)),
         }
         return u[:NU].copy(), info
+
+
+class InProcessController(TcpController):
+    """The generated solver in this process: `solver` is what `atrgen.load_solver` returns.
+
+    Its `solve` is the TCP client's, so the steps are exactly the TCP controller's; only the channel differs.
+    """
+
+    name = "inprocess"
+
+    def reset(self) -> None:
+        """Forget the warm start, as a new TCP connection would."""
+        self.client.reset()
 
 
 class IpoptController:

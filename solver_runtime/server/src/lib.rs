@@ -10,8 +10,8 @@
 //! connection the previous solution, multipliers and penalty warm-start the next `Run` unless the
 //! request gives `initial_*` fields.
 //!
-//! Modules: [`protocol`] (parsing and encoding, error codes), `session` (a connection's solver and warm
-//! start), `connection` (framing, timeouts, closing), `server` (accept loop, connection limits, stop),
+//! Modules: [`protocol`] (parsing and encoding, error codes), [`session`] (a connection's solver and warm
+//! start, also the in-process Python bindings'), `connection` (framing, timeouts, closing), `server` (accept loop, connection limits, stop),
 //! [`cli`] (the command line), [`config`] (settings and defaults), [`bench`] (workload replay).
 #![deny(missing_docs)]
 
@@ -24,7 +24,7 @@ mod connection;
 mod limits;
 pub mod protocol;
 mod server;
-mod session;
+pub mod session;
 mod signals;
 
 pub use cli::{usage, CliAction};
@@ -32,4 +32,4 @@ pub use config::{ServerConfig, DEFAULT_POLL_US, MAX_POLL_US};
 pub use log::LogLevel;
 pub use protocol::{parse_request, Request, RequestError, RunRequest};
 pub use server::{run_main, serve, serve_fallible, Server};
-pub use session::MakeSolver;
+pub use session::{MakeSolver, Session, SolveInputs, Solved};

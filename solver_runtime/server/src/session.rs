@@ -1,7 +1,10 @@
 //! One connection's solver, created on its first `Run`, and the warm start carried from one `Run`
 //! to the next.
+//!
+//! Public so the in-process Python bindings (`atrgen_python`) solve through the same checks, error
+//! codes, messages and warm-start rules as a server connection: a binding object is one session.
 
-use atrgen_runtime::{check_len, Optimizer, ProblemFunctions, SolverError};
+use atrgen_runtime::{check_len, Optimizer, ProblemFunctions, SolverError, SolverStatus};
 
 use crate::protocol::{
     first_non_finite, solver_failed, write_success, RequestError, RunRequest,
@@ -26,8 +29,44 @@ fn check_length(
     })
 }
 
+/// The inputs of one solve, borrowed: the fields of a `Run` request.
+#[derive(Clone, Copy, Debug, Default)]
+pub struct SolveInputs<'a> {
+    /// The parameter vector.
+    pub parameter: &'a [f64],
+    /// Initial guess of the decision vector; the previous solution when `None`.
+    pub initial_guess: Option<&'a [f64]>,
+    /// Initial Lagrange multipliers; the previous ones (if any) when `None`.
+    pub initial_lagrange_multipliers: Option<&'a [f64]>,
+    /// Initial penalty parameter; the previous final one (if any) when `None`.
+    pub initial_penalty: Option<f64>,
+}
+
+impl RunRequest {
+    /// This request's fields as [`SolveInputs`].
+    pub fn inputs(&self) -> SolveInputs<'_> {
+        SolveInputs {
+            parameter: &self.parameter,
+            initial_guess: self.initial_guess.as_deref(),
+            initial_lagrange_multipliers: self.initial_lagrange_multipliers.as_deref(),
+            initial_penalty: self.initial_penalty,
+        }
+    }
+}
+
+/// A successful solve: its status, solution and multipliers (borrowed from the session).
+#[derive(Clone, Copy, Debug)]
+pub struct Solved<'a> {
+    /// Exit status, iterations, residuals, time, penalty and cost.
+    pub status: SolverStatus,
+    /// The solution (also the next solve's default initial guess).
+    pub solution: &'a [f64],
+    /// The Lagrange multipliers of F1 (also the next solve's default).
+    pub multipliers: &'a [f64],
+}
+
 /// The solver of one connection and its warm-start state.
-pub(crate) struct Session<P: ProblemFunctions> {
+pub struct Session<P: ProblemFunctions> {
     solver: Option<Optimizer<P>>,
     /// Previous solution (zeros before the first solve): the default initial guess.
     warm_u: Vec<f64>,
@@ -40,8 +79,15 @@ pub(crate) struct Session<P: ProblemFunctions> {
     work_u: Vec<f64>,
 }
 
+impl<P: ProblemFunctions> Default for Session<P> {
+    fn default() -> Self {
+        Self::new()
+    }
+}
+
 impl<P: ProblemFunctions> Session<P> {
-    pub(crate) fn new() -> Self {
+    /// A session without a solver yet: the first solve creates it.
+    pub fn new() -> Self {
         Session {
             solver: None,
             warm_u: Vec::new(),
@@ -53,7 +99,7 @@ impl<P: ProblemFunctions> Session<P> {
     }
 
     /// Drops the solver (after a panic it may be half-updated); the next `Run` builds a fresh one.
-    pub(crate) fn reset(&mut self) {
+    pub fn reset(&mut self) {
         self.solver = None;
         self.have_warm_y = false;
         self.warm_penalty = None;
@@ -66,6 +112,18 @@ impl<P: ProblemFunctions> Session<P> {
         make_solver: &MakeSolver<P>,
         out: &mut Vec<u8>,
     ) -> Result<(), RequestError> {
+        let solved = self.solve(run.inputs(), make_solver)?;
+        write_success(out, &solved.status, solved.solution, solved.multipliers)
+    }
+
+    /// Solves with `inputs` (creating the solver on first use): the lengths are checked in the order
+    /// of docs/PROTOCOL.md (codes 3003, 1600, 1700), a failed or non-finite solve is code 2000, and
+    /// only a successful solve becomes the warm start of the next.
+    pub fn solve(
+        &mut self,
+        inputs: SolveInputs<'_>,
+        make_solver: &MakeSolver<P>,
+    ) -> Result<Solved<'_>, RequestError> {
         if self.solver.is_none() {
             let solver = make_solver()
                 .map_err(|e| solver_failed(format!("could not create the solver: {e}")))?;
@@ -86,33 +144,33 @@ impl<P: ProblemFunctions> Session<P> {
         check_length(
             "parameter",
             ERROR_PARAMETER_LENGTH,
-            Some(&run.parameter),
+            Some(inputs.parameter),
             dims.n_p,
         )?;
         check_length(
             "initial_guess",
             ERROR_INITIAL_GUESS_LENGTH,
-            run.initial_guess.as_deref(),
+            inputs.initial_guess,
             dims.n_u,
         )?;
         check_length(
             "initial_lagrange_multipliers",
             ERROR_MULTIPLIERS_LENGTH,
-            run.initial_lagrange_multipliers.as_deref(),
+            inputs.initial_lagrange_multipliers,
             dims.n_f1,
         )?;
-        match &run.initial_guess {
+        match inputs.initial_guess {
             Some(u0) => self.work_u.copy_from_slice(u0),
             None => self.work_u.copy_from_slice(&self.warm_u),
         }
-        let y0: Option<&[f64]> = match &run.initial_lagrange_multipliers {
+        let y0: Option<&[f64]> = match inputs.initial_lagrange_multipliers {
             Some(y0) => Some(y0),
             None if self.have_warm_y => Some(&self.warm_y),
             None => None,
         };
-        let c0 = run.initial_penalty.or(self.warm_penalty);
+        let c0 = inputs.initial_penalty.or(self.warm_penalty);
         let status = solver
-            .solve(&run.parameter, &mut self.work_u, y0, c0)
+            .solve(inputs.parameter, &mut self.work_u, y0, c0)
             .map_err(|e| solver_failed(format!("solver failed: {e}")))?;
         let multipliers = solver.multipliers();
         if multipliers.len() != dims.n_f1 {
@@ -127,12 +185,140 @@ impl<P: ProblemFunctions> Session<P> {
                 "solver failed: non-finite {what} in the result"
             )));
         }
-        write_success(out, &status, &self.work_u, multipliers)?;
         // Commit the warm start only after a successful solve.
         self.warm_u.copy_from_slice(&self.work_u);
         self.warm_y.copy_from_slice(multipliers);
         self.have_warm_y = true;
         self.warm_penalty = Some(status.penalty);
-        Ok(())
+        Ok(Solved {
+            status,
+            solution: &self.warm_u,
+            multipliers: &self.warm_y,
+        })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use atrgen_runtime::constraints::Rectangle;
+    use atrgen_runtime::{Dimensions, Settings};
+
+    /// min Σ (u_i - p_i)² over the box [-1, 1]²: the solution is p clipped to the box.
+    struct Distance;
+
+    impl ProblemFunctions for Distance {
+        fn dimensions(&self) -> Dimensions {
+            Dimensions {
+                n_u: 2,
+                n_p: 2,
+                n_f1: 0,
+                n_f2: 0,
+            }
+        }
+        fn constraints(
+            &mut self,
+            _u: &[f64],
+            _p: &[f64],
+            _f1: &mut [f64],
+            _f2: &mut [f64],
+        ) -> Result<(), SolverError> {
+            Ok(())
+        }
+        fn cost_gradient(
+            &mut self,
+            u: &[f64],
+            p: &[f64],
+            _w1: &[f64],
+            _w2: &[f64],
+            grad: &mut [f64],
+        ) -> Result<f64, SolverError> {
+            let mut cost = 0.0;
+            for i in 0..2 {
+                grad[i] = 2.0 * (u[i] - p[i]);
+                cost += (u[i] - p[i]) * (u[i] - p[i]);
+            }
+            Ok(cost)
+        }
+    }
+
+    fn make() -> Result<Optimizer<Distance>, SolverError> {
+        let bounds = Rectangle::new(Some(vec![-1.0; 2]), Some(vec![1.0; 2]))?;
+        Optimizer::new(Distance, Box::new(bounds), None, Settings::default())
+    }
+
+    #[test]
+    fn checks_lengths_in_protocol_order_and_warm_starts_from_successes_only() {
+        let mut session = Session::new();
+        let inputs = |parameter| SolveInputs {
+            parameter,
+            ..SolveInputs::default()
+        };
+        let solved = session.solve(inputs(&[0.25, 3.0]), &make).unwrap();
+        assert!((solved.solution[0] - 0.25).abs() < 1e-6 && solved.solution[1] == 1.0);
+        assert!(solved.status.num_inner_iterations > 0 && solved.multipliers.is_empty());
+        // Wrong lengths: the parameter is checked first, then the initial guess, then the multipliers.
+        let bad = SolveInputs {
+            parameter: &[1.0],
+            initial_guess: Some(&[0.0; 3]),
+            initial_lagrange_multipliers: Some(&[0.0]),
+            initial_penalty: None,
+        };
+        let error = session.solve(bad, &make).unwrap_err();
+        assert_eq!(error.code, ERROR_PARAMETER_LENGTH);
+        assert_eq!(
+            error.message,
+            "wrong length of parameter: provided 1, expected 2"
+        );
+        let error = session
+            .solve(
+                SolveInputs {
+                    parameter: &[0.0; 2],
+                    ..bad
+                },
+                &make,
+            )
+            .unwrap_err();
+        assert_eq!(
+            (error.code, error.message.as_str()),
+            (
+                ERROR_INITIAL_GUESS_LENGTH,
+                "wrong length of initial_guess: provided 3, expected 2"
+            )
+        );
+        let error = session
+            .solve(
+                SolveInputs {
+                    parameter: &[0.0; 2],
+                    initial_guess: None,
+                    ..bad
+                },
+                &make,
+            )
+            .unwrap_err();
+        assert_eq!(error.code, ERROR_MULTIPLIERS_LENGTH);
+        // The failures left the warm start alone: the same problem again starts at its solution.
+        let again = session.solve(inputs(&[0.25, 3.0]), &make).unwrap();
+        assert_eq!(again.status.num_inner_iterations, 0);
+        // reset() forgets it: the first solve's work again.
+        session.reset();
+        let fresh = session.solve(inputs(&[0.25, 3.0]), &make).unwrap();
+        assert!(fresh.status.num_inner_iterations > 0);
+    }
+
+    #[test]
+    fn a_solver_that_cannot_be_made_is_error_2000() {
+        let mut session: Session<Distance> = Session::new();
+        let fail = || -> Result<Optimizer<Distance>, SolverError> {
+            Optimizer::new(Distance, Box::new(Rectangle::new(None, None)?), None, {
+                Settings {
+                    tolerance: -1.0,
+                    ..Settings::default()
+                }
+            })
+        };
+        let error = session.solve(SolveInputs::default(), &fail).unwrap_err();
+        assert_eq!(error.code, crate::protocol::ERROR_SOLVER_FAILED);
+        assert!(error.message.starts_with("could not create the solver: "));
     }
 }

@@ -266,3 +266,8 @@ pub fn solver_with_settings(settings: Settings) -> Result<Solver, SolverError> {
     let alm = alm_sets()?;
     Optimizer::new(Functions::new()?, u_set()?, alm, settings)
 }
+
+// With the cargo feature `python`: the CPython extension module `tiny` (class `Solver`), built by
+// `atrgen build --python` and loaded by `atrgen.load_solver`.
+#[cfg(feature = "python")]
+atrgen_python::python_module!(tiny, Functions, new_solver);
