@@ -285,17 +285,18 @@ def test_cli_bench_help_lists_its_options() -> None:
 
 @pytest.mark.cargo
 def test_bench_json_has_every_solver(
-    tmp_path: Path, atr_formation_crate: Path, monkeypatch: pytest.MonkeyPatch
+    tmp_path: Path, atr_formation_python: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     # Optimization Engine's build is too slow for the test suite: the harness must skip it, saying why.
     monkeypatch.setattr(opengen_peer, "available", lambda: False)
-    doc = harness.run_bench(tmp_path / "out", crate_dir=atr_formation_crate, params=tiny_workload(6),
+    # The crate with its Python extension already built (the harness's build then skips it).
+    doc = harness.run_bench(tmp_path / "out", crate_dir=atr_formation_python, params=tiny_workload(6),
                             measure_builds=False, log=lambda line: None)
     data = json.loads((tmp_path / "out" / "bench.json").read_text())
     assert data["runs"] == json.loads(json.dumps(doc["runs"]))
     expected = {
         "atrgen in-process warm", "atrgen in-process cold", f"atrgen in-process warm tol {harness.TIGHT_TOLERANCE:g}",
-        "atrgen TCP persistent", "atrgen TCP one-shot",
+        "atrgen TCP persistent", "atrgen TCP one-shot", "atrgen from Python, in-process",
         "casadi ipopt warm", "casadi ipopt cold", "casadi sqpmethod warm", "casadi sqpmethod cold",
         "casadi alpaqa warm", "casadi alpaqa cold",
     }
