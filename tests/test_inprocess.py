@@ -270,3 +270,24 @@ def test_a_rebuilt_module_is_picked_up_and_a_stale_one_is_refused(tmp_path, requ
     assert old.solve(q).cost == pytest.approx(4.0, abs=1e-5)  # 1 * (1 - 3)^2
     assert new.solve(q).cost == pytest.approx(16.0, abs=1e-5)  # 4 * (1 - 3)^2
     assert type(old).__module__ == type(new).__module__  # the same module name, two files
+
+
+def test_cli_sim_in_process_next_to_tcp(atr_formation_python, server, tmp_path, monkeypatch):
+    """`atrgen sim --controller inprocess` builds (here: finds up to date) the default crate's extension and
+    gives the TCP controller's figures."""
+    import json
+
+    from click.testing import CliRunner
+
+    from atrgen.cli import atrgen as cli
+
+    (tmp_path / "generated").mkdir()
+    (tmp_path / "generated" / "atr_formation").symlink_to(atr_formation_python)
+    monkeypatch.chdir(tmp_path)
+    res = CliRunner().invoke(cli, ["sim", "--case", "1", "--controller", "inprocess", "--controller", "tcp",
+                                   "--server", f"{server.host}:{server.port}", "--out", "out"])
+    assert res.exit_code == 0, res.output
+    assert "up to date" in res.output and "atrgen inprocess" in res.output
+    ours, theirs = (json.loads((tmp_path / "out" / name / "metrics.json").read_text()) for name in ("inprocess", "tcp"))
+    for key in ("max_distance_error_m", "max_traj_error_m", "final_goal_error_m", "steps", "exit_status"):
+        assert ours[key] == theirs[key], key

@@ -236,6 +236,23 @@ def replay_python_in_process(crate_dir: Path, params: np.ndarray, n_u: int) -> R
     return _results_from_replies(replies, wall, n_u)
 
 
+def replay_open_python(module: Path, params: np.ndarray, n_u: int) -> Results:
+    """OpEn's own Python bindings: stateless, so the previous solution goes in as `initial_guess`."""
+    solver = opengen_peer.load_python(module)
+    replies, wall = [], []
+    guess = None
+    for p in params:
+        t0 = time.perf_counter()
+        response = solver.run(p, guess, None, None)
+        status = response.get()
+        wall.append(time.perf_counter() - t0)
+        if not response.is_ok():
+            raise BuildError(f"OpEn's Python bindings failed: [{status.code}] {status.message}")
+        replies.append(status)
+        guess = status.solution
+    return _results_from_replies(replies, wall, n_u)
+
+
 def replay_tcp_one_shot(port: int, params: np.ndarray, n_u: int) -> Results:
     """A new connection per solve (OpEn's form), the previous solution sent as `initial_guess`."""
     from atrgen.client import solve_one_shot
@@ -499,6 +516,17 @@ def run_bench(
             extra["open_server_memory_bytes"] = vm_status(pid)
         runs.append(Run("OpEn TCP one-shot", "OpEn", "tcp-one-shot", "warm", res, "atrgen TCP one-shot",
                         "its only form; previous solution as initial_guess"))
+        log("OpEn from Python, in-process (its own Python bindings) ...")
+        try:
+            obp = opengen_peer.build_python(problem, settings, Path(open_dir), log=log)
+        except BuildError as exc:
+            skipped["OpEn from Python, in-process"] = f"its Python bindings did not build: {str(exc)[:160]}"
+        else:
+            extra["open_python_build"] = {"build_s": obp["build_s"], "cached": obp["cached"]}
+            res = replay_open_python(obp["module"], params, problem.n_u)
+            runs.append(Run("OpEn from Python, in-process", "OpEn", "python-in-process", "warm", res,
+                            "atrgen from Python, in-process",
+                            "opengen's with_build_python_bindings() (PyO3 0.12); previous solution as initial_guess"))
 
     for peer in casadi_peers.PEERS:
         for mode in ("warm", "cold"):

@@ -18,6 +18,7 @@ import json
 import os
 import socket
 import subprocess
+import sys
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -228,6 +229,89 @@ def build(problem: BenchProblem, settings: dict, build_dir: Path, name: str = OP
             raise BuildError("the OpEn in-process bench program did not build", cmd, proc.stderr[-3000:])
     stamp.write_text(digest)
     return {"bench_binary": bench_bin, "tcp_binary": tcp_bin, "build_s": time.perf_counter() - t0, "cached": False}
+
+
+def build_python(problem: BenchProblem, settings: dict, build_dir: Path, name: str = OPEN_NAME + "_py",
+                 log=print) -> dict:
+    """OpEn's own Python bindings of the same solver (`with_build_python_bindings()`, PyO3 0.12, no TCP).
+
+    Returns the path of the module file `build_dir/name/name.so` and the build time; skipped when the
+    inputs' hash is unchanged. opengen copies the module from the bindings' own target/ folder, so the
+    build runs without CARGO_TARGET_DIR (it compiles OpEn's dependencies once more, there).
+    """
+    import opengen as og
+
+    build_dir = build_dir.resolve()
+    module = build_dir / name / f"{name}.so"
+    stamp = build_dir / f"{name}.atrgen-bench.hash"
+    digest = _fingerprint(problem, settings) + name + "python"
+    if stamp.exists() and stamp.read_text() == digest and module.exists():
+        return {"module": module, "build_s": 0.0, "cached": True}
+    t0 = time.perf_counter()
+    saved = {key: os.environ.pop(key, None) for key in ("CARGO_TARGET_DIR",)}
+    # PyO3 0.12 finds its Python through PYTHON_SYS_EXECUTABLE: this interpreter.
+    os.environ["PYTHON_SYS_EXECUTABLE"] = sys.executable
+    try:
+        og_problem = (
+            og.builder.Problem(problem.u, problem.p, problem.cost)
+            .with_penalty_constraints(problem.f2)
+            .with_constraints(og.constraints.Rectangle(problem.umin.tolist(), problem.umax.tolist()))
+        )
+        meta = og.config.OptimizerMeta().with_optimizer_name(name)
+        build_config = (
+            og.config.BuildConfiguration()
+            .with_build_directory(str(build_dir))
+            .with_build_mode("release")
+            .with_build_python_bindings()
+        )
+        builder = og.builder.OpEnOptimizerBuilder(og_problem, meta, build_config, _solver_config(og, settings))
+        builder.with_verbosity_level(0)
+        try:
+            builder.build()
+        except Exception as exc:  # opengen raises bare Exception on cargo failure
+            raise BuildError(f"opengen could not build its Python bindings: {exc}") from exc
+    finally:
+        os.environ.pop("PYTHON_SYS_EXECUTABLE", None)
+        for key, value in saved.items():
+            if value is not None:
+                os.environ[key] = value
+    if not module.is_file():
+        raise BuildError(f"opengen built no Python module {module}")
+    stamp.write_text(digest)
+    return {"module": module, "build_s": time.perf_counter() - t0, "cached": False}
+
+
+def load_python(module_path: Path):  # type: ignore[no-untyped-def]
+    """`NAME.solver()` of the module built by `build_python`."""
+    import importlib.machinery
+    import importlib.util
+
+    name = module_path.name.split(".", 1)[0]
+    loader = importlib.machinery.ExtensionFileLoader(name, str(module_path))
+    spec = importlib.util.spec_from_file_location(name, module_path, loader=loader)
+    if spec is None:
+        raise BuildError(f"cannot load OpEn's Python module {module_path}")
+    module = importlib.util.module_from_spec(spec)
+    loader.exec_module(module)
+    return module.solver()
+
+
+def _solver_config(og, settings: dict):  # type: ignore[no-untyped-def]
+    """OpEn's SolverConfiguration with atrgen's `SolverSettings` field names."""
+    return (
+        og.config.SolverConfiguration()
+        .with_tolerance(settings["tolerance"])
+        .with_delta_tolerance(settings["delta_tolerance"])
+        .with_initial_tolerance(settings["initial_tolerance"])
+        .with_inner_tolerance_update_factor(settings["tolerance_update_factor"])
+        .with_initial_penalty(settings["initial_penalty"])
+        .with_penalty_weight_update_factor(settings["penalty_update_factor"])
+        .with_sufficient_decrease_coefficient(settings["sufficient_decrease_coefficient"])
+        .with_max_outer_iterations(settings["max_outer_iterations"])
+        .with_max_inner_iterations(settings["max_inner_iterations"])
+        .with_max_duration_micros(int(settings["max_duration"] * 1e6))
+        .with_lbfgs_memory(settings["lbfgs_memory"])
+    )
 
 
 def _open_version(crate_dir: Path) -> str:
