@@ -88,8 +88,9 @@ def bench_target_dir() -> Path:
     return _target_dir() / "atrgen-bench"
 
 
-def build_atrgen(crate_dir: Path, log: Log, target_dir: Path | None = None) -> dict[str, Any]:
-    """`atrgen build` of the two-ATR crate into `crate_dir` (hash-skipped when unchanged) + its bench binary.
+def build_atrgen(crate_dir: Path, log: Log, target_dir: Path | None = None, python: bool = True) -> dict[str, Any]:
+    """`atrgen build` of the two-ATR crate into `crate_dir` (hash-skipped when unchanged) + its bench binary,
+    with `python` also its Python extension (`atrgen build --python`).
 
     Built in `target_dir` (default `bench_target_dir()`).
     """
@@ -107,7 +108,7 @@ def build_atrgen(crate_dir: Path, log: Log, target_dir: Path | None = None) -> d
             description="Two-ATR constant-distance NMPC (thesis approach C)",
             extra_manifest={"formation": {k: v for k, v in cfg.to_dict().items() if k != "solver"}},
             echo=lambda line: None,
-            python=True,
+            python=python,
         )
         build_s = time.perf_counter() - t0
         bench_bin = _bench_binary(crate_dir)
@@ -274,11 +275,11 @@ def measure_build_times(work: Path, cold: bool, log: Log) -> dict[str, Any]:
     with tempfile.TemporaryDirectory(prefix="atrgen-bench-build-", dir=work) as tmp:
         tmp_path = Path(tmp)
         log("timing `atrgen build` with a warm cargo cache ...")
-        warm = build_atrgen(tmp_path / "warm" / CRATE_NAME, log)
+        warm = build_atrgen(tmp_path / "warm" / CRATE_NAME, log, python=False)
         out["warm_s"] = warm["build_s"]
         if cold:
             log("timing `atrgen build` with an empty CARGO_TARGET_DIR (cold; compiles every dependency) ...")
-            res = build_atrgen(tmp_path / "cold" / CRATE_NAME, log, target_dir=tmp_path / "cold-target")
+            res = build_atrgen(tmp_path / "cold" / CRATE_NAME, log, target_dir=tmp_path / "cold-target", python=False)
             out["cold_s"] = res["build_s"]
     return out
 
