@@ -103,12 +103,21 @@ def _default_name(path: Path) -> str:
 @click.option("--debug", is_flag=True, help="Build the debug profile instead of release.")
 @click.option("--no-build", is_flag=True, help="Only generate the crate; do not run cargo.")
 @click.option("--vendor", is_flag=True, help="Run `cargo vendor` so the crate builds offline (`cargo build --offline`).")
-@click.option("--target", help="Rust target triple to cross-compile for, e.g. aarch64-unknown-linux-gnu.")
+@click.option("--target", help="Rust target triple to cross-compile for, e.g. aarch64-unknown-linux-gnu or "
+                                "armv7-unknown-linux-gnueabihf; the server goes to OUT/bin/TRIPLE/.")
+@click.option("--static", "static", is_flag=True,
+              help="Link the C library in (+crt-static): the server runs on any Linux of its architecture.")
+@click.option("--bundle", is_flag=True,
+              help="Also write OUT/dist/NAME-server-TRIPLE.tar.gz: server, hardened systemd unit, manifest, README.")
+@click.option("--host", default=None, help="Address the bundled service binds [default: 127.0.0.1, the robot only].")
+@click.option("--port", type=click.IntRange(1, 65535), default=None, help="Port of the bundled service [default: 8333].")
 @click.option("--python", "python", is_flag=True,
               help="Also build the crate as a Python extension module (OUT/lib/HASH/NAME.abi3.so) for "
                    "atrgen.load_solver(OUT): the solver in this Python process, no TCP.")
 def build_command(problem: Path | None, config_path: Path | None, name: str | None, out_dir: Path | None,
-                  debug: bool, no_build: bool, vendor: bool, target: str | None, python: bool = False) -> None:
+                  debug: bool, no_build: bool, vendor: bool, target: str | None, static: bool = False,
+                  bundle: bool = False, host: str | None = None, port: int | None = None,
+                  python: bool = False) -> None:
     """Generate a solver crate and build its server binary.
 
     Without PROBLEM: the built-in two-robot formation problem. PROBLEM may be a Python file
@@ -123,6 +132,7 @@ def build_command(problem: Path | None, config_path: Path | None, name: str | No
       atrgen build rosenbrock.py --name rosenbrock --debug
       atrgen build --no-build --vendor --out robot/atr_formation   # copy to the robot, build offline
       atrgen build --python        # then atrgen.load_solver("generated/atr_formation") in Python
+      atrgen build --target aarch64-unknown-linux-gnu --bundle      # -> generated/atr_formation/dist/
     """
     from atrgen.build import build_crate
     from atrgen.settings import BuildSettings, SolverSettings
@@ -157,9 +167,16 @@ def build_command(problem: Path | None, config_path: Path | None, name: str | No
         description = f"atrgen solver for {problem.name}"
         notes = ""
     settings = BuildSettings(name=name, out_dir=out_dir or Path("generated") / name, debug=debug, target=target,
-                             vendor=vendor)
+                             vendor=vendor, static=static)
+    for flag, value in (("--host", host), ("--port", port)):
+        if value is not None and not bundle:
+            raise ConfigError(f"{flag}: got {value!r}, but it is only used with --bundle (`atrgen serve --host` "
+                              "runs a server here)")
+    from atrgen.bundle import BundleSettings
+
+    bundle_settings = BundleSettings(host=host or "127.0.0.1", port=port or 8333) if bundle else None
     result = build_crate(prob, settings, solver, no_build=no_build, description=description, extra_manifest=extra,
-                         notes=notes, echo=click.echo, python=python)
+                         notes=notes, echo=click.echo, bundle=bundle_settings, python=python)
     if result.binary is not None:
         click.echo(f"server: {result.binary}")
     if result.extension is not None:
@@ -171,6 +188,10 @@ def build_command(problem: Path | None, config_path: Path | None, name: str | No
 from atrgen.sim.command import sim_command  # noqa: E402 - registered after the group exists
 
 atrgen.add_command(sim_command)
+
+from atrgen.sim.campaign_command import campaign_command  # noqa: E402
+
+atrgen.add_command(campaign_command)
 
 
 @atrgen.command("bench")

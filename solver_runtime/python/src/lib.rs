@@ -30,7 +30,7 @@ use std::time::Instant;
 
 use atrgen_runtime::{Dimensions, ExitStatus, Optimizer, ProblemFunctions, SolverError};
 use atrgen_server::protocol::{RequestError, ERROR_SOLVER_FAILED};
-use atrgen_server::{MakeSolver, Session, SolveInputs};
+use atrgen_server::{Session, SolveInputs, Solvers};
 use numpy::{PyArray1, PyArrayMethods, PyUntypedArrayMethods};
 use pyo3::exceptions::PyTypeError;
 use pyo3::prelude::*;
@@ -223,7 +223,8 @@ struct Outcome {
 /// The generic part of a generated `Solver` class: a server session behind a mutex.
 pub struct Binding<P: ProblemFunctions + Send + 'static> {
     session: Mutex<Session<P>>,
-    make_solver: Box<MakeSolver<P>>,
+    /// Makes the session's solver (none kept spare: a reset drops it, as the server does after a panic).
+    solvers: Solvers<P>,
     dims: Dimensions,
 }
 
@@ -249,7 +250,7 @@ impl<P: ProblemFunctions + Send + 'static> Binding<P> {
         };
         Ok(Binding {
             session: Mutex::new(Session::new()),
-            make_solver: Box::new(make_solver),
+            solvers: Solvers::new(Box::new(make_solver), 0),
             dims,
         })
     }
@@ -307,21 +308,19 @@ impl<P: ProblemFunctions + Send + 'static> Binding<P> {
     fn solve_detached(&self, inputs: SolveInputs<'_>) -> Result<Outcome, RequestError> {
         let mut session = self.lock();
         let solved = catch_unwind(AssertUnwindSafe(|| {
-            session
-                .solve(inputs, self.make_solver.as_ref())
-                .map(|s| Outcome {
-                    exit_status: s.status.exit_status,
-                    num_outer_iterations: s.status.num_outer_iterations,
-                    num_inner_iterations: s.status.num_inner_iterations,
-                    last_problem_norm_fpr: s.status.last_problem_norm_fpr,
-                    delta_y_norm_over_c: s.status.delta_y_norm_over_c,
-                    f2_norm: s.status.f2_norm,
-                    solve_time_ms: s.status.solve_time.as_secs_f64() * 1000.0,
-                    penalty: s.status.penalty,
-                    cost: s.status.cost,
-                    solution: s.solution.to_vec(),
-                    multipliers: s.multipliers.to_vec(),
-                })
+            session.solve(inputs, &self.solvers).map(|s| Outcome {
+                exit_status: s.status.exit_status,
+                num_outer_iterations: s.status.num_outer_iterations,
+                num_inner_iterations: s.status.num_inner_iterations,
+                last_problem_norm_fpr: s.status.last_problem_norm_fpr,
+                delta_y_norm_over_c: s.status.delta_y_norm_over_c,
+                f2_norm: s.status.f2_norm,
+                solve_time_ms: s.status.solve_time.as_secs_f64() * 1000.0,
+                penalty: s.status.penalty,
+                cost: s.status.cost,
+                solution: s.solution.to_vec(),
+                multipliers: s.multipliers.to_vec(),
+            })
         }));
         match solved {
             Ok(outcome) => outcome,

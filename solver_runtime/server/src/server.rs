@@ -2,7 +2,9 @@
 //! entry points `serve` and `run_main` of a server binary.
 
 use std::io::{self, Write};
-use std::net::{IpAddr, Ipv4Addr, Ipv6Addr, Shutdown, SocketAddr, TcpListener, ToSocketAddrs};
+use std::net::{
+    IpAddr, Ipv4Addr, Ipv6Addr, Shutdown, SocketAddr, TcpListener, TcpStream, ToSocketAddrs,
+};
 use std::panic::{catch_unwind, AssertUnwindSafe};
 use std::process::ExitCode;
 use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
@@ -15,9 +17,10 @@ use atrgen_runtime::{Optimizer, ProblemFunctions, SolverError};
 use crate::cli::{usage, CliAction};
 use crate::config::ServerConfig;
 use crate::connection::{close_with, serve_connection, Shared, MAX_REJECTING};
-use crate::limits::Slot;
+use crate::limits::{Slot, Slots};
 use crate::log::{set_log_level, LogLevel};
 use crate::protocol::{error_reply, ERROR_INVALID_REQUEST};
+use crate::session::Solvers;
 use crate::signals;
 
 /// A bound server, not yet accepting; `local_addr` tells the port when it was 0.
@@ -61,7 +64,7 @@ impl Server {
     /// Accepts connections until `Kill`, SIGINT or SIGTERM.
     pub fn run<P, F>(self, make_solver: F) -> io::Result<()>
     where
-        P: ProblemFunctions + 'static,
+        P: ProblemFunctions + Send + 'static,
         F: Fn() -> Result<Optimizer<P>, SolverError> + Send + Sync + 'static,
     {
         set_log_level(self.config.log_level);
@@ -72,12 +75,17 @@ impl Server {
         };
         let shared = Arc::new(Shared {
             config: self.config.clone(),
-            make_solver: Box::new(make_solver),
+            solvers: Solvers::new(Box::new(make_solver), self.config.max_connections),
             stop: AtomicBool::new(false),
-            active_connections: AtomicUsize::new(0),
+            slots: Slots::new(
+                self.config.max_connections,
+                self.config.max_connections_per_peer,
+            ),
             busy_requests: AtomicUsize::new(0),
             rejecting: AtomicUsize::new(0),
             wake_addr: SocketAddr::new(wake_ip, self.addr.port()),
+            bound_ip: self.addr.ip(),
+            accepting: AtomicUsize::new(0),
         });
         if self.config.handle_signals {
             signals::install();
@@ -102,66 +110,11 @@ impl Server {
             self.config.max_connections,
             self.config.max_request_bytes
         );
-        for incoming in self.listener.incoming() {
-            if shared.stop.load(Ordering::SeqCst) {
-                break;
-            }
-            let mut stream = match incoming {
-                Ok(stream) => stream,
-                Err(e) => {
-                    // E.g. out of file descriptors: back off instead of spinning.
-                    log!(LogLevel::Warn, "accept failed: {e}");
-                    thread::sleep(Duration::from_millis(10));
-                    continue;
-                }
-            };
-            let open = shared.active_connections.fetch_add(1, Ordering::SeqCst);
-            if open >= shared.config.max_connections {
-                shared.active_connections.fetch_sub(1, Ordering::SeqCst);
-                let message = format!(
-                    "server busy: {open} connections open, the limit is {}",
-                    shared.config.max_connections
-                );
-                log!(LogLevel::Warn, "{message}");
-                let _ = stream.set_write_timeout(Some(Duration::from_millis(100)));
-                let mut reply = error_reply(ERROR_INVALID_REQUEST, message);
-                reply.push(b'\n');
-                // Drain what the client sent on a few short-lived threads, so the reply is not lost to
-                // a reset; under a flood beyond that, reply and drop at once.
-                if shared.rejecting.fetch_add(1, Ordering::SeqCst) < MAX_REJECTING {
-                    let reject_shared = Arc::clone(&shared);
-                    let spawned =
-                        thread::Builder::new()
-                            .name("reject".to_string())
-                            .spawn(move || {
-                                close_with(&mut stream, &reply);
-                                reject_shared.rejecting.fetch_sub(1, Ordering::SeqCst);
-                            });
-                    if spawned.is_err() {
-                        shared.rejecting.fetch_sub(1, Ordering::SeqCst);
-                    }
-                } else {
-                    shared.rejecting.fetch_sub(1, Ordering::SeqCst);
-                    let _ = stream.write_all(&reply);
-                    let _ = stream.shutdown(Shutdown::Write);
-                }
-                continue;
-            }
-            let conn_shared = Arc::clone(&shared);
-            let spawned = thread::Builder::new()
-                .name("connection".to_string())
-                .spawn(move || {
-                    let mut slot = Slot::taken(&conn_shared.active_connections);
-                    // A panic outside the solver (caught in `answer`) ends only this connection.
-                    let _ = catch_unwind(AssertUnwindSafe(|| {
-                        serve_connection(stream, &conn_shared, &mut slot)
-                    }));
-                    drop(slot);
-                });
-            if let Err(e) = spawned {
-                shared.active_connections.fetch_sub(1, Ordering::SeqCst);
-                log!(LogLevel::Error, "cannot start a connection thread: {e}");
-            }
+        let listener = Arc::new(self.listener);
+        spawn_acceptor(&listener, &shared)?;
+        // This thread only waits for the stop; the connection threads accept and serve.
+        while !shared.stop.load(Ordering::SeqCst) {
+            thread::sleep(Duration::from_millis(5));
         }
         // Give requests in flight a moment to finish; idle connections are simply dropped.
         let deadline = Instant::now() + Duration::from_secs(2);
@@ -170,6 +123,96 @@ impl Server {
         }
         log!(LogLevel::Info, "stopped");
         Ok(())
+    }
+}
+
+/// Starts one more connection thread (see [`accept_and_serve`]).
+fn spawn_acceptor<P: ProblemFunctions + Send + 'static>(
+    listener: &Arc<TcpListener>,
+    shared: &Arc<Shared<P>>,
+) -> io::Result<()> {
+    let (listener, shared) = (Arc::clone(listener), Arc::clone(shared));
+    thread::Builder::new()
+        .name("connection".to_string())
+        .spawn(move || accept_and_serve(&listener, &shared))
+        .map(|_| ())
+}
+
+/// A connection thread: waits in `accept` itself, serves the connection it gets, and goes back to
+/// `accept`. Idle threads all wait in `accept` and the kernel wakes one per connection, so a
+/// connection costs one wake-up, as with a single-threaded server, not an accept wake-up plus a
+/// hand-over to another thread (each 50-100 us on a virtual machine). A thread that takes a
+/// connection while no other is waiting starts one more, so accepting never stops; there are at most
+/// about `--max-connections` + 1 of them, as many as were ever busy at once.
+fn accept_and_serve<P: ProblemFunctions + Send + 'static>(
+    listener: &Arc<TcpListener>,
+    shared: &Arc<Shared<P>>,
+) {
+    loop {
+        shared.accepting.fetch_add(1, Ordering::SeqCst);
+        let incoming = listener.accept();
+        let others = shared.accepting.fetch_sub(1, Ordering::SeqCst) - 1;
+        if shared.stop.load(Ordering::SeqCst) {
+            // Pass the stop on to the next thread waiting in accept.
+            if others > 0 {
+                let _ = TcpStream::connect_timeout(&shared.wake_addr, Duration::from_millis(500));
+            }
+            return;
+        }
+        let (stream, peer_addr) = match incoming {
+            Ok(accepted) => accepted,
+            Err(e) => {
+                // E.g. out of file descriptors: back off instead of spinning.
+                log!(LogLevel::Warn, "accept failed: {e}");
+                thread::sleep(Duration::from_millis(10));
+                continue;
+            }
+        };
+        if others == 0 {
+            if let Err(e) = spawn_acceptor(listener, shared) {
+                log!(LogLevel::Error, "cannot start a connection thread: {e}");
+            }
+        }
+        let peer = peer_addr.ip();
+        if let Err(message) = shared.slots.try_take(peer) {
+            reject(shared, stream, message);
+            continue;
+        }
+        let mut slot = Slot::taken(&shared.slots, peer);
+        // A panic outside the solver (caught in `answer`) ends only this connection.
+        let _ = catch_unwind(AssertUnwindSafe(|| {
+            serve_connection(stream, shared, &mut slot)
+        }));
+        drop(slot);
+    }
+}
+
+/// Answers "server busy" and closes. A few short-lived threads drain what the client sent, so the
+/// reply is not lost to a reset; under a flood beyond that, reply and drop at once.
+fn reject<P: ProblemFunctions + Send + 'static>(
+    shared: &Arc<Shared<P>>,
+    mut stream: TcpStream,
+    message: String,
+) {
+    log!(LogLevel::Warn, "{message}");
+    let _ = stream.set_write_timeout(Some(Duration::from_millis(100)));
+    let mut reply = error_reply(ERROR_INVALID_REQUEST, message);
+    reply.push(b'\n');
+    if shared.rejecting.fetch_add(1, Ordering::SeqCst) < MAX_REJECTING {
+        let reject_shared = Arc::clone(shared);
+        let spawned = thread::Builder::new()
+            .name("reject".to_string())
+            .spawn(move || {
+                close_with(&mut stream, &reply);
+                reject_shared.rejecting.fetch_sub(1, Ordering::SeqCst);
+            });
+        if spawned.is_err() {
+            shared.rejecting.fetch_sub(1, Ordering::SeqCst);
+        }
+    } else {
+        shared.rejecting.fetch_sub(1, Ordering::SeqCst);
+        let _ = stream.write_all(&reply);
+        let _ = stream.shutdown(Shutdown::Write);
     }
 }
 
@@ -201,7 +244,7 @@ fn announce(addr: SocketAddr) {
 }
 
 /// Binds, prints `listening on HOST:PORT` as the first stdout line, and serves until stopped.
-pub fn serve<P: ProblemFunctions + 'static>(
+pub fn serve<P: ProblemFunctions + Send + 'static>(
     config: ServerConfig,
     make_solver: impl Fn() -> Optimizer<P> + Send + Sync + 'static,
 ) -> io::Result<()> {
@@ -211,7 +254,7 @@ pub fn serve<P: ProblemFunctions + 'static>(
 /// As [`serve`], for a solver whose construction can fail (the failure is error 2000 on `Run`).
 pub fn serve_fallible<P, F>(config: ServerConfig, make_solver: F) -> io::Result<()>
 where
-    P: ProblemFunctions + 'static,
+    P: ProblemFunctions + Send + 'static,
     F: Fn() -> Result<Optimizer<P>, SolverError> + Send + Sync + 'static,
 {
     let server = Server::bind(config)?;
@@ -223,7 +266,7 @@ where
 /// built (exit 1 if not), serve until stopped (exit 0).
 pub fn run_main<P, F>(make_solver: F) -> ExitCode
 where
-    P: ProblemFunctions + 'static,
+    P: ProblemFunctions + Send + 'static,
     F: Fn() -> Result<Optimizer<P>, SolverError> + Send + Sync + 'static,
 {
     let mut args = std::env::args();
@@ -407,6 +450,11 @@ mod tests {
             ),
             (r#"{"Run":{"parameter":[1,2,-1]}}"#, 2000),
             ("{oops", 1000),
+            ("42", 1000),
+            (
+                r#"{"Run":{"parameter":[1,2,0]},"Run":{"parameter":[1,2,0]}}"#,
+                1000,
+            ),
         ] {
             let reply = request(&mut line, body);
             assert_eq!(reply["type"], "Error");
@@ -493,6 +541,49 @@ mod tests {
         assert_eq!(
             request(&mut line, r#"{"Ping":1}"#),
             serde_json::json!({"Pong":1})
+        );
+        kill(addr, handle);
+    }
+
+    fn one_shot(addr: SocketAddr, text: &str) -> Value {
+        let mut stream = TcpStream::connect(addr).expect("connect");
+        stream.write_all(text.as_bytes()).expect("send");
+        stream.shutdown(Shutdown::Write).expect("half-close");
+        let mut reply = String::new();
+        stream.read_to_string(&mut reply).expect("receive");
+        serde_json::from_str(&reply).expect("reply is JSON")
+    }
+
+    #[test]
+    fn a_closed_connections_solver_serves_the_next_connection_cold() {
+        static BUILT: AtomicUsize = AtomicUsize::new(0);
+        fn counted() -> Result<Optimizer<Toy>, SolverError> {
+            BUILT.fetch_add(1, Ordering::SeqCst);
+            toy()
+        }
+        let (addr, handle) = start(counted);
+        let run = r#"{"Run":{"parameter":[1,2,0]}}"#;
+        let first = one_shot(addr, run);
+        // A warm connection in between leaves nothing behind in the solver it hands back.
+        let mut line = TcpStream::connect(addr).expect("connect");
+        request(&mut line, r#"{"Run":{"parameter":[3,-1,0]}}"#);
+        request(&mut line, r#"{"Run":{"parameter":[3,-1,0]}}"#);
+        drop(line);
+        thread::sleep(Duration::from_millis(50));
+        let second = one_shot(addr, run);
+        for field in [
+            "num_inner_iterations",
+            "solution",
+            "lagrange_multipliers",
+            "penalty",
+            "cost",
+        ] {
+            assert_eq!(first[field], second[field], "{field}");
+        }
+        assert!(
+            BUILT.load(Ordering::SeqCst) <= 2,
+            "{}",
+            BUILT.load(Ordering::SeqCst)
         );
         kill(addr, handle);
     }

@@ -4,6 +4,8 @@
 //! Public so the in-process Python bindings (`atrgen_python`) solve through the same checks, error
 //! codes, messages and warm-start rules as a server connection: a binding object is one session.
 
+use std::sync::{Mutex, MutexGuard, PoisonError};
+
 use atrgen_runtime::{check_len, Optimizer, ProblemFunctions, SolverError, SolverStatus};
 
 use crate::protocol::{
@@ -11,8 +13,49 @@ use crate::protocol::{
     ERROR_INITIAL_GUESS_LENGTH, ERROR_MULTIPLIERS_LENGTH, ERROR_PARAMETER_LENGTH,
 };
 
-/// How a connection gets its solver: called once per connection, on its first `Run`.
+/// How the server builds a solver (when no spare one is at hand).
 pub type MakeSolver<P> = dyn Fn() -> Result<Optimizer<P>, SolverError> + Send + Sync;
+
+/// Where connections get their solvers. A connection's solver is handed back when it closes and reused
+/// by a later one: a solve depends only on its request and the warm start the connection passes in
+/// (the optimizer resets its own state at the start of every solve), so nothing crosses connections,
+/// and a one-shot connection does not pay for allocating and checking a solver.
+pub struct Solvers<P: ProblemFunctions> {
+    make: Box<MakeSolver<P>>,
+    spare: Mutex<Vec<Optimizer<P>>>,
+    max_spare: usize,
+}
+
+impl<P: ProblemFunctions> Solvers<P> {
+    /// Solvers made by `make`, keeping at most `max_spare` handed-back ones for reuse.
+    pub fn new(make: Box<MakeSolver<P>>, max_spare: usize) -> Self {
+        Solvers {
+            make,
+            spare: Mutex::new(Vec::new()),
+            max_spare,
+        }
+    }
+
+    fn spare(&self) -> MutexGuard<'_, Vec<Optimizer<P>>> {
+        // A Vec's push and pop leave it consistent even if a holder panicked.
+        self.spare.lock().unwrap_or_else(PoisonError::into_inner)
+    }
+
+    fn take(&self) -> Result<Optimizer<P>, SolverError> {
+        let spare = self.spare().pop();
+        match spare {
+            Some(solver) => Ok(solver),
+            None => (self.make)(),
+        }
+    }
+
+    fn give_back(&self, solver: Optimizer<P>) {
+        let mut spare = self.spare();
+        if spare.len() < self.max_spare {
+            spare.push(solver);
+        }
+    }
+}
 
 /// Error `code` unless the vector `name`, if given, has `expected` entries (the runtime's
 /// [`check_len`], with the protocol's code and wording).
@@ -98,6 +141,13 @@ impl<P: ProblemFunctions> Session<P> {
         }
     }
 
+    /// Hands the solver (if any) back for a later connection.
+    pub(crate) fn close(&mut self, solvers: &Solvers<P>) {
+        if let Some(solver) = self.solver.take() {
+            solvers.give_back(solver);
+        }
+    }
+
     /// Drops the solver (after a panic it may be half-updated); the next `Run` builds a fresh one.
     pub fn reset(&mut self) {
         self.solver = None;
@@ -109,10 +159,10 @@ impl<P: ProblemFunctions> Session<P> {
     pub(crate) fn run(
         &mut self,
         run: &RunRequest,
-        make_solver: &MakeSolver<P>,
+        solvers: &Solvers<P>,
         out: &mut Vec<u8>,
     ) -> Result<(), RequestError> {
-        let solved = self.solve(run.inputs(), make_solver)?;
+        let solved = self.solve(run.inputs(), solvers)?;
         write_success(out, &solved.status, solved.solution, solved.multipliers)
     }
 
@@ -122,10 +172,11 @@ impl<P: ProblemFunctions> Session<P> {
     pub fn solve(
         &mut self,
         inputs: SolveInputs<'_>,
-        make_solver: &MakeSolver<P>,
+        solvers: &Solvers<P>,
     ) -> Result<Solved<'_>, RequestError> {
         if self.solver.is_none() {
-            let solver = make_solver()
+            let solver = solvers
+                .take()
                 .map_err(|e| solver_failed(format!("could not create the solver: {e}")))?;
             let dims = solver.dimensions();
             self.warm_u = vec![0.0; dims.n_u];
@@ -254,6 +305,7 @@ mod tests {
             parameter,
             ..SolveInputs::default()
         };
+        let make = Solvers::new(Box::new(make), 0);
         let solved = session.solve(inputs(&[0.25, 3.0]), &make).unwrap();
         assert!((solved.solution[0] - 0.25).abs() < 1e-6 && solved.solution[1] == 1.0);
         assert!(solved.status.num_inner_iterations > 0 && solved.multipliers.is_empty());
@@ -317,6 +369,7 @@ mod tests {
                 }
             })
         };
+        let fail = Solvers::new(Box::new(fail), 0);
         let error = session.solve(SolveInputs::default(), &fail).unwrap_err();
         assert_eq!(error.code, crate::protocol::ERROR_SOLVER_FAILED);
         assert!(error.message.starts_with("could not create the solver: "));
