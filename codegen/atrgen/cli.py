@@ -179,10 +179,10 @@ def build_command(problem: Path | None, config_path: Path | None, name: str | No
                          notes=notes, echo=click.echo, bundle=bundle_settings, python=python)
     if result.binary is not None:
         click.echo(f"server: {result.binary}")
-    if result.extension is not None:
-        click.echo(f"python: atrgen.load_solver({str(result.crate_dir)!r}) loads {result.extension}")
     else:
         click.echo(f"crate: {result.crate_dir} (not built; run `cargo build --release` there)")
+    if result.extension is not None:
+        click.echo(f"python: atrgen.load_solver({str(result.crate_dir)!r}) loads {result.extension}")
 
 
 from atrgen.sim.command import sim_command  # noqa: E402 - registered after the group exists
