@@ -116,7 +116,11 @@ fn work_sizes(
     // SAFETY: the `_work` functions only write the four integers they are given pointers to.
     let rc = unsafe { work(&mut arg, &mut res, &mut iw, &mut w) };
     for (got, want) in [arg, res, iw, w].into_iter().zip(expected) {
-        let got = if rc == 0 { usize::try_from(got).unwrap_or(0) } else { 0 };
+        let got = if rc == 0 {
+            usize::try_from(got).unwrap_or(0)
+        } else {
+            0
+        };
         check_len(what, want, got)?;
     }
     Ok((expected[2], expected[3]))
