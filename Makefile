@@ -7,17 +7,25 @@ ATRGEN    := $(VENV)/bin/atrgen
 # serde & co. are compiled once per machine, not once per crate.
 export CARGO_TARGET_DIR ?= $(CURDIR)/target
 
-.PHONY: setup test test-rust test-python demo bench clean mutants
+.PHONY: setup test lint test-rust test-python demo bench clean mutants
 
 setup: $(VENV)/.installed
 
+# setuptools notes at length that an editable install with a package-dir mapping finds modules through a
+# path finder; that is intended here, so that one warning is silenced (any other still shows).
 $(VENV)/.installed: pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
-	$(PY) -m pip install --quiet -e '.[test]'
+	PYTHONWARNINGS="ignore:Editable installation" $(PY) -m pip install --quiet -e '.[test]'
 	touch $@
 
-test: setup test-rust test-python
+test: setup lint test-rust test-python
+
+# Python style and types, kept by tools (configured in pyproject.toml): ruff lint, ruff format check, mypy --strict.
+lint: setup
+	$(PY) -m ruff check .
+	$(PY) -m ruff format --check .
+	$(PY) -m mypy
 
 # solver_runtime/ is a workspace: the optimizer (atrgen_runtime), the server crate (server/) and the
 # Python bindings (python/, atrgen_python). The bindings have no Rust tests (a test binary would link
@@ -40,10 +48,11 @@ bench: setup
 	$(ATRGEN) bench --out out/bench
 
 # Mutation testing of the optimizer (docs/TESTING.md): not part of `make test`, it takes
-# about an hour on two cores. cargo-mutants copies the crate and builds each copy in its own
-# target directory, so the shared CARGO_TARGET_DIR is unset for it (mutated builds must not
-# land there). Doctests are left out (`--tests`): they only restate the README example; so is
-# debug info (CARGO_PROFILE_DEV_DEBUG=0), which only slows down linking the test binaries.
+# about two hours for the 766 mutants on the shared two-core machine. cargo-mutants copies
+# the crate and builds each copy in its own target directory, so the shared CARGO_TARGET_DIR
+# is unset for it (mutated builds must not land there). Doctests are left out (`--tests`):
+# they only restate the README example; so is debug info (CARGO_PROFILE_DEV_DEBUG=0), which
+# only slows down linking the test binaries.
 MUTANTS_VERSION := 27.1.0
 MUTANTS_JOBS    ?= 2
 mutants:

@@ -9,8 +9,9 @@ import stat
 import sys
 import threading
 import time
+from collections.abc import Callable, Iterator
 from pathlib import Path
-from typing import Any, Callable, Iterator
+from typing import Any
 
 import numpy as np
 import pytest
@@ -197,7 +198,11 @@ def test_client_line_mode_framing(fake_server) -> None:
         # A reply split in two segments, followed at once by the next reply.
         text = json.dumps(REPLY).encode()
         conn.sendall(text[:10])
-        conn.sendall(text[10:] + b"\n" + b'{"type":"Error","code":3003,"message":"wrong length of parameter: provided 1, expected 3"}\n')
+        conn.sendall(
+            text[10:]
+            + b"\n"
+            + b'{"type":"Error","code":3003,"message":"wrong length of parameter: provided 1, expected 3"}\n'
+        )
         seen.append(_read_line(conn))
 
     port = fake_server(script)
@@ -331,7 +336,10 @@ def test_find_server_binary(tmp_path: Path) -> None:
 
 
 def test_server_that_dies_at_startup_reports_its_stderr(tmp_path: Path) -> None:
-    binary = _script(tmp_path / "dies-server", "import sys\nsys.stderr.write('cannot listen on 127.0.0.1:1: denied\\n')\nsys.exit(1)\n")
+    binary = _script(
+        tmp_path / "dies-server",
+        "import sys\nsys.stderr.write('cannot listen on 127.0.0.1:1: denied\\n')\nsys.exit(1)\n",
+    )
     with pytest.raises(AtrgenError) as err:
         SolverServer(binary, startup_timeout=5.0).start()
     assert "exited before listening (exit code 1)" in str(err.value)
@@ -413,3 +421,17 @@ def test_a_reply_later_than_the_poll_and_in_pieces_is_still_read(fake_server, po
 def test_a_bad_poll_time_is_a_config_error(poll_s: Any) -> None:
     with pytest.raises(ConfigError, match=r"poll_s = .*: expected seconds in \[0, 1\]"):
         SolverClient("127.0.0.1", 8333, timeout=1.0, poll_s=poll_s)
+
+
+def test_error_replies_carry_an_error_code() -> None:
+    from atrgen.client import ErrorCode
+    from atrgen.client.protocol import decode_reply
+
+    with pytest.raises(SolverError) as caught:
+        decode_reply(b'{"type":"Error","code":3003,"message":"wrong number of parameters: provided 1, expected 112"}')
+    assert caught.value.code is ErrorCode.PARAMETER_LENGTH and caught.value.code == 3003
+    assert str(caught.value) == "[3003] wrong number of parameters: provided 1, expected 112"
+    assert [int(c) for c in ErrorCode] == [1000, 1600, 1700, 2000, 3003]
+    with pytest.raises(SolverError) as caught:  # a code this client does not know stays a plain number
+        decode_reply(b'{"type":"Error","code":4242,"message":"new"}')
+    assert caught.value.code == 4242 and not isinstance(caught.value.code, ErrorCode)

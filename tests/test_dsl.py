@@ -28,7 +28,6 @@ from atrgen.ocp import OptimalControlProblem
 from atrgen.problem import Problem
 from atrgen.settings import BuildSettings, SolverSettings
 
-
 _X = ca.SX.sym("x", 2)
 _M = ca.MX.sym("m", 2)
 
@@ -107,13 +106,25 @@ def test_problem_rejects_bad_constraints() -> None:
     with pytest.raises(ConfigError, match=r"^Y: BallInf has dimension 3, expected 2"):
         prob.with_aug_lagrangian_constraints(u, C.Zero(), C.BallInf(5.0, [0, 0, 0]))
     # Y must be compact and convex (the multipliers are projected onto it)
-    for y in (C.NoConstraints(), C.Rectangle([-1.0, -1.0], [1.0, math.inf]), C.Rectangle([-1.0, -1.0], None),
-              C.Halfspace([1.0, 0.0], 1.0), C.Sphere2(1.0), C.FiniteSet([[0.0, 0.0], [1.0, 1.0]]),
-              C.CartesianProduct([1, 2], [C.BallInf(1.0), C.NoConstraints()])):
+    for y in (
+        C.NoConstraints(),
+        C.Rectangle([-1.0, -1.0], [1.0, math.inf]),
+        C.Rectangle([-1.0, -1.0], None),
+        C.Halfspace([1.0, 0.0], 1.0),
+        C.Sphere2(1.0),
+        C.FiniteSet([[0.0, 0.0], [1.0, 1.0]]),
+        C.CartesianProduct([1, 2], [C.BallInf(1.0), C.NoConstraints()]),
+    ):
         with pytest.raises(ConfigError, match=r"^Y: got .*, expected a convex, bounded set"):
             prob.with_aug_lagrangian_constraints(u, C.Zero(), y)
-    for y in (C.Rectangle([-1.0, -1.0], [1.0, 1.0]), C.Ball2(3.0), C.Ball1(1.0), C.Simplex(1.0), C.Zero(),
-              C.CartesianProduct([1, 2], [C.BallInf(1.0), C.Rectangle([0.0], [2.0])])):
+    for y in (
+        C.Rectangle([-1.0, -1.0], [1.0, 1.0]),
+        C.Ball2(3.0),
+        C.Ball1(1.0),
+        C.Simplex(1.0),
+        C.Zero(),
+        C.CartesianProduct([1, 2], [C.BallInf(1.0), C.Rectangle([0.0], [2.0])]),
+    ):
         assert prob.with_aug_lagrangian_constraints(u, C.Zero(), y).y_set == y
 
 
@@ -150,14 +161,19 @@ def test_problem_accepts_lists_and_mx() -> None:
         (lambda: C.FiniteSet([]), r"^FiniteSet.points: got no points"),
         (lambda: C.FiniteSet([[0, 1], [1]]), r"^FiniteSet.points\[1\]: got 1 values, expected 2"),
         (lambda: C.SecondOrderCone(-2), r"^SecondOrderCone.alpha: got -2.0, expected a number > 0"),
-        (lambda: C.AffineSpace([[1, 0], [2, 0]], [1, 2]),
-         r"^AffineSpace.rows\[1\]: got a row that is \(nearly\) zero or a combination of the rows before it, "
-         r"expected linearly independent"),
+        (
+            lambda: C.AffineSpace([[1, 0], [2, 0]], [1, 2]),
+            r"^AffineSpace.rows\[1\]: got a row that is \(nearly\) zero or a combination of the rows before it, "
+            r"expected linearly independent",
+        ),
         # the runtime's own Gram-Schmidt test (relative 1e-10), not a looser one: Rust would reject these
         (lambda: C.AffineSpace([[1, 0], [1, 1e-11]], [0, 0]), r"^AffineSpace.rows\[1\]: got a row that is"),
         (lambda: C.AffineSpace([[1e-300, 0]], [0]), r"^AffineSpace.rows\[0\]: got a row that is"),
-        (lambda: C.Halfspace([1e-300, 0], 1.0), r"^Halfspace.normal: got \[1e-300, 0.0\], expected a vector whose "
-                                                 r"squared norm is a finite nonzero double \(got 0.0\)"),
+        (
+            lambda: C.Halfspace([1e-300, 0], 1.0),
+            r"^Halfspace.normal: got \[1e-300, 0.0\], expected a vector whose "
+            r"squared norm is a finite nonzero double \(got 0.0\)",
+        ),
         (lambda: C.Halfspace([1e200], 1.0), r"^Halfspace.normal: got \[1e\+200\], .*\(got inf\)"),
         (lambda: C.AffineSpace([[1, 0]], [1, 2]), r"^AffineSpace.b: got 2 values, expected 1"),
         (lambda: C.AffineSpace([[1], [2], [3]], [1, 2, 3]), r"^AffineSpace.rows: got 3 rows of length 1"),
@@ -186,8 +202,16 @@ def test_sets_render_rust_and_report_dimensions() -> None:
     assert C.Sphere2(1.0).dimension() is None and not C.Sphere2(1.0).is_convex()
     assert "1e-300_f64" in C.Ball2(1e-300).render_rust()
     # every set renders a boxed expression; none depends on a template testing its class
-    for s in (C.NoConstraints(), C.Zero(), C.Ball1(2.0), C.BallInf(2.0, [1, 2]), C.Halfspace([1, 2], 3),
-              C.Simplex(2.0), C.SecondOrderCone(1.0), C.AffineSpace([[1, 1]], [1])):
+    for s in (
+        C.NoConstraints(),
+        C.Zero(),
+        C.Ball1(2.0),
+        C.BallInf(2.0, [1, 2]),
+        C.Halfspace([1, 2], 3),
+        C.Simplex(2.0),
+        C.SecondOrderCone(1.0),
+        C.AffineSpace([[1, 1]], [1]),
+    ):
         assert s.render_rust().startswith("Box::new(atrgen_runtime::constraints::")
 
 
@@ -233,18 +257,19 @@ def test_solver_settings_cross_checks_and_dict() -> None:
 def test_solver_settings_match_the_rust_fields(repo_root) -> None:
     """Same names and defaults as `atrgen_runtime::Settings` (the Rust file is parsed, not imported)."""
     src = (repo_root / "solver_runtime" / "src" / "settings.rs").read_text()
-    body = src[src.index("pub struct Settings {"):]
+    body = src[src.index("pub struct Settings {") :]
     body = body[: body.index("\n}")]
     rust_fields = [line.split(":")[0].strip()[4:] for line in body.splitlines() if line.strip().startswith("pub ")]
     py_fields = [name for name, _ in SolverSettings().rust_fields()]
     assert rust_fields[1:] == py_fields  # first "pub" line is the struct itself
-    default_block = src[src.index("impl Default for Settings"):]
+    default_block = src[src.index("impl Default for Settings") :]
     for name, value in SolverSettings().to_dict().items():
         if name == "max_duration":
             assert "max_duration: Duration::from_secs(5)" in default_block and value == 5.0
         else:
             line = next(ln for ln in default_block.splitlines() if ln.strip().startswith(f"{name}:"))
-            assert float(line.split(":")[1].strip().rstrip(",")) == value, name
+            text = line.split(":")[1].strip().rstrip(",")
+            assert (text == str(value).lower()) if isinstance(value, bool) else float(text) == value, name
 
 
 @pytest.mark.parametrize(
@@ -361,7 +386,13 @@ def test_ocp_rejects_bad_builders() -> None:
 
 def test_formation_dimensions_and_layout() -> None:
     prob = formation_problem()
-    assert (prob.n_u, prob.n_p, prob.n_f1, prob.n_f2) == (40, 112, 0, 20)
+    # default: the band as ALM constraints d_i^2 in one box, multipliers bounded by the exact-penalty weight
+    assert (prob.n_u, prob.n_p, prob.n_f1, prob.n_f2) == (40, 112, 10, 0)
+    assert prob.c_set == C.Rectangle([0.495**2] * 10, [0.505**2] * 10)
+    assert prob.y_set == C.BallInf(1e5)
+    assert FormationConfig().solver.exact_penalty
+    thesis = formation_problem(distance_constraint="penalty")
+    assert (thesis.n_f1, thesis.n_f2) == (0, 20)
     assert parameter_length(10) == 112
     assert prob.u_set == C.Rectangle([-1.0, -10.0, -1.0, -10.0] * 10, [1.0, 10.0, 1.0, 10.0] * 10)
     rng = np.random.default_rng(0)
@@ -372,31 +403,37 @@ def test_formation_dimensions_and_layout() -> None:
     np.testing.assert_array_equal(p[6:12], xref[0])
     np.testing.assert_array_equal(p[72:76], uref[0])
     back = unpack_parameters(p, 10)
-    for a, b in zip(back, (x0, xref, uref)):
+    for a, b in zip(back, (x0, xref, uref), strict=True):
         np.testing.assert_array_equal(a, b)
 
 
 def test_formation_cost_matches_the_thesis_formula() -> None:
     """Cost (REFERENCE §2) evaluated by hand with numpy RK4 vs the generated expression."""
-    cfg = FormationConfig(N=4)
+    cfg = FormationConfig(N=4, distance_constraint="penalty")
     prob = formation_problem(cfg)
+    alm = formation_problem(cfg.with_overrides(distance_constraint="alm"))
     rng = np.random.default_rng(1)
     x0 = np.array([0.0, 0.0, 0.1, 0.05, 0.5, 0.0])
     xref = x0 + 0.01 * rng.normal(size=(5, 6))
     uref = 0.2 + 0.01 * rng.normal(size=(4, 4))
     u = 0.3 * rng.normal(size=(4, 4))
-    x, cost, f2 = x0.copy(), 0.0, []
+    x, cost, f2, f1 = x0.copy(), 0.0, [], []
     for i in range(4):
         xt, ut = x - xref[i], u[i] - uref[i]
         cost += 0.5 * (100 * xt @ xt + 0.1 * ut @ ut)
         x = rk4_step(unicycle_rhs, x, u[i], 0.01)
         d2 = (x[0] - x[3]) ** 2 + (x[1] - x[4]) ** 2
         f2 += [max(0, d2 - 0.505**2), max(0, 0.495**2 - d2)]
+        f1.append(d2)
     cost += 0.5 * 2000 * np.sum((x - xref[4]) ** 2)
     fn = ca.Function("f", [prob.u, prob.p], [prob.cost, prob.f2])
     got_cost, got_f2 = fn(u.reshape(-1), pack_parameters(x0, xref, uref))
     assert float(got_cost) == pytest.approx(cost, rel=1e-12)
     np.testing.assert_allclose(np.array(got_f2).ravel(), f2, atol=1e-15)
+    alm_fn = ca.Function("g", [alm.u, alm.p], [alm.cost, alm.f1])
+    alm_cost, got_f1 = alm_fn(u.reshape(-1), pack_parameters(x0, xref, uref))
+    assert float(alm_cost) == pytest.approx(cost, rel=1e-12)
+    np.testing.assert_allclose(np.array(got_f1).ravel(), f1, rtol=1e-13)
 
 
 def test_exact_step_matches_eq_3_7_and_is_smooth_at_zero_turn() -> None:
@@ -466,8 +503,16 @@ def test_formation_config_toml_and_overrides(tmp_path) -> None:
         FormationConfig.from_toml(tmp_path / "bad.toml")
     with pytest.raises(ConfigError, match=r"^--config: got '.*missing.toml', expected an existing TOML file"):
         FormationConfig.from_toml(tmp_path / "missing.toml")
-    euler = formation_ocp(discretisation="euler").to_problem()
+    euler = formation_ocp(discretisation="euler", distance_constraint="penalty").to_problem()
     assert euler.n_f2 == 20
+    # [solver] keys not given keep the formation's defaults; a bad distance_constraint is named
+    assert cfg.solver.exact_penalty and cfg.solver.initial_penalty == 1000.0
+    with pytest.raises(ConfigError, match=r"^FormationConfig.distance_constraint: got 'hard', expected one of"):
+        FormationConfig(distance_constraint="hard")
+    with pytest.raises(ConfigError, match=r"^FormationConfig.band_penalty_weight: got -1"):
+        FormationConfig(band_penalty_weight=-1)
+    with pytest.raises(ConfigError, match=r"^SolverSettings.exact_penalty: got 1, expected true or false"):
+        SolverSettings(exact_penalty=1)
 
 
 def test_pack_parameters_checks_shapes() -> None:
@@ -528,8 +573,13 @@ def test_ocp_exact_unicycle_discretisation() -> None:
         if w == 0.0:
             x = x + 0.2 * np.array([v * np.cos(x[2]), v * np.sin(x[2]), 0.0])
         else:
-            x = x + np.array([v / w * (np.sin(x[2] + w * 0.2) - np.sin(x[2])),
-                              v / w * (np.cos(x[2]) - np.cos(x[2] + w * 0.2)), w * 0.2])
+            x = x + np.array(
+                [
+                    v / w * (np.sin(x[2] + w * 0.2) - np.sin(x[2])),
+                    v / w * (np.cos(x[2]) - np.cos(x[2] + w * 0.2)),
+                    w * 0.2,
+                ]
+            )
     got = float(ca.Function("f", [prob.u, prob.p], [prob.cost])(u, [0.1, 0.2, 0.3]))
     assert got == pytest.approx(float(x @ x), rel=1e-12)
     with pytest.raises(ConfigError, match=r"'exact_unicycle' needs k stacked unicycles \(nx = 3k, nu = 2k\)"):

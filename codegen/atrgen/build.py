@@ -19,21 +19,39 @@ from pathlib import Path
 from typing import Any
 
 from atrgen.bundle import BundleSettings, write_bundle
-from atrgen.cross import (KNOWN_TARGETS, RustToolchain, check_c_toolchain, find_rust_toolchain, host_triple,
-                          linker_env_var)
+from atrgen.cross import (
+    KNOWN_TARGETS,
+    RustToolchain,
+    check_c_toolchain,
+    find_rust_toolchain,
+    host_triple,
+    linker_env_var,
+)
 from atrgen.errors import AtrgenError, BuildError, ConfigError
 from atrgen.ocp import OptimalControlProblem
 from atrgen.problem import Problem
 from atrgen.render import RenderedCrate, read_manifest, render_crate, write_crate
 from atrgen.settings import BuildSettings, SolverSettings
 
-__all__ = ["BuildResult", "build_crate", "cargo_build", "cargo_vendor", "server_binary_path", "as_problem",
-           "check_target_installed", "cargo_target", "prepare_toolchain"]
+__all__ = [
+    "BuildResult",
+    "build_crate",
+    "cargo_build",
+    "cargo_vendor",
+    "server_binary_path",
+    "as_problem",
+    "check_target_installed",
+    "cargo_target",
+    "prepare_toolchain",
+    "default_cargo_target_dir",
+]
 
 Echo = Callable[[str], None]
-_STATIC_FLAGS = "-C target-feature=+crt-static"
 # cargo status lines worth showing while it runs (the rest is noise or goes into the error report).
+_STATIC_FLAGS = "-C target-feature=+crt-static"
 _PROGRESS = re.compile(r"^\s*(Compiling|Finished|Downloaded|Downloading|Updating|Locking|Vendoring|Checking)\b")
+# cargo's own progress bar ("Building [=====>    ] 12/46: serde, ..."), redrawn with \r, read here as lines.
+_PROGRESS_BAR = re.compile(r"^\s*Building \[")
 
 
 @dataclass(frozen=True)
@@ -57,11 +75,27 @@ def as_problem(obj: Any, where: str = "problem") -> Problem:
         except AtrgenError:
             raise
         except Exception as err:  # the dynamics and costs are user callbacks; they may raise anything
-            raise ConfigError(f"{where}: lowering the optimal-control problem failed in a user function "
-                              f"(dynamics, cost or constraint): {type(err).__name__}: {err}") from None
+            from atrgen.problems import describe_user_error
+
+            raise ConfigError(
+                f"{where}: lowering the optimal-control problem failed in a user function "
+                f"(dynamics, cost or constraint): {describe_user_error(err)}"
+            ) from None
     if isinstance(obj, Problem):
         return obj
     raise ConfigError(f"{where}: got {type(obj).__name__}, expected an atrgen Problem or OptimalControlProblem")
+
+
+def default_cargo_target_dir() -> Path:
+    """Where cargo builds every crate: `$CARGO_TARGET_DIR`, else `$XDG_CACHE_HOME/atrgen/target` (~/.cache/...).
+
+    One directory for all crates, outside any clone or crate, so serde & co. compile once per machine.
+    """
+    given = os.environ.get("CARGO_TARGET_DIR")
+    if given:
+        return Path(given)
+    cache = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
+    return Path(cache) / "atrgen" / "target"
 
 
 def server_binary_path(crate_dir: Path, name: str, target: str | None = None) -> Path:
@@ -105,12 +139,15 @@ def build_crate(
     extra_manifest: dict[str, Any] | None = None,
     notes: str = "",
     echo: Echo | None = None,
+    progress: Echo | None = None,
     bundle: BundleSettings | None = None,
     python: bool = False,
 ) -> BuildResult:
     """Render the crate for `problem` into `build.out_dir` and (unless `no_build`) build its server.
 
-    With `bundle`, also write the deployment archive (binary, systemd unit, manifest, README); with
+    `echo` gets the status lines (what was generated, cargo's Compiling/Finished lines), `progress`
+    cargo's progress bar as it redraws (for a terminal; dropped when None). With `bundle`, also write the
+    deployment archive (binary, systemd unit, manifest, README); with
     `python`, also build the crate's CPython extension module (see `atrgen.extension`).
     """
     say = echo or (lambda _line: None)
@@ -136,16 +173,17 @@ def build_crate(
         say(f"{crate_dir}: up to date (input hash {rendered.input_hash[:12]})")
         extension = _extension(rendered, crate_dir, build, say) if python else None
         archive = _bundle(crate_dir, binary, build, bundle, say)
-        return BuildResult(crate_dir, None if no_build else binary, True, [], rendered.input_hash,
-                           extension=extension, bundle=archive)
+        return BuildResult(
+            crate_dir, None if no_build else binary, True, [], rendered.input_hash, extension=extension, bundle=archive
+        )
 
     changed = _write(rendered, crate_dir)
     say(f"generated {crate_dir} ({len(changed)} file(s) written)")
     if build.vendor:
-        cargo_vendor(crate_dir, echo=say)
+        cargo_vendor(crate_dir, echo=say, progress=progress)
     if no_build:
         return BuildResult(crate_dir, None, False, changed, rendered.input_hash)
-    built = cargo_build(crate_dir, build, echo=say, toolchain=toolchain)
+    built = cargo_build(crate_dir, build, echo=say, toolchain=toolchain, progress=progress)
     binary.parent.mkdir(parents=True, exist_ok=True)
     tmp = binary.with_name(binary.name + ".tmp")
     shutil.copy2(built, tmp)
@@ -163,7 +201,9 @@ def _extension(rendered: RenderedCrate, crate_dir: Path, build: BuildSettings, s
     return build_extension(crate_dir, build.name, rendered.manifest["crate_version"], debug=build.debug, echo=say)
 
 
-def _bundle(crate_dir: Path, binary: Path, build: BuildSettings, bundle: BundleSettings | None, say: Echo) -> Path | None:
+def _bundle(
+    crate_dir: Path, binary: Path, build: BuildSettings, bundle: BundleSettings | None, say: Echo
+) -> Path | None:
     if bundle is None:
         return None
     archive = write_bundle(crate_dir, binary, build, bundle)
@@ -202,12 +242,20 @@ def _cargo() -> str:
     return cargo
 
 
-def _run_streaming(cmd: list[str], cwd: Path, echo: Echo,
-                   extra_env: dict[str, str] | None = None) -> tuple[int, list[str], list[str]]:
-    """Run `cmd`, echoing cargo's progress lines from stderr; returns (code, stdout lines, stderr lines)."""
+def _run_streaming(
+    cmd: list[str], cwd: Path, echo: Echo, extra_env: dict[str, str] | None = None, progress: Echo | None = None
+) -> tuple[int, list[str], list[str]]:
+    """Run `cmd`, echoing cargo's status lines from stderr and handing its progress bar to `progress`.
+
+    Returns (code, stdout lines, stderr lines without the progress bar).
+    """
     env = {**os.environ, **(extra_env or {})}
     env.setdefault("CARGO_TERM_COLOR", "never")
-    env["CARGO_TERM_PROGRESS_WHEN"] = "never"
+    env["CARGO_TARGET_DIR"] = str(default_cargo_target_dir())
+    # cargo draws its bar only on a terminal unless told; on a pipe each redraw ends in \r, which the
+    # text-mode reader below (universal newlines) turns into one line per redraw.
+    env["CARGO_TERM_PROGRESS_WHEN"] = "always" if progress is not None else "never"
+    env.setdefault("CARGO_TERM_PROGRESS_WIDTH", "100")
     try:
         proc = subprocess.Popen(
             cmd, cwd=cwd, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, errors="replace"
@@ -227,6 +275,10 @@ def _run_streaming(cmd: list[str], cwd: Path, echo: Echo,
     assert proc.stderr is not None
     for line in proc.stderr:
         line = line.rstrip("\n")
+        if _PROGRESS_BAR.match(line):
+            if progress is not None:
+                progress(line.strip())
+            continue
         err_lines.append(line)
         if _PROGRESS.match(line):
             echo("  " + line.strip())
@@ -245,9 +297,18 @@ def _error_report(err_lines: list[str], limit: int = 80) -> str:
     return "\n".join(tail)
 
 
-def cargo_build(crate_dir: Path, build: BuildSettings, echo: Echo | None = None,
-                toolchain: RustToolchain | None = None) -> Path:
-    """`cargo build` the crate; returns the path of the `NAME-server` executable cargo produced."""
+def cargo_build(
+    crate_dir: Path,
+    build: BuildSettings,
+    echo: Echo | None = None,
+    toolchain: RustToolchain | None = None,
+    progress: Echo | None = None,
+) -> Path:
+    """`cargo build` the crate; returns the path of the `NAME-server` executable cargo produced.
+
+    The build runs in `default_cargo_target_dir()`, shared by every crate (each crate's version carries
+    a hash of its files, so two crates of one name do not take each other's artifacts there).
+    """
     say = echo or (lambda _line: None)
     crate_dir = Path(crate_dir).resolve()
     target = cargo_target(build)
@@ -259,18 +320,28 @@ def cargo_build(crate_dir: Path, build: BuildSettings, echo: Echo | None = None,
             env["RUSTFLAGS"] = os.environ["RUSTFLAGS"] + " " + _STATIC_FLAGS
         else:
             env[linker_env_var(target).replace("_LINKER", "_RUSTFLAGS")] = _STATIC_FLAGS
-    cmd = [toolchain.cargo if toolchain else _cargo(), "build", "--manifest-path", str(crate_dir / "Cargo.toml"), "--bins",
-           "--message-format=json-render-diagnostics"]
+    cmd = [
+        toolchain.cargo if toolchain else _cargo(),
+        "build",
+        "--manifest-path",
+        str(crate_dir / "Cargo.toml"),
+        "--bins",
+        "--message-format=json-render-diagnostics",
+    ]
     if not build.debug:
         cmd.append("--release")
     if target:
         cmd += ["--target", target]
     if _vendored(crate_dir):
         cmd.append("--offline")
-    what = ", ".join([build.profile] + ([target] if target else []) + (["static"] if build.static else [])
-                     + ([f"rustc {toolchain.version} {toolchain.rustc}"] if toolchain and toolchain.env else []))
+    what = ", ".join(
+        [build.profile]
+        + ([target] if target else [])
+        + (["static"] if build.static else [])
+        + ([f"rustc {toolchain.version} {toolchain.rustc}"] if toolchain and toolchain.env else [])
+    )
     say(f"cargo build ({what}) of {build.name} ...")
-    code, out_lines, err_lines = _run_streaming(cmd, crate_dir, say, env)
+    code, out_lines, err_lines = _run_streaming(cmd, crate_dir, say, env, progress)
     if code != 0:
         raise BuildError(f"cargo build of {build.name!r} failed (exit code {code})", cmd, _error_report(err_lines))
     wanted = build.server_binary_name
@@ -283,8 +354,11 @@ def cargo_build(crate_dir: Path, build: BuildSettings, echo: Echo | None = None,
         if msg.get("reason") == "compiler-artifact" and msg.get("target", {}).get("name") == wanted:
             exe = msg.get("executable") or exe
     if not exe or not Path(exe).is_file():
-        raise BuildError(f"cargo build of {build.name!r} succeeded but produced no {wanted} executable", cmd,
-                         _error_report(err_lines))
+        raise BuildError(
+            f"cargo build of {build.name!r} succeeded but produced no {wanted} executable",
+            cmd,
+            _error_report(err_lines),
+        )
     return Path(exe)
 
 
@@ -294,7 +368,7 @@ def _vendored(crate_dir: Path) -> bool:
     return (crate_dir / "vendor").is_dir() and config.is_file() and "vendored-sources" in config.read_text("utf-8")
 
 
-def cargo_vendor(crate_dir: Path, echo: Echo | None = None) -> None:
+def cargo_vendor(crate_dir: Path, echo: Echo | None = None, progress: Echo | None = None) -> None:
     """`cargo vendor` into `crate_dir/vendor`, for offline builds (the crate's config points there with --vendor)."""
     say = echo or (lambda _line: None)
     crate_dir = Path(crate_dir).resolve()
@@ -306,7 +380,7 @@ def cargo_vendor(crate_dir: Path, echo: Echo | None = None) -> None:
     cmd = [_cargo(), "vendor", "--manifest-path", str(crate_dir / "Cargo.toml"), "--versioned-dirs", "vendor"]
     say("cargo vendor ...")
     try:
-        code, _out, err_lines = _run_streaming(cmd, crate_dir, say)
+        code, _out, err_lines = _run_streaming(cmd, crate_dir, say, progress=progress)
     finally:
         if aside.is_file():
             os.replace(aside, config)

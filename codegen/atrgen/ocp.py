@@ -13,7 +13,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
-from typing import Any, Union
+from typing import Any
 
 import casadi as ca
 import numpy as np
@@ -22,7 +22,15 @@ from atrgen.constraints import CartesianProduct, Constraint, NoConstraints, Rect
 from atrgen.errors import ConfigError
 from atrgen.problem import Problem
 
-__all__ = ["OptimalControlProblem", "rk4_step", "euler_step", "unicycle_rhs", "exact_unicycle_step", "DISCRETISATIONS"]
+__all__ = [
+    "OptimalControlProblem",
+    "rk4_step",
+    "euler_step",
+    "unicycle_rhs",
+    "exact_unicycle_step",
+    "DISCRETISATIONS",
+    "is_symbolic",
+]
 
 Vector = Any  # a CasADi SX/MX/DM column or a numpy array
 Dynamics = Callable[[Vector, Vector], Vector]
@@ -47,13 +55,14 @@ def euler_step(f: Dynamics, x: Vector, u: Vector, ts: float) -> Vector:
 _SINC_SWITCH = 1e-3
 
 
-def _symbolic(*xs: Any) -> bool:
+def is_symbolic(*xs: Any) -> bool:
+    """True when any argument is a CasADi symbol (SX/MX): model functions then build expressions, not numbers."""
     return any(isinstance(x, (ca.SX, ca.MX)) for x in xs)
 
 
 def unicycle_rhs(x: Any, u: Any) -> Any:
     """Continuous dynamics of k stacked unicycles (thesis 3.4): x = [X Y phi]*k, u = [v omega]*k."""
-    if _symbolic(x, u):
+    if is_symbolic(x, u):
         k = x.numel() // 3
         rows = []
         for j in range(k):
@@ -88,7 +97,7 @@ def exact_unicycle_step(x: Any, u: Any, ts: float) -> Any:
     Written as X+ = X + v ts sinc(w ts/2) cos(phi + w ts/2) (same for Y with sin), which equals (3.7)
     for w != 0 and tends smoothly to the straight-line step as w -> 0, so it is safe to differentiate.
     """
-    if _symbolic(x, u):
+    if is_symbolic(x, u):
         k = x.numel() // 3
         rows = []
         for j in range(k):
@@ -131,7 +140,7 @@ class UnicycleRk4:
         return ca.sin(phi), ca.cos(phi)
 
     def __call__(self, x: Any, u: Any, ts: float) -> Any:
-        if not _symbolic(x, u):
+        if not is_symbolic(x, u):
             return rk4_step(unicycle_rhs, x, u, ts)
         k = x.numel() // 3
         rows, carried = [], []
@@ -145,8 +154,11 @@ class UnicycleRk4:
             s2, c2 = s1 * ca_ + c1 * sa, c1 * ca_ - s1 * sa  # heading phi + 2a (stage 4, next step)
             # x + ts/6 (k1 + 2 k2 + 2 k3 + k4), stages 2 and 3 being equal for a unicycle
             phi_next = phi + ts / 6 * (w + 2 * w + 2 * w + w)
-            rows += [X + ts / 6 * (v * c0 + 4 * (v * c1) + v * c2), Y + ts / 6 * (v * s0 + 4 * (v * s1) + v * s2),
-                     phi_next]
+            rows += [
+                X + ts / 6 * (v * c0 + 4 * (v * c1) + v * c2),
+                Y + ts / 6 * (v * s0 + 4 * (v * s1) + v * s2),
+                phi_next,
+            ]
             carried.append((phi_next, s2, c2))
         self._carried = carried
         return ca.vertcat(*rows)
@@ -179,7 +191,7 @@ class OptimalControlProblem:
     horizon: int
     ts: float
     dynamics: Dynamics | None = None
-    discretisation: Union[str, Step] = "rk4"
+    discretisation: str | Step = "rk4"
     n_params: int = 0
     stage_cost: Callable[..., Any] | None = None
     terminal_cost: Callable[..., Any] | None = None
@@ -194,8 +206,10 @@ class OptimalControlProblem:
                 raise ConfigError(f"OptimalControlProblem.{name}: got {v!r}, expected an integer >= 1")
         if isinstance(self.n_params, bool) or not isinstance(self.n_params, int) or self.n_params < 0:
             raise ConfigError(f"OptimalControlProblem.n_params: got {self.n_params!r}, expected an integer >= 0")
-        if isinstance(self.ts, bool) or not isinstance(self.ts, (int, float)) or not (
-            math.isfinite(self.ts) and self.ts > 0
+        if (
+            isinstance(self.ts, bool)
+            or not isinstance(self.ts, (int, float))
+            or not (math.isfinite(self.ts) and self.ts > 0)
         ):
             raise ConfigError(f"OptimalControlProblem.ts: got {self.ts!r}, expected a number > 0")
         d = self.discretisation
@@ -245,8 +259,8 @@ class OptimalControlProblem:
         lo = None if lower is None else self._stage_bounds("input lower bound", lower)
         hi = None if upper is None else self._stage_bounds("input upper bound", upper)
         if lo is not None and hi is not None:
-            for i, (a, b) in enumerate(zip(lo, hi)):
-                for j, (x, y) in enumerate(zip(a, b)):
+            for i, (a, b) in enumerate(zip(lo, hi, strict=True)):
+                for j, (x, y) in enumerate(zip(a, b, strict=True)):
                     if x > y:
                         raise ConfigError(f"input lower bound[{i}][{j}]: got {x}, expected <= upper bound {y}")
         return replace(self, input_lower=lo, input_upper=hi)
@@ -334,8 +348,8 @@ class OptimalControlProblem:
 
         prob = Problem(u, p, cost)
         if self.input_lower is not None or self.input_upper is not None:
-            lo = None if self.input_lower is None else [v for row in self.input_lower for v in row]
-            hi = None if self.input_upper is None else [v for row in self.input_upper for v in row]
+            lo = None if self.input_lower is None else tuple(v for row in self.input_lower for v in row)
+            hi = None if self.input_upper is None else tuple(v for row in self.input_upper for v in row)
             all_free = all(v == -math.inf for v in (lo or [-math.inf])) and all(
                 v == math.inf for v in (hi or [math.inf])
             )

@@ -64,6 +64,8 @@ class SolverSettings:
     max_inner_iterations: int = 500
     max_duration: float = 5.0
     lbfgs_memory: int = 10
+    # Y is the weight of an exact penalty on F1 ∈ C (a soft constraint); see the runtime's Settings.
+    exact_penalty: bool = False
 
     def __post_init__(self) -> None:
         inf = math.inf
@@ -79,13 +81,20 @@ class SolverSettings:
         _float_in("initial_penalty", self.initial_penalty, 0.0, inf, lo_open=True, hi_open=True)
         _float_in("penalty_update_factor", self.penalty_update_factor, 1.0, inf, lo_open=True, hi_open=True)
         _float_in(
-            "sufficient_decrease_coefficient", self.sufficient_decrease_coefficient, 0.0, 1.0, lo_open=True, hi_open=True
+            "sufficient_decrease_coefficient",
+            self.sufficient_decrease_coefficient,
+            0.0,
+            1.0,
+            lo_open=True,
+            hi_open=True,
         )
         _int_in("max_outer_iterations", self.max_outer_iterations, 1, 1_000_000)
         _int_in("max_inner_iterations", self.max_inner_iterations, 1, 100_000_000)
         # Rust holds it as a Duration (whole nanoseconds); a shorter one rounds to zero, which it rejects.
         _float_in("max_duration", self.max_duration, 1e-9, 1e9, lo_open=False, hi_open=False)
         _int_in("lbfgs_memory", self.lbfgs_memory, 1, 1000)
+        if not isinstance(self.exact_penalty, bool):
+            raise ConfigError(f"SolverSettings.exact_penalty: got {self.exact_penalty!r}, expected true or false")
         for f in fields(self):
             v = getattr(self, f.name)
             if f.type == "float" and isinstance(v, int):
@@ -110,6 +119,8 @@ class SolverSettings:
             v = getattr(self, f.name)
             if f.name == "max_duration":
                 out.append((f.name, f"std::time::Duration::from_secs_f64({rust_f64(v)})"))
+            elif f.type == "bool":
+                out.append((f.name, "true" if v else "false"))
             elif f.type == "int":
                 out.append((f.name, f"{v}_usize"))
             else:
@@ -144,16 +155,28 @@ class BuildSettings:
         name = self.name
         if not isinstance(name, str) or not _NAME_RE.match(name):
             raise ConfigError(
-                f"BuildSettings.name: got {name!r}, expected a lowercase snake_case Rust identifier "
-                "([a-z][a-z0-9_]*)"
+                f"BuildSettings.name: got {name!r}, expected a lowercase snake_case Rust identifier ([a-z][a-z0-9_]*)"
             )
         if name in RUST_KEYWORDS or keyword.iskeyword(name):
             raise ConfigError(f"BuildSettings.name: got {name!r}, expected a name that is not a Rust/Python keyword")
         if len(name) > 64:
             raise ConfigError(f"BuildSettings.name: got {len(name)} characters, expected at most 64")
         # the crate's own dependencies (and std's crates): a crate named like one has two of them in scope
-        if name in {"atrgen_runtime", "runtime", "server", "std", "core", "alloc", "proc_macro", "test", "serde",
-                    "serde_json", "serde_derive", "serde_core", "cc"}:
+        if name in {
+            "atrgen_runtime",
+            "runtime",
+            "server",
+            "std",
+            "core",
+            "alloc",
+            "proc_macro",
+            "test",
+            "serde",
+            "serde_json",
+            "serde_derive",
+            "serde_core",
+            "cc",
+        }:
             raise ConfigError(f"BuildSettings.name: got {name!r}, expected a name that does not clash with a crate")
         if not isinstance(self.out_dir, (str, Path)):
             raise ConfigError(f"BuildSettings.out_dir: got {self.out_dir!r}, expected a path")

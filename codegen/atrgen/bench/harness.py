@@ -39,7 +39,8 @@ from atrgen.bench.cargo_env import cargo_target_dir
 from atrgen.bench.formulation import BenchProblem, bench_problem
 from atrgen.bench.records import Results, read_results, write_workload
 from atrgen.bench.workload import load_or_record, subset
-from atrgen.errors import BuildError, ConfigError
+from atrgen.build import default_cargo_target_dir
+from atrgen.errors import AtrgenError, BuildError, ConfigError
 
 Log = Callable[[str], None]
 
@@ -75,7 +76,7 @@ class Run:
 
 
 def _target_dir() -> Path:
-    return Path(os.environ.get("CARGO_TARGET_DIR") or Path.cwd() / "target").resolve()
+    return default_cargo_target_dir().resolve()
 
 
 def bench_target_dir() -> Path:
@@ -112,15 +113,27 @@ def build_atrgen(crate_dir: Path, log: Log, target_dir: Path | None = None, pyth
         )
         build_s = time.perf_counter() - t0
         bench_bin = _bench_binary(crate_dir)
-    return {"server_binary": result.binary, "bench_binary": bench_bin, "build_s": build_s, "skipped": result.skipped,
-            "crate_dir": Path(crate_dir)}
+    return {
+        "server_binary": result.binary,
+        "bench_binary": bench_bin,
+        "build_s": build_s,
+        "skipped": result.skipped,
+        "crate_dir": Path(crate_dir),
+    }
 
 
 def _bench_binary(crate_dir: Path) -> Path:
     """Path of `NAME-bench` (cargo already built it with `--bins`; this call is a no-op build)."""
     cmd = [
-        "cargo", "build", "--release", "--quiet", "--manifest-path", str(Path(crate_dir).resolve() / "Cargo.toml"),
-        "--bin", f"{CRATE_NAME}-bench", "--message-format=json",
+        "cargo",
+        "build",
+        "--release",
+        "--quiet",
+        "--manifest-path",
+        str(Path(crate_dir).resolve() / "Cargo.toml"),
+        "--bin",
+        f"{CRATE_NAME}-bench",
+        "--message-format=json",
     ]
     proc = subprocess.run(cmd, capture_output=True, text=True)
     if proc.returncode != 0:
@@ -152,7 +165,9 @@ def replay_binary(
 
 
 def replay_interleaved(
-    jobs: list[tuple[Run, Path, str, tuple[str, ...]]], workload: Path, work_dir: Path,
+    jobs: list[tuple[Run, Path, str, tuple[str, ...]]],
+    workload: Path,
+    work_dir: Path,
     repeats: int | None = None,
 ) -> dict[str, dict[str, Any]]:
     """Replay every in-process job `repeats` times, round-robin, and keep each solve's median time.
@@ -176,8 +191,9 @@ def replay_interleaved(
         first = passes[run.name][0]
         wall = np.median(np.array([r.wall_s for r in passes[run.name]]), axis=0)
         own = np.median(np.array([r.solver_s for r in passes[run.name]]), axis=0)
-        run.results = Results(wall, own, first.exit_status, first.outer_iterations, first.inner_iterations,
-                              first.cost, first.solutions)
+        run.results = Results(
+            wall, own, first.exit_status, first.outer_iterations, first.inner_iterations, first.cost, first.solutions
+        )
     return summaries
 
 
@@ -197,7 +213,7 @@ def _results_from_replies(replies: list[Any], wall: list[float], n_u: int) -> Re
 
 def vm_status(pid: int) -> dict[str, int]:
     """VmRSS and VmHWM (peak) of a process, in bytes, from /proc/PID/status."""
-    out = {}
+    out: dict[str, int] = {}
     try:
         text = Path(f"/proc/{pid}/status").read_text()
     except OSError:
@@ -307,6 +323,8 @@ def summarize(runs: list[Run], problem: BenchProblem, params: np.ndarray, refere
     out: dict[str, Any] = {}
     for run in runs:
         res = run.results
+        if res is None:
+            raise AtrgenError(f"benchmark run {run.name!r} has no results: it was never replayed")
         cost, dist = _evaluate(problem, params, res.solutions)
         statuses: dict[str, int] = {}
         for s in res.exit_status:
@@ -326,20 +344,31 @@ def summarize(runs: list[Run], problem: BenchProblem, params: np.ndarray, refere
                 cost, ref_cost, dist, problem.length, problem.delta, COST_TOLERANCE, DISTANCE_TOLERANCE
             ),
         }
-    for name, s in out.items():
+    for s in out.values():
         base = out.get(s["baseline"])
         s["ratio_to_baseline_median"] = stats.ratio(s["wall"]["median_us"], base["wall"]["median_us"]) if base else None
         s["ratio_to_baseline_p99"] = stats.ratio(s["wall"]["p99_us"], base["wall"]["p99_us"]) if base else None
     return out
 
 
-def format_table(summary: dict[str, Any], skipped: dict[str, str]) -> str:
-    """The Markdown table of the runs (times in µs, ratio = run median / its atrgen baseline's median)."""
-    head = (
-        "| run | median µs | p90 µs | p99 µs | max µs | × atrgen (median) | iterations (median / max) "
-        "| \\|rel. cost gap\\| p99 / max | max dist. violation [mm] | within tol. | not converged |\n"
-        "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|\n"
-    )
+#: Column headers of the results table (Markdown escapes the pipes in `|rel. cost gap|` itself).
+TABLE_COLUMNS = (
+    "run",
+    "median µs",
+    "p90 µs",
+    "p99 µs",
+    "max µs",
+    "× atrgen (median)",
+    "iterations (median / max)",
+    "|rel. cost gap| p99 / max",
+    "max dist. violation [mm] (< 0: inside the band by)",
+    "within tol.",
+    "not converged",
+)
+
+
+def _table_rows(summary: dict[str, Any], skipped: dict[str, str]) -> list[list[str]]:
+    """One row of cells per run (times in µs, ratio = run median / its atrgen baseline's median)."""
     rows = []
     for name, s in summary.items():
         w, a, it = s["wall"], s["accuracy"], s["iterations"]
@@ -347,15 +376,48 @@ def format_table(summary: dict[str, Any], skipped: dict[str, str]) -> str:
         ratio_txt = "—" if name == s["baseline"] else f"{ratio:.1f} (vs {s['baseline']})"
         not_conv = sum(v for k, v in s["exit_status"].items() if k != "Converged")
         rows.append(
-            f"| {name} | {w['median_us']:.1f} | {w['p90_us']:.1f} | {w['p99_us']:.1f} | {w['max_us']:.1f} "
-            f"| {ratio_txt} | {it['median']:.0f} / {it['max']:.0f} "
-            f"| {a['p99_abs_rel_cost_gap']:.1e} / {a['max_abs_rel_cost_gap']:.1e} "
-            f"| {1e3 * a['max_distance_violation_m']:+.4f} | {a['solves_within_tolerance']}/{a['solves']} "
-            f"| {not_conv} |"
+            [
+                name,
+                f"{w['median_us']:.1f}",
+                f"{w['p90_us']:.1f}",
+                f"{w['p99_us']:.1f}",
+                f"{w['max_us']:.1f}",
+                ratio_txt,
+                f"{it['median']:.0f} / {it['max']:.0f}",
+                f"{a['p99_abs_rel_cost_gap']:.1e} / {a['max_abs_rel_cost_gap']:.1e}",
+                f"{1e3 * a['max_distance_violation_m']:+.4f}",
+                f"{a['solves_within_tolerance']}/{a['solves']}",
+                str(not_conv),
+            ]
         )
     for name, why in skipped.items():
-        rows.append(f"| {name} | skipped: {why} | | | | | | | | | |")
+        rows.append([name, f"skipped: {why}"] + [""] * (len(TABLE_COLUMNS) - 2))
+    return rows
+
+
+def format_table(summary: dict[str, Any], skipped: dict[str, str]) -> str:
+    """The Markdown table of the runs (bench.md, docs/BENCHMARKS.md)."""
+    head = "| " + " | ".join(c.replace("|", "\\|") for c in TABLE_COLUMNS) + " |\n"
+    head += "|---|" + "---:|" * (len(TABLE_COLUMNS) - 1) + "\n"
+    rows = ["| " + " | ".join(row) + " |" for row in _table_rows(summary, skipped)]
     return head + "\n".join(rows) + "\n"
+
+
+def format_text_table(summary: dict[str, Any], skipped: dict[str, str]) -> str:
+    """The same table for a terminal: columns aligned, numbers right-aligned, no Markdown."""
+    rows = _table_rows(summary, skipped)
+    cells = [list(TABLE_COLUMNS)] + rows
+    widths = [
+        max(len(row[i]) for row in cells if not row[1].startswith("skipped") or i == 0)
+        for i in range(len(TABLE_COLUMNS))
+    ]
+
+    def line(row: list[str]) -> str:
+        if row[1].startswith("skipped"):
+            return f"{row[0]:<{widths[0]}}  {row[1]}"
+        return "  ".join(c.ljust(widths[0]) if i == 0 else c.rjust(widths[i]) for i, c in enumerate(row)).rstrip()
+
+    return "\n".join([line(cells[0]), "  ".join("-" * w for w in widths)] + [line(r) for r in rows]) + "\n"
 
 
 def plot(summary_runs: list[Run], path: Path) -> None:
@@ -366,7 +428,7 @@ def plot(summary_runs: list[Run], path: Path) -> None:
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(9, 0.45 * len(summary_runs) + 1.5))
-    data = [np.maximum(r.results.wall_s * 1e6, 1e-3) for r in summary_runs]
+    data = [np.maximum(r.results.wall_s * 1e6, 1e-3) for r in summary_runs if r.results is not None]
     # `orientation` replaced `vert` in Matplotlib 3.10.
     major, minor = (int(x) for x in matplotlib.__version__.split(".")[:2])
     horizontal = {"orientation": "horizontal"} if (major, minor) >= (3, 10) else {"vert": False}
@@ -419,9 +481,13 @@ def run_bench(
     include_open: bool = True,
     measure_builds: bool = True,
     params: np.ndarray | None = None,
+    workload_meta: dict[str, Any] | None = None,
     log: Log = print,
+    table_out: Log | None = None,
 ) -> dict[str, Any]:
     """Run every solver over the workload; writes DIR/bench.json, DIR/bench.md and DIR/bench_times.png.
+
+    `log` gets the progress lines; `table_out` the results table for a terminal (default: `log`).
 
     The workload is the recorded case-2 closed loop (recorded into `out_dir` on first use) unless
     `params` (n_problems, 112) is given; `quick` keeps every 10th problem, `limit` the first `limit`.
@@ -436,7 +502,7 @@ def run_bench(
         params_all, wl_meta = load_or_record(out_dir, log=log)
     else:
         params_all = np.asarray(params, dtype=float)
-        wl_meta = {"source": "given by the caller", "steps": int(params_all.shape[0])}
+        wl_meta = workload_meta or {"source": "given by the caller", "steps": int(params_all.shape[0])}
     params = subset(params_all, QUICK_EVERY) if quick else params_all
     if limit is not None:
         if limit < 1:
@@ -445,7 +511,7 @@ def run_bench(
     wl_path = work / "replayed.f64"
     write_workload(wl_path, params)
     n = params.shape[0]
-    log(f"workload: {n} problems ({'every %dth of ' % QUICK_EVERY if quick else ''}{params_all.shape[0]} recorded)")
+    log(f"workload: {n} problems ({f'every {QUICK_EVERY}th of ' if quick else ''}{params_all.shape[0]} recorded)")
 
     problem = bench_problem()
     if params.ndim != 2 or params.shape[1] != problem.n_p:
@@ -454,7 +520,7 @@ def run_bench(
     skipped: dict[str, str] = {}
     extra: dict[str, Any] = {}
 
-    log("building the atrgen solver (`atrgen build`, skipped when up to date) ...")
+    log(f"building the atrgen solver in {crate_dir} (`atrgen build`, skipped when up to date) ...")
     built = build_atrgen(Path(crate_dir), log)
     extra["atrgen_build"] = {"build_s": built["build_s"], "skipped": built["skipped"]}
     tight = f"tol {TIGHT_TOLERANCE:g}"
@@ -464,8 +530,15 @@ def run_bench(
     for mode in ("warm", "cold"):
         run = Run(f"atrgen in-process {mode}", "atrgen", "in-process", mode, None, f"atrgen in-process {mode}")
         in_process.append((run, built["bench_binary"], mode, ()))
-    run = Run(f"atrgen in-process warm {tight}", "atrgen", "in-process", "warm", None,
-              f"atrgen in-process warm {tight}", f"inner tolerance {TIGHT_TOLERANCE:g} instead of 1e-4")
+    run = Run(
+        f"atrgen in-process warm {tight}",
+        "atrgen",
+        "in-process",
+        "warm",
+        None,
+        f"atrgen in-process warm {tight}",
+        f"inner tolerance {TIGHT_TOLERANCE:g} instead of 1e-4",
+    )
     in_process.append((run, built["bench_binary"], "warm", tight_args))
 
     ob = None
@@ -474,10 +547,11 @@ def run_bench(
     elif not opengen_peer.available():
         skipped["OpEn"] = "opengen not installed (pip install 'atrgen[bench]')"
     else:
-        log("building the Optimization Engine solver (opengen; skipped when up to date) ...")
-        from atrgen.formation import FormationConfig
+        log(f"building the Optimization Engine solver in {open_dir} (opengen; skipped when up to date) ...")
+        from atrgen.settings import SolverSettings
 
-        settings = FormationConfig().solver.to_dict()
+        # Optimization Engine's own defaults (REFERENCE §6) on the thesis's penalty form
+        settings = SolverSettings().to_dict()
         ob = opengen_peer.build(problem, settings, Path(open_dir), log=log)
         settings_tight = {
             **settings,
@@ -489,11 +563,25 @@ def run_bench(
         )
         extra["open_build"] = {"build_s": ob["build_s"] + ob_tight["build_s"], "cached": ob["cached"]}
         for mode in ("warm", "cold"):
-            run = Run(f"OpEn in-process {mode}", "OpEn", "in-process", mode, None, f"atrgen in-process {mode}",
-                      "warm: previous solution only (OpEn's server policy)")
+            run = Run(
+                f"OpEn in-process {mode}",
+                "OpEn",
+                "in-process",
+                mode,
+                None,
+                f"atrgen in-process {mode}",
+                "warm: previous solution only (OpEn's server policy)",
+            )
             in_process.append((run, ob["bench_binary"], mode, ()))
-        run = Run(f"OpEn in-process warm {tight}", "OpEn", "in-process", "warm", None,
-                  f"atrgen in-process warm {tight}", f"generated with tolerance {TIGHT_TOLERANCE:g}")
+        run = Run(
+            f"OpEn in-process warm {tight}",
+            "OpEn",
+            "in-process",
+            "warm",
+            None,
+            f"atrgen in-process warm {tight}",
+            f"generated with tolerance {TIGHT_TOLERANCE:g}",
+        )
         in_process.append((run, ob_tight["bench_binary"], "warm", ()))
 
     log(f"in-process replays ({IN_PROCESS_REPEATS} interleaved passes each) ...")
@@ -505,13 +593,31 @@ def run_bench(
 
     log("atrgen from Python, in-process ...")
     res = replay_python_in_process(built["crate_dir"], params, problem.n_u)
-    runs.append(Run("atrgen from Python, in-process", "atrgen", "python-in-process", "warm", res,
-                    "atrgen in-process warm", "the Python extension (atrgen build --python), one Solver object"))
+    runs.append(
+        Run(
+            "atrgen from Python, in-process",
+            "atrgen",
+            "python-in-process",
+            "warm",
+            res,
+            "atrgen in-process warm",
+            "the Python extension (atrgen build --python), one Solver object",
+        )
+    )
 
     log("atrgen over TCP ...")
     res, memory = replay_tcp_persistent(built["server_binary"], params, problem.n_u)
-    runs.append(Run("atrgen TCP persistent", "atrgen", "tcp-persistent", "warm", res, "atrgen TCP persistent",
-                    "Python client, line mode; server-side warm start"))
+    runs.append(
+        Run(
+            "atrgen TCP persistent",
+            "atrgen",
+            "tcp-persistent",
+            "warm",
+            res,
+            "atrgen TCP persistent",
+            "Python client, line mode; server-side warm start",
+        )
+    )
     extra["server_memory_bytes"] = memory
     from atrgen.client import SolverServer
 
@@ -523,11 +629,29 @@ def run_bench(
                 extra["open_server_memory_bytes"] = vm_status(pid)
         else:
             res, open_res = replay_tcp_one_shot(server.port, params, problem.n_u), None
-    runs.append(Run("atrgen TCP one-shot", "atrgen", "tcp-one-shot", "warm", res, "atrgen TCP one-shot",
-                    "new connection per solve, previous solution as initial_guess; interleaved with OpEn's"))
+    runs.append(
+        Run(
+            "atrgen TCP one-shot",
+            "atrgen",
+            "tcp-one-shot",
+            "warm",
+            res,
+            "atrgen TCP one-shot",
+            "new connection per solve, previous solution as initial_guess; interleaved with OpEn's",
+        )
+    )
     if open_res is not None:
-        runs.append(Run("OpEn TCP one-shot", "OpEn", "tcp-one-shot", "warm", open_res, "atrgen TCP one-shot",
-                        "its only form; previous solution as initial_guess; interleaved with atrgen's"))
+        runs.append(
+            Run(
+                "OpEn TCP one-shot",
+                "OpEn",
+                "tcp-one-shot",
+                "warm",
+                open_res,
+                "atrgen TCP one-shot",
+                "its only form; previous solution as initial_guess; interleaved with atrgen's",
+            )
+        )
     if ob is not None:
         log("OpEn from Python, in-process (its own Python bindings) ...")
         try:
@@ -537,21 +661,32 @@ def run_bench(
         else:
             extra["open_python_build"] = {"build_s": obp["build_s"], "cached": obp["cached"]}
             res = replay_open_python(obp["module"], params, problem.n_u)
-            runs.append(Run("OpEn from Python, in-process", "OpEn", "python-in-process", "warm", res,
-                            "atrgen from Python, in-process",
-                            "opengen's with_build_python_bindings() (PyO3 0.12); previous solution as initial_guess"))
+            runs.append(
+                Run(
+                    "OpEn from Python, in-process",
+                    "OpEn",
+                    "python-in-process",
+                    "warm",
+                    res,
+                    "atrgen from Python, in-process",
+                    "opengen's with_build_python_bindings() (PyO3 0.12); previous solution as initial_guess",
+                )
+            )
 
     for peer in casadi_peers.PEERS:
         for mode in ("warm", "cold"):
             log(f"CasADi {peer.name} {mode} ...")
             res = casadi_peers.replay(problem, peer, params, warm=(mode == "warm"))
-            runs.append(Run(f"casadi {peer.name} {mode}", peer.name, "casadi-nlpsol", mode, res,
-                            f"atrgen in-process {mode}"))
+            runs.append(
+                Run(f"casadi {peer.name} {mode}", peer.name, "casadi-nlpsol", mode, res, f"atrgen in-process {mode}")
+            )
 
     if measure_builds:
         extra["build_times"] = measure_build_times(work, cold=not quick, log=log)
 
     reference = next(r.results for r in runs if r.name == "casadi ipopt warm")
+    if reference is None:
+        raise AtrgenError("benchmark: the IPOPT reference run was never replayed")
     summary = summarize(runs, problem, params, reference)
     table = format_table(summary, skipped)
     plot(runs, out_dir / "bench_times.png")
@@ -572,7 +707,7 @@ def run_bench(
     }
     (out_dir / "bench.json").write_text(json.dumps(doc, indent=2) + "\n")
     (out_dir / "bench.md").write_text(table)
-    log(table)
+    (table_out or log)(format_text_table(summary, skipped))
     log(_extras_text(doc))
     shutil.rmtree(work, ignore_errors=True)
     return doc

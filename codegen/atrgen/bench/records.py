@@ -24,7 +24,14 @@ from atrgen.errors import ConfigError
 WORKLOAD_MAGIC = b"ATRWKLD1"
 RESULTS_MAGIC = b"ATRRES01"
 RECORD_FIELDS = (
-    "wall_s", "solver_s", "exit_code", "outer_iterations", "inner_iterations", "cost", "f2_norm", "penalty",
+    "wall_s",
+    "solver_s",
+    "exit_code",
+    "outer_iterations",
+    "inner_iterations",
+    "cost",
+    "f2_norm",
+    "penalty",
 )
 EXIT_NAMES = {0: "Converged", 1: "NotConvergedIterations", 2: "NotConvergedOutOfTime", 3: "Error"}
 EXIT_CODES = {name: code for code, name in EXIT_NAMES.items()}
@@ -60,7 +67,8 @@ def read_workload(path: Path) -> np.ndarray:
     rows, cols, body = _read(path, WORKLOAD_MAGIC, "workload")
     if body.size != rows * cols:
         raise ConfigError(f"workload {path}: {body.size} numbers, expected {rows} x {cols} = {rows * cols}")
-    return body.reshape(rows, cols).copy()
+    matrix: np.ndarray = body.reshape(rows, cols).copy()
+    return matrix
 
 
 @dataclass(frozen=True)

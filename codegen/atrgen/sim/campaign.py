@@ -34,9 +34,10 @@ import itertools
 import json
 import math
 import os
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable, Iterator, Mapping, Sequence
+from typing import Any
 
 import toml
 
@@ -130,7 +131,7 @@ def _check_value(name: str, value: Any, where: str, base: Path) -> Any:
         if value == "":
             return ""
         if not isinstance(value, str) or not (base / value).is_file():
-            raise ConfigError(f"{field}: got {value!r}, expected an existing formation TOML file or \"\"")
+            raise ConfigError(f'{field}: got {value!r}, expected an existing formation TOML file or ""')
         return str((base / value).resolve())
     if name == "disturbance":
         if not isinstance(value, list) or not all(isinstance(t, str) for t in value):
@@ -152,8 +153,11 @@ def _seeds(data: Mapping[str, Any]) -> tuple[int, ...]:
         if "runs" in data or "seed" in data:
             raise ConfigError("seeds: given together with runs/seed, expected one way of naming the seeds")
         seeds = data["seeds"]
-        if not isinstance(seeds, list) or not seeds or any(isinstance(s, bool) or not isinstance(s, int) or s < 0
-                                                           for s in seeds):
+        if (
+            not isinstance(seeds, list)
+            or not seeds
+            or any(isinstance(s, bool) or not isinstance(s, int) or s < 0 for s in seeds)
+        ):
             raise ConfigError(f"seeds: got {seeds!r}, expected a non-empty list of integers >= 0")
         if len(set(seeds)) != len(seeds):
             raise ConfigError(f"seeds: got {seeds!r}, expected each seed once")
@@ -202,7 +206,7 @@ def load_campaign(path: Path) -> Campaign:
             base_setting[name] = _check_value(name, value, f"settings[{i}]", base)
         for combo in itertools.product(*(values for _, values in axes)):
             setting = dict(base_setting)
-            setting.update({name: value for (name, _), value in zip(axes, combo)})
+            setting.update({name: value for (name, _), value in zip(axes, combo, strict=True)})
             frozen = tuple(sorted(setting.items()))
             if frozen not in settings:
                 settings.append(frozen)
@@ -262,7 +266,7 @@ def plan_runs(campaign: Campaign, solvers: Mapping[str, SolverSource]) -> list[P
     # A setting is named by what varies across the campaign (box-plot labels, summary rows); no commas, which
     # numpy's genfromtxt cannot read inside quotes.
     varying = [k for k in labels[0] if len({str(lab[k]) for lab in labels}) > 1]
-    for setting, label_dict in zip(campaign.settings, labels):
+    for setting, label_dict in zip(campaign.settings, labels, strict=True):
         s = dict(setting)
         name = " ".join(f"{k}={label_dict[k]}" for k in varying) or "all runs"
         if s["config"] not in configs:
@@ -311,8 +315,9 @@ class ResultLog:
                 record = json.loads(line)
                 key = record["key"]
             except (ValueError, KeyError, TypeError):
-                raise ConfigError(f"{self.path}: line {number} is not a run record; move the file away to start "
-                                  f"the campaign afresh") from None
+                raise ConfigError(
+                    f"{self.path}: line {number} is not a run record; move the file away to start the campaign afresh"
+                ) from None
             self.records.setdefault(key, record)
 
     def __contains__(self, key: str) -> bool:
@@ -358,8 +363,12 @@ def run_campaign(
     outcomes: Iterator[tuple[int, Any]] = run_specs([p.spec for p in todo], jobs=jobs, cluster=cluster)
     try:
         for i, outcome in outcomes:
-            record = {"key": outcome["key"], "label": dict(todo[i].label), "metrics": outcome["metrics"],
-                      "worker": outcome["worker"]}
+            record = {
+                "key": outcome["key"],
+                "label": dict(todo[i].label),
+                "metrics": outcome["metrics"],
+                "worker": outcome["worker"],
+            }
             if log.add(record):
                 done += 1
             if on_record is not None:

@@ -11,6 +11,7 @@ Rust toolchain on every node and minutes of CPU per node and config before the f
 from __future__ import annotations
 
 import hashlib
+import io
 import json
 import sys
 from pathlib import Path
@@ -18,6 +19,7 @@ from typing import Any
 
 import click
 
+from atrgen.console import Console, quiet_option
 from atrgen.errors import ConfigError
 
 __all__ = ["campaign_command"]
@@ -29,7 +31,9 @@ def _check_crate_matches(crate: Path, cfg: Any) -> None:
     try:
         manifest = json.loads((crate / "atrgen.json").read_text(encoding="utf-8"))
     except (OSError, ValueError):
-        raise ConfigError(f"--crate: {str(crate)!r} has no readable atrgen.json, expected a crate from `atrgen build`")
+        raise ConfigError(
+            f"--crate: {str(crate)!r} has no readable atrgen.json, expected a crate from `atrgen build`"
+        ) from None
 
     def plain(v: Any) -> Any:
         return json.loads(json.dumps(v))
@@ -42,38 +46,28 @@ def _check_crate_matches(crate: Path, cfg: Any) -> None:
         or manifest.get("solver_settings") != plain(cfg.solver.to_dict())
         or n_p != cfg.n_parameters
     ):
-        raise ConfigError(f"--crate: {str(crate)!r} was not built from the built-in formation config, expected one "
-                          f"made by a plain `atrgen build`")
+        raise ConfigError(
+            f"--crate: {str(crate)!r} was not built from the built-in formation config, expected one "
+            f"made by a plain `atrgen build`"
+        )
 
 
-def _solvers(ctx: click.Context, campaign: Any, crate: Path | None) -> dict[str, Any]:
+def _solvers(campaign: Any, crate: Path | None, console: Console) -> dict[str, Any]:
     """config_key -> SolverSource for every config the TCP settings use, built here if out of date."""
-    from atrgen.cli import build_command
     from atrgen.formation import FormationConfig
     from atrgen.sim.campaign import campaign_configs, config_key
-    from atrgen.sim.command import DEFAULT_CRATE
+    from atrgen.sim.command import DEFAULT_CRATE, build_default_solver
     from atrgen.sim.parallel import SolverSource
 
     default_key = config_key(FormationConfig())
     solvers = {}
-    for key, (cfg, toml_path) in campaign_configs(campaign).items():
+    for key, (cfg, _toml_path) in campaign_configs(campaign).items():
         if key == default_key and crate is not None:
             _check_crate_matches(crate, cfg)
             solvers[key] = SolverSource.for_crate(crate)
             continue
-        out_dir = None if key == default_key else Path("generated") / f"atr_formation_{_short_hash(key)}"
-        ctx.invoke(
-            build_command,
-            problem=None,
-            config_path=Path(toml_path) if toml_path else None,
-            name=None,
-            out_dir=out_dir,
-            debug=False,
-            no_build=False,
-            vendor=False,
-            target=None,
-        )
-        solvers[key] = SolverSource.for_crate(out_dir or DEFAULT_CRATE)
+        out_dir = DEFAULT_CRATE if key == default_key else Path("generated") / f"atr_formation_{_short_hash(key)}"
+        solvers[key] = SolverSource.for_crate(build_default_solver(cfg, console, out_dir))
     return solvers
 
 
@@ -104,10 +98,8 @@ def _short_hash(text: str) -> str:
     type=click.Path(exists=True, file_okay=False, path_type=Path),
     help="A built crate for the settings with the built-in formation config (instead of generated/atr_formation).",
 )
-@click.option("--quiet", is_flag=True, help="No progress bar.")
-@click.pass_context
+@quiet_option
 def campaign_command(
-    ctx: click.Context,
     campaign_file: Path,
     out_dir: Path | None,
     jobs: int | None,
@@ -130,7 +122,7 @@ def campaign_command(
     """
     from atrgen.sim.campaign import ResultLog, load_campaign, plan_runs, run_campaign
     from atrgen.sim.campaign_report import format_summary, write_campaign_report
-    from atrgen.sim.command import _bar_file, _check_out_dir
+    from atrgen.sim.command import _check_out_dir
     from atrgen.sim.parallel import default_jobs
 
     if cluster is not None and jobs is not None:
@@ -138,7 +130,7 @@ def campaign_command(
     campaign = load_campaign(campaign_file)
     out_dir = out_dir or Path("out") / "campaign" / campaign_file.stem
     _check_out_dir(out_dir)
-    planned = plan_runs(campaign, _solvers(ctx, campaign, crate))
+    planned = plan_runs(campaign, _solvers(campaign, crate, Console(quiet)))
     log = ResultLog(out_dir / "runs.jsonl")
     already = sum(p.spec.key() in log for p in planned)
     where = f"Dask cluster {cluster}" if cluster else f"{jobs or default_jobs()} worker(s)"
@@ -146,7 +138,9 @@ def campaign_command(
         click.echo(f"{campaign.name}: {already} of {len(planned)} runs already in {log.path}, resuming", err=True)
     interrupted = False
     with click.progressbar(
-        length=len(planned), label=f"{campaign.name}: {len(planned)} runs on {where}", file=_bar_file(quiet),
+        length=len(planned),
+        label=f"{campaign.name}: {len(planned)} runs on {where}",
+        file=io.StringIO() if quiet else sys.stderr,
         show_eta=True,
     ) as bar:
         bar.update(already)
@@ -156,8 +150,11 @@ def campaign_command(
             interrupted = True
     summary, files = write_campaign_report(planned, log.records, out_dir, campaign.name)
     recorded = sum(p.spec.key() in log for p in planned)
-    click.echo(f"{campaign.name}: {recorded} of {len(planned)} runs recorded; wrote "
-               f"{', '.join(f.name for f in files)} in {out_dir}", err=True)
+    click.echo(
+        f"{campaign.name}: {recorded} of {len(planned)} runs recorded; wrote "
+        f"{', '.join(f.name for f in files)} in {out_dir}",
+        err=True,
+    )
     click.echo(format_summary(summary))
     if interrupted:
         click.echo("interrupted: run the same command again to run the rest", err=True)

@@ -4,19 +4,27 @@ from __future__ import annotations
 
 import contextlib
 import re
-import sys
 import tempfile
+from collections.abc import Iterator
 from pathlib import Path
-from typing import Any, Iterator
+from typing import TYPE_CHECKING, Any
 
 import click
 
+from atrgen.console import Console, quiet_option
 from atrgen.errors import ConfigError
+from atrgen.problems import DEFAULT_PROBLEM, formation_spec, read_config
+
+if TYPE_CHECKING:  # imported where used: `atrgen --help` does not load CasADi
+    from atrgen.client import SolverClient
+    from atrgen.formation import FormationConfig
+    from atrgen.sim.controllers import Controller
+    from atrgen.sim.runner import RunResult
 
 __all__ = ["sim_command", "parse_server", "DEFAULT_CRATE"]
 
 #: Where `atrgen build` puts the default solver (relative to the working directory, like `atrgen build`).
-DEFAULT_CRATE = Path("generated") / "atr_formation"
+DEFAULT_CRATE = Path("generated") / DEFAULT_PROBLEM
 
 
 def parse_server(text: str) -> tuple[str, int]:
@@ -27,71 +35,178 @@ def parse_server(text: str) -> tuple[str, int]:
     return match.group(1), int(match.group(2))
 
 
-def _build_default_solver(ctx: click.Context, config_path: Path | None, python: bool = False) -> Path:
-    """Exactly what `atrgen build [--config] [--python]` does, so an up-to-date crate is not rebuilt; the crate
-    directory."""
-    from atrgen.cli import build_command
+def _crate_config(crate_dir: Path) -> FormationConfig | None:
+    """The formation an existing crate was built for (its atrgen.json), or None when there is no such crate."""
+    from atrgen.formation import FormationConfig
+    from atrgen.render import read_manifest
 
-    ctx.invoke(
-        build_command,
-        problem=None,
-        config_path=config_path,
-        name=None,
-        out_dir=None,
-        debug=False,
-        no_build=False,
-        vendor=False,
-        target=None,
+    manifest = read_manifest(crate_dir)
+    problem = manifest.get("problem") if manifest else None
+    formation = problem.get("formation") if isinstance(problem, dict) else None
+    if manifest is None or not isinstance(formation, dict):
+        return None
+    try:
+        return FormationConfig.from_dict({**formation, "solver": manifest.get("solver_settings", {})})
+    except ConfigError:
+        return None  # written by another atrgen version: rebuilt from the defaults below
+
+
+def _formation_config(config_path: Path | None, uses_default_crate: bool, console: Console) -> FormationConfig:
+    """--config if given; else, when the default crate is used, the configuration it was built with."""
+    from atrgen.formation import FormationConfig
+
+    if config_path is not None:
+        return FormationConfig.from_dict(read_config(config_path))
+    if uses_default_crate:
+        built = _crate_config(DEFAULT_CRATE)
+        if built is not None:
+            if built != FormationConfig():
+                console.echo(
+                    f"using {DEFAULT_CRATE} as built (N = {built.N}, Ts = {built.Ts}, from its atrgen.json); "
+                    f"pass --config to simulate another configuration"
+                )
+            return built
+    return FormationConfig()
+
+
+def _check_server_dimensions(client: SolverClient, server: str, cfg: FormationConfig) -> None:
+    """A server solving another problem size than `cfg` fails on every step: say so before the first one."""
+    from atrgen.formation import NU, NX
+
+    expected = client.expected_parameter_length()
+    if expected is not None and expected != cfg.n_parameters:
+        horizon, rest = divmod(expected - 2 * NX, NX + NU)  # n_p = 6 + 6 (N + 1) + 4 N
+        hint = f" (a two-robot solver with N = {horizon})" if rest == 0 and horizon > 0 else ""
+        raise ConfigError(
+            f"--server: {server} expects {expected} parameters{hint}, but this simulation sends "
+            f"{cfg.n_parameters} (N = {cfg.N}); pass --config with the file the server was built from"
+        )
+
+
+def build_default_solver(
+    cfg: FormationConfig, console: Console, out_dir: Path = DEFAULT_CRATE, python: bool = False
+) -> Path:
+    """What `atrgen build [--config] [--python]` does for `cfg`: the crate in `out_dir`, rebuilt only when out
+    of date."""
+    from atrgen.build import build_crate
+    from atrgen.settings import BuildSettings
+
+    spec = formation_spec(cfg)
+    build_crate(
+        spec.problem,
+        BuildSettings(name=spec.default_name, out_dir=out_dir),
+        spec.solver,
+        description=spec.description,
+        extra_manifest=spec.extra_manifest,
+        notes=spec.notes,
+        echo=console.echo,
+        progress=console.progress,
         python=python,
     )
-    return DEFAULT_CRATE
+    return out_dir
 
 
 @contextlib.contextmanager
-def _tcp_controller(ctx: click.Context, server: str | None, config_path: Path | None, cfg: Any) -> Iterator[Any]:
-    """A TcpController on --server, or on the default solver built (if needed) and started here."""
+def _tcp_controller(
+    server: str | None, cfg: FormationConfig, console: Console, initial_penalty: float | None = None
+) -> Iterator[Controller]:
+    """A TcpController on --server, or on the default solver built (if needed) for `cfg` and started here."""
     from atrgen.client import SolverClient, SolverServer
     from atrgen.sim.controllers import TcpController
 
     if server is not None:
         host, port = parse_server(server)
         with SolverClient(host, port, timeout=10.0) as client:
-            yield TcpController(client, cfg)
+            _check_server_dimensions(client, server, cfg)
+            yield TcpController(client, cfg, initial_penalty)
         return
-    crate = _build_default_solver(ctx, config_path)
-    with SolverServer(crate) as srv, srv.client(timeout=10.0) as client:
-        yield TcpController(client, cfg)
+    with SolverServer(build_default_solver(cfg, console)) as srv, srv.client(timeout=10.0) as client:
+        yield TcpController(client, cfg, initial_penalty)
 
 
 @contextlib.contextmanager
-def _inprocess_controller(ctx: click.Context, config_path: Path | None, cfg: Any) -> Iterator[Any]:
+def _inprocess_controller(
+    cfg: FormationConfig, console: Console, initial_penalty: float | None
+) -> Iterator[Controller]:
     """An InProcessController on the default solver's Python extension, built (if needed) here."""
     from atrgen.inprocess import load_solver
     from atrgen.sim.controllers import InProcessController
 
-    crate = _build_default_solver(ctx, config_path, python=True)
-    yield InProcessController(load_solver(crate), cfg)
+    yield InProcessController(load_solver(build_default_solver(cfg, console, python=True)), cfg, initial_penalty)
 
 
-def _parallel_runs(name: str, specs: list[Any], jobs: int, quiet: bool, label: str) -> list[Any]:
+class _RunProgress:
+    """The step of the current run as a progress line, and one status line per finished run."""
+
+    def __init__(self, console: Console, label: str, runs: int, n_steps: int, seed: int) -> None:
+        self.console, self.label, self.runs, self.n_steps, self.seed = console, label, runs, n_steps, seed
+        self.run = 0
+        self.done = 0
+
+    def on_step(self, k: int) -> None:
+        """Called before each controller step `k` of the current run (serial runs)."""
+        if k % 20 == 0:
+            self.console.progress(f"{self.label}: run {self.run + 1}/{self.runs}, step {k}/{self.n_steps}")
+
+    def on_run(self, i: int, result: RunResult) -> None:
+        """Called when run `i` has ended (in any order when the runs are parallel)."""
+        self.run = i + 1
+        self.done += 1
+        metrics = result.metrics()
+        goal = "" if result.reached_goal else ", goal NOT reached"
+        self.console.echo(
+            f"{self.label}: run {i + 1}/{self.runs} (seed {self.seed + i}, {self.done} done): {result.steps} steps, "
+            f"max |d - l| {1e3 * metrics['max_distance_error_m']:.3f} mm, {result.total_time_s:.1f} s{goal}"
+        )
+
+
+def _parallel_runs(specs: list[Any], jobs: int, progress: _RunProgress) -> list[RunResult]:
     """The runs of `specs` in `jobs` worker processes (each with its own solver), in seed order."""
     from atrgen.sim.parallel import run_specs
 
+    progress.console.echo(f"{progress.label}: {len(specs)} runs on {jobs} workers")
     results: list[Any] = [None] * len(specs)
-    with click.progressbar(
-        length=len(specs), label=f"{label}, {name}, {len(specs)} runs on {jobs} workers", file=_bar_file(quiet)
-    ) as bar:
-        for i, result in run_specs(specs, jobs=jobs, full_results=True):
-            results[i] = result
-            bar.update(1)
+    for i, result in run_specs(specs, jobs=jobs, full_results=True):
+        results[i] = result
+        progress.on_run(i, result)
     return results
 
 
-def _bar_file(quiet: bool) -> Any:
-    """Where progress bars go: stderr, or nowhere under --quiet."""
-    import io
+def _serial_runs(
+    name: str,
+    server: str | None,
+    cfg: FormationConfig,
+    traj: Any,
+    seed: int,
+    runs: int,
+    noise: bool,
+    sim_options: dict[str, Any],
+    solve_penalty: float | None,
+    console: Console,
+    progress: _RunProgress,
+) -> list[RunResult]:
+    """The runs one after another in this process."""
+    from atrgen.sim.controllers import IpoptController
+    from atrgen.sim.runner import simulate_runs
 
-    return io.StringIO() if quiet else sys.stderr
+    with contextlib.ExitStack() as stack:
+        if name == "tcp":
+            controller = stack.enter_context(_tcp_controller(server, cfg, console, solve_penalty))
+        elif name == "inprocess":
+            controller = stack.enter_context(_inprocess_controller(cfg, console, solve_penalty))
+        else:
+            controller = IpoptController(cfg)
+        return simulate_runs(
+            traj,
+            controller,
+            cfg,
+            seed=seed,
+            runs=runs,
+            noise=noise,
+            on_step=progress.on_step,
+            on_run=progress.on_run,
+            **sim_options,
+        )
 
 
 def _check_out_dir(path: Path) -> None:
@@ -152,7 +267,6 @@ def _check_out_dir(path: Path) -> None:
     type=click.IntRange(min=1),
     help="Worker processes for the runs, each with its own solver server [default: the number of cores].",
 )
-@click.option("--quiet", is_flag=True, help="No progress bar.")
 @click.option(
     "--localise-steps",
     "localisation_steps",
@@ -201,9 +315,8 @@ def _check_out_dir(path: Path) -> None:
     type=click.Path(file_okay=False, path_type=Path),
     help="Directory for metrics.json and the PNGs.",
 )
-@click.pass_context
+@quiet_option
 def sim_command(
-    ctx: click.Context,
     case: str,
     controllers: tuple[str, ...],
     server: str | None,
@@ -213,19 +326,20 @@ def sim_command(
     no_noise: bool,
     noise_scale: float,
     jobs: int | None,
-    quiet: bool,
     localisation_steps: int,
     disturbance_specs: tuple[str, ...],
     estimator: str,
     truth_to_controller: bool,
     solve_penalty: float | None,
     out_dir: Path,
+    quiet: bool,
 ) -> None:
     """Simulate both robots in closed loop and compare with the thesis.
 
     Each step: Kalman estimate -> controller -> exact motion of the robots -> odometry and camera noise
     (thesis covariances) -> Kalman filter. A run ends when both robots are within 1 cm of the end of their
-    trajectories. Prints the thesis-style table, writes OUT/metrics.json and the plots.
+    trajectories. Prints the thesis-style table, writes OUT/metrics.json and the plots. Without --server the
+    solver in generated/atr_formation is used as built (built first if missing), or rebuilt for --config.
 
     \b
     Examples:
@@ -236,7 +350,6 @@ def sim_command(
       atrgen sim --case 2 --disturbance push:robot=2,size=0.01,dir=-90,step=400 --estimator robust
       atrgen sim --case 2 --runs 100 --jobs 2 --noise-scale 2   # also writes OUT/runs.csv
     """
-    from atrgen.formation import FormationConfig
     from atrgen.sim.disturbances import as_disturbances
     from atrgen.sim.parallel import RunSpec, SolverSource, default_jobs
     from atrgen.sim.plots import write_plots
@@ -245,12 +358,14 @@ def sim_command(
     from atrgen.sim.table import write_csv
     from atrgen.sim.trajectories import check_formation, load_trajectory, thesis_case
 
-    cfg = FormationConfig.from_toml(config_path) if config_path else FormationConfig()
+    console = Console(quiet)
     controllers = controllers or ("tcp",)
     if len(set(controllers)) != len(controllers):
         raise ConfigError(f"--controller: got {list(controllers)}, expected each controller at most once")
     if server is not None and "tcp" not in controllers:
         raise ConfigError("--server: given, but no --controller tcp would use it")
+    uses_default_crate = ("tcp" in controllers and server is None) or "inprocess" in controllers
+    cfg = _formation_config(config_path, uses_default_crate, console)
     case_number = int(case) if case.strip() in ("1", "2") else None
     if case_number is None and case.strip().isdigit() and not Path(case).exists():
         raise ConfigError(f"--case: got {case!r}, expected 1, 2 or a .csv/.json trajectory file")
@@ -261,7 +376,8 @@ def sim_command(
     for d in disturbances:
         if d.step >= traj.n_steps:
             raise ConfigError(
-                f"--disturbance {d.describe()!r}: step={d.step}, expected a step < {traj.n_steps} (the trajectory's length)"
+                f"--disturbance {d.describe()!r}: step={d.step}, "
+                f"expected a step < {traj.n_steps} (the trajectory's length)"
             )
     # The simulate() keywords of every run, serial or parallel (a new run option is added here once).
     sim_options = {
@@ -277,15 +393,18 @@ def sim_command(
         _check_out_dir(out_dir if len(controllers) == 1 else out_dir / name)
 
     columns = []
+    label = f"case {case_number}" if case_number else Path(case).name
     for name in controllers:
-        label = f"case {case_number} ({traj.name})" if case_number else traj.name
+        progress = _RunProgress(console, f"{label}, {name}", runs, traj.n_steps, seed)
         if jobs > 1:
             source = None
             if name == "tcp":
-                crate = None if server is not None else _build_default_solver(ctx, config_path)
-                source = SolverSource(server=parse_server(server)) if server else SolverSource.for_crate(crate)
+                if server is not None:
+                    source = SolverSource(server=parse_server(server))
+                else:
+                    source = SolverSource.for_crate(build_default_solver(cfg, console))
             elif name == "inprocess":  # each worker loads the extension itself
-                source = SolverSource.for_crate(_build_default_solver(ctx, config_path, python=True))
+                source = SolverSource.for_crate(build_default_solver(cfg, console, python=True))
             specs = [
                 RunSpec(
                     case=str(case_number) if case_number else str(Path(case).resolve()),
@@ -299,10 +418,10 @@ def sim_command(
                 )
                 for i in range(runs)
             ]
-            results = _parallel_runs(name, specs, jobs, quiet, label)
+            results = _parallel_runs(specs, jobs, progress)
         else:
             results = _serial_runs(
-                ctx, name, server, config_path, cfg, traj, label, seed, runs, noise, quiet, sim_options, solve_penalty
+                name, server, cfg, traj, seed, runs, noise, sim_options, solve_penalty, console, progress
             )
         target = out_dir if len(controllers) == 1 else out_dir / name
         meta = {
@@ -322,7 +441,7 @@ def sim_command(
         write_csv(target / "runs.csv", doc["per_run"], first=("seed",))
         pngs = write_plots(results, target)
         columns.append((f"atrgen {name}", aggregate(results)))
-        click.echo(f"{name}: wrote {target / 'metrics.json'}, runs.csv and {len(pngs)} plots in {target}", err=True)
+        console.echo(f"{name}: wrote {target / 'metrics.json'}, runs.csv and {len(pngs)} plots in {target}")
     start = f"{localisation_steps} localisation frames" if noise else "true state to the controller"
     if noise:
         start += ", true state to the controller" if truth_to_controller else f", {estimator} estimator"
@@ -334,51 +453,3 @@ def sim_command(
     failed = [label for label, agg in columns if not agg["reached_goal"]]
     if failed:
         raise click.ClickException(f"{', '.join(failed)}: did not reach the goal within the step cap")
-
-
-def _serial_runs(
-    ctx: click.Context,
-    name: str,
-    server: str | None,
-    config_path: Path | None,
-    cfg: Any,
-    traj: Any,
-    label: str,
-    seed: int,
-    runs: int,
-    noise: bool,
-    quiet: bool,
-    sim_options: dict[str, Any],
-    solve_penalty: float | None,
-) -> list[Any]:
-    """The runs one after another in this process, with a progress bar over their steps."""
-    from atrgen.sim.controllers import IpoptController
-    from atrgen.sim.runner import simulate_runs
-
-    with contextlib.ExitStack() as stack:
-        if name == "tcp":
-            controller = stack.enter_context(_tcp_controller(ctx, server, config_path, cfg))
-            controller.initial_penalty = solve_penalty
-        elif name == "inprocess":
-            controller = stack.enter_context(_inprocess_controller(ctx, config_path, cfg))
-            controller.initial_penalty = solve_penalty
-        else:
-            controller = IpoptController(cfg)
-        with click.progressbar(
-            length=runs * traj.n_steps, label=f"{label}, {name}, {runs} run(s)", file=_bar_file(quiet), show_eta=True
-        ) as bar:
-            seen = {"in_run": 0}  # steps of the current run already on the bar
-
-            def on_step(k: int) -> None:
-                if k == 0 and seen["in_run"]:  # a new run: the previous one's share is complete
-                    bar.update(traj.n_steps - seen["in_run"])
-                    seen["in_run"] = 0
-                if seen["in_run"] < traj.n_steps:
-                    bar.update(1)
-                    seen["in_run"] += 1
-
-            results = simulate_runs(
-                traj, controller, cfg, seed=seed, runs=runs, noise=noise, on_step=on_step, **sim_options
-            )
-            bar.update(traj.n_steps - seen["in_run"])
-    return results

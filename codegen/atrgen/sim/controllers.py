@@ -33,6 +33,7 @@ from atrgen.formation import (
     rk4_step,
     unicycle_rhs,
 )
+from atrgen.interrupt import sigint_after_call
 
 __all__ = ["Controller", "TcpController", "InProcessController", "IpoptController", "CONVERGED"]
 
@@ -63,7 +64,9 @@ class TcpController:
 
     name = "tcp"
 
-    def __init__(self, client: Any, config: FormationConfig | None = None, initial_penalty: float | None = None) -> None:
+    def __init__(
+        self, client: Any, config: FormationConfig | None = None, initial_penalty: float | None = None
+    ) -> None:
         """`initial_penalty`, when given, starts every solve's penalty there instead of at the previous
         solve's final penalty (the server's warm start), so a penalty raised by one infeasible step does not
         carry over to the next ones."""
@@ -171,7 +174,8 @@ class IpoptController:
             guess = np.concatenate([self._previous[NU:], self._previous[-NU:]])
         guess = np.clip(guess, self._lbx, self._ubx)
         t0 = time.perf_counter()
-        sol = self._solver(x0=guess, p=p, lbx=self._lbx, ubx=self._ubx, lbg=self._lbg, ubg=self._ubg)
+        with sigint_after_call():  # IPOPT would swallow Ctrl-C
+            sol = self._solver(x0=guess, p=p, lbx=self._lbx, ubx=self._ubx, lbg=self._lbg, ubg=self._ubg)
         elapsed_ms = 1e3 * (time.perf_counter() - t0)
         stats = self._solver.stats()
         u = np.asarray(sol["x"], dtype=float).reshape(-1)

@@ -27,8 +27,9 @@ the true state (to measure the controller's own recovery apart from the estimato
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -235,8 +236,8 @@ def _back_within(values: NDArray[np.float64], limit: float, ts: float) -> float 
     run = np.zeros(n + 1, dtype=np.int64)
     for k in range(n - 1, -1, -1):
         run[k] = run[k + 1] + 1 if ok[k] else 0
-    k = np.arange(n)
-    good = np.flatnonzero(((run[:n] >= hold) | ((run[:n] > 0) & (k + run[:n] == n))) & (k > first_above))
+    steps = np.arange(n)
+    good = np.flatnonzero(((run[:n] >= hold) | ((run[:n] > 0) & (steps + run[:n] == n))) & (steps > first_above))
     return float(good[0] * ts) if good.size else None
 
 
@@ -293,7 +294,7 @@ def simulate(
     for d in events:
         if d.step >= cap:
             raise ConfigError(f"--disturbance {d.describe()!r}: step={d.step}, expected a step < {cap} (the run's cap)")
-    pushes = {d.step: [] for d in events if isinstance(d, Push)}
+    pushes: dict[int, list[Push]] = {d.step: [] for d in events if isinstance(d, Push)}
     for d in events:
         if isinstance(d, Push):
             pushes[d.step].append(d)
@@ -405,15 +406,22 @@ def simulate_runs(
     runs: int = 1,
     noise: bool = True,
     on_step: Callable[[int], None] | None = None,
+    on_run: Callable[[int, RunResult], None] | None = None,
     **kwargs: Any,
 ) -> list[RunResult]:
-    """`runs` closed-loop runs; run i uses seed ``seed + i`` (so any one run can be repeated alone)."""
+    """`runs` closed-loop runs; run i uses seed ``seed + i`` (so any one run can be repeated alone).
+
+    `on_run(i, result)` is called as each run ends (the command line's per-run lines).
+    """
     if isinstance(runs, bool) or not isinstance(runs, int) or runs < 1:
         raise ConfigError(f"runs: got {runs!r}, expected an integer >= 1")
-    return [
-        simulate(trajectory, controller, config, seed=seed + i, noise=noise, on_step=on_step, **kwargs)
-        for i in range(runs)
-    ]
+    results = []
+    for i in range(runs):
+        result = simulate(trajectory, controller, config, seed=seed + i, noise=noise, on_step=on_step, **kwargs)
+        results.append(result)
+        if on_run is not None:
+            on_run(i, result)
+    return results
 
 
 def aggregate(results: list[RunResult]) -> dict[str, Any]:
@@ -446,7 +454,9 @@ def aggregate(results: list[RunResult]) -> dict[str, Any]:
         "max_input_change": [max(p["max_input_change"][j] for p in per) for j in range(4)],
         "detections": int(sum(len(p["detections"]) for p in per)),
         "false_detections": int(sum(p["false_detections"] for p in per)),
-        "disturbances": [_worst_disturbance([p["disturbances"][i] for p in per]) for i in range(len(per[0]["disturbances"]))],
+        "disturbances": [
+            _worst_disturbance([p["disturbances"][i] for p in per]) for i in range(len(per[0]["disturbances"]))
+        ],
     }
 
 
