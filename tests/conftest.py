@@ -57,7 +57,11 @@ def atr_formation_python(atr_formation_crate: Path) -> Path:
     from atrgen.settings import BuildSettings
 
     cfg = FormationConfig()
-    result = build_crate(formation_problem(cfg), BuildSettings(name="atr_formation", out_dir=atr_formation_crate),
-                         cfg.solver, python=True)
+    result = build_crate(
+        formation_problem(cfg),
+        BuildSettings(name="atr_formation", out_dir=atr_formation_crate),
+        cfg.solver,
+        python=True,
+    )
     assert result.extension is not None and result.extension.is_file()
     return atr_formation_crate

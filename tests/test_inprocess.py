@@ -16,7 +16,7 @@ import pytest
 
 import atrgen
 from atrgen import constraints as C
-from atrgen.client import SolveResult, SolverClient, SolverError, SolverServer
+from atrgen.client import SolverClient, SolverError, SolveResult, SolverServer
 from atrgen.errors import ConfigError
 from atrgen.formation import FormationConfig
 from atrgen.sim.controllers import InProcessController, TcpController
@@ -157,16 +157,23 @@ def test_arrays_lists_and_other_dtypes_give_the_same_answer(solver):
 @pytest.mark.parametrize(
     ("kwargs", "message"),
     [
-        ({"parameter": np.zeros(N_P, dtype=bool)}, r"(?s)^parameter = .*: expected a 1-D sequence of numbers, got booleans"),
+        (
+            {"parameter": np.zeros(N_P, dtype=bool)},
+            r"(?s)^parameter = .*: expected a 1-D sequence of numbers, got booleans",
+        ),
         ({"parameter": np.zeros(N_P, dtype=complex)}, r"(?s)^parameter = .*got complex numbers"),
         ({"parameter": ["a"] * N_P}, r"(?s)^parameter = .*got strings"),
         ({"parameter": np.zeros((2, 56))}, r"^parameter has shape \(2, 56\): expected a 1-D sequence"),
         ({"parameter": np.r_[np.zeros(3), np.nan, np.zeros(108)]}, r"^parameter\[3\] = nan: expected a finite number"),
         ({"parameter": [0.0] * 5 + [None] + [0.0] * 106}, r"^parameter\[5\] = None: expected a finite number"),
-        ({"parameter": np.zeros(N_P), "initial_guess": np.r_[np.inf, np.zeros(39)]},
-         r"^initial_guess\[0\] = inf: expected a finite number"),
-        ({"parameter": np.zeros(N_P), "initial_y": np.zeros(0, dtype=np.complex128)},
-         r"(?s)^initial_y = .*got complex numbers"),
+        (
+            {"parameter": np.zeros(N_P), "initial_guess": np.r_[np.inf, np.zeros(39)]},
+            r"^initial_guess\[0\] = inf: expected a finite number",
+        ),
+        (
+            {"parameter": np.zeros(N_P), "initial_y": np.zeros(0, dtype=np.complex128)},
+            r"(?s)^initial_y = .*got complex numbers",
+        ),
         ({"parameter": np.zeros(N_P), "initial_penalty": 0.0}, r"^initial_penalty = 0.0: expected a positive finite"),
         ({"parameter": np.zeros(N_P), "initial_penalty": "7"}, r"^initial_penalty = '7': expected a positive finite"),
         ({"parameter": object()}, r"^parameter = <object object at .*: expected a 1-D sequence of numbers"),
@@ -207,8 +214,9 @@ def test_the_closed_loop_in_process_is_bitwise_the_tcp_loop(atr_formation_python
     cfg = FormationConfig()
     with SolverClient(server.host, server.port, timeout=10.0) as client:
         tcp = simulate(thesis_case(case), TcpController(client, cfg), cfg, seed=3, noise=True)
-    ours = simulate(thesis_case(case), InProcessController(atrgen.load_solver(atr_formation_python), cfg), cfg,
-                    seed=3, noise=True)
+    ours = simulate(
+        thesis_case(case), InProcessController(atrgen.load_solver(atr_formation_python), cfg), cfg, seed=3, noise=True
+    )
     assert ours.controller == "inprocess" and ours.reached_goal
     assert ours.steps == tcp.steps
     assert ours.inputs.tobytes() == tcp.inputs.tobytes()
@@ -284,8 +292,22 @@ def test_cli_sim_in_process_next_to_tcp(atr_formation_python, server, tmp_path, 
     (tmp_path / "generated").mkdir()
     (tmp_path / "generated" / "atr_formation").symlink_to(atr_formation_python)
     monkeypatch.chdir(tmp_path)
-    res = CliRunner().invoke(cli, ["sim", "--case", "1", "--controller", "inprocess", "--controller", "tcp",
-                                   "--server", f"{server.host}:{server.port}", "--out", "out"])
+    res = CliRunner().invoke(
+        cli,
+        [
+            "sim",
+            "--case",
+            "1",
+            "--controller",
+            "inprocess",
+            "--controller",
+            "tcp",
+            "--server",
+            f"{server.host}:{server.port}",
+            "--out",
+            "out",
+        ],
+    )
     assert res.exit_code == 0, res.output
     assert "up to date" in res.output and "atrgen inprocess" in res.output
     ours, theirs = (json.loads((tmp_path / "out" / name / "metrics.json").read_text()) for name in ("inprocess", "tcp"))

@@ -38,8 +38,7 @@ def extension_path(crate_dir: Path, name: str, crate_version: str) -> Path:
     return Path(crate_dir) / LIB_DIR / crate_identity(crate_version) / f"{name}{ABI3_SUFFIX}"
 
 
-def build_extension(crate_dir: Path, name: str, crate_version: str, debug: bool = False,
-                    echo=None) -> Path:  # type: ignore[no-untyped-def]
+def build_extension(crate_dir: Path, name: str, crate_version: str, debug: bool = False, echo=None) -> Path:  # type: ignore[no-untyped-def]
     """Build the extension of the crate in `crate_dir` (skipped when the one for `crate_version` exists)."""
     from atrgen.build import _cargo, _error_report, _run_streaming
 
@@ -49,8 +48,18 @@ def build_extension(crate_dir: Path, name: str, crate_version: str, debug: bool 
     if target.is_file():
         say(f"python extension: {target} is up to date")
         return target
-    cmd = [_cargo(), "rustc", "--manifest-path", str(crate_dir / "Cargo.toml"), "--lib", "--features", "python",
-           "--crate-type", "cdylib", "--message-format=json-render-diagnostics"]
+    cmd = [
+        _cargo(),
+        "rustc",
+        "--manifest-path",
+        str(crate_dir / "Cargo.toml"),
+        "--lib",
+        "--features",
+        "python",
+        "--crate-type",
+        "cdylib",
+        "--message-format=json-render-diagnostics",
+    ]
     if not debug:
         cmd.append("--release")
     if (crate_dir / ".cargo" / "config.toml").is_file() and (crate_dir / "vendor").is_dir():
@@ -60,8 +69,9 @@ def build_extension(crate_dir: Path, name: str, crate_version: str, debug: bool 
     say(f"cargo rustc --features python ({'debug' if debug else 'release'}) of {name} ...")
     code, out_lines, err_lines = _run_streaming(cmd, crate_dir, say, extra_env=env)
     if code != 0:
-        raise BuildError(f"cargo build of the Python extension of {name!r} failed (exit code {code})", cmd,
-                         _error_report(err_lines))
+        raise BuildError(
+            f"cargo build of the Python extension of {name!r} failed (exit code {code})", cmd, _error_report(err_lines)
+        )
     built = None
     for line in out_lines:
         try:
@@ -71,8 +81,9 @@ def build_extension(crate_dir: Path, name: str, crate_version: str, debug: bool 
         if msg.get("reason") == "compiler-artifact" and msg.get("target", {}).get("name") == name:
             built = next((f for f in msg.get("filenames", []) if f.endswith((".so", ".dylib"))), built)
     if not built or not Path(built).is_file():
-        raise BuildError(f"cargo built no shared library for the Python extension of {name!r}", cmd,
-                         _error_report(err_lines))
+        raise BuildError(
+            f"cargo built no shared library for the Python extension of {name!r}", cmd, _error_report(err_lines)
+        )
     target.parent.mkdir(parents=True, exist_ok=True)
     tmp = target.with_name(target.name + ".tmp")
     shutil.copy2(built, tmp)  # a copy, never a link: the module must be a file of its own (new inode)

@@ -101,18 +101,22 @@ def _crate_extension(crate_dir: Path) -> tuple[ModuleType, str]:
     """The current extension of a crate directory and the crate version atrgen.json expects."""
     manifest = read_manifest(crate_dir)
     if manifest is None:
-        raise ConfigError(f"{crate_dir}: no readable atrgen.json; expected a crate made by `atrgen build` "
-                          f"(then {_REBUILD})")
+        raise ConfigError(
+            f"{crate_dir}: no readable atrgen.json; expected a crate made by `atrgen build` (then {_REBUILD})"
+        )
     name, version = manifest.get("name"), manifest.get("crate_version")
     if not isinstance(name, str) or not isinstance(version, str):
-        raise ConfigError(f"{crate_dir / 'atrgen.json'}: no name or crate_version (written by an older atrgen?); "
-                          f"{_REBUILD}")
+        raise ConfigError(
+            f"{crate_dir / 'atrgen.json'}: no name or crate_version (written by an older atrgen?); {_REBUILD}"
+        )
     path = extension_path(crate_dir, name, version)
     if not path.is_file():
         others = sorted((crate_dir / LIB_DIR).glob(f"*/{name}{ABI3_SUFFIX}"))
         if others:
-            raise ConfigError(f"the Python extension of {crate_dir} is stale: {others[0]} was built from other "
-                              f"sources than atrgen.json describes (crate version {version}); {_REBUILD}")
+            raise ConfigError(
+                f"the Python extension of {crate_dir} is stale: {others[0]} was built from other "
+                f"sources than atrgen.json describes (crate version {version}); {_REBUILD}"
+            )
         raise ConfigError(f"{crate_dir} has no Python extension (expected {path}); {_REBUILD}")
     return _load_file(name, path), version
 
@@ -137,16 +141,22 @@ def load_module(crate_dir_or_module: str | os.PathLike[str] | ModuleType) -> Mod
         try:
             module = importlib.import_module(target)
         except ImportError as exc:
-            raise ConfigError(f"crate_dir_or_module = {target!r}: not a crate directory, an extension file or an "
-                              f"importable module ({exc})") from None
+            raise ConfigError(
+                f"crate_dir_or_module = {target!r}: not a crate directory, an extension file or an "
+                f"importable module ({exc})"
+            ) from None
     else:
-        raise ConfigError(f"crate_dir_or_module = {target!r}: expected a crate directory, an extension file, a "
-                          "module name or a module")
+        raise ConfigError(
+            f"crate_dir_or_module = {target!r}: expected a crate directory, an extension file, a "
+            "module name or a module"
+        )
     if not hasattr(module, "Solver") or not isinstance(getattr(module, "CRATE_VERSION", None), str):
         raise ConfigError(f"{module.__name__}: not an atrgen solver extension (no Solver / CRATE_VERSION)")
     if version is not None and module.CRATE_VERSION != version:
-        raise ConfigError(f"the Python extension {getattr(module, '__file__', module.__name__)} is stale: built "
-                          f"from crate version {module.CRATE_VERSION}, atrgen.json says {version}; {_REBUILD}")
+        raise ConfigError(
+            f"the Python extension {getattr(module, '__file__', module.__name__)} is stale: built "
+            f"from crate version {module.CRATE_VERSION}, atrgen.json says {version}; {_REBUILD}"
+        )
     return module
 
 

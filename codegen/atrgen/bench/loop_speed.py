@@ -32,8 +32,12 @@ def _one(controller: Any, case: int, seed: int) -> dict[str, float]:
     errors = time.process_time()
     run.compute_errors()  # simulate computed them once after the loop: take that share off
     cpu -= time.process_time() - errors
-    return {"steps": run.steps, "wall_s": run.total_time_s, "cpu_s": cpu,
-            "solve_calls_wall_s": float(np.sum(run.step_time_ms) / 1e3)}
+    return {
+        "steps": run.steps,
+        "wall_s": run.total_time_s,
+        "cpu_s": cpu,
+        "solve_calls_wall_s": float(np.sum(run.step_time_ms) / 1e3),
+    }
 
 
 def measure(crate_dir: Path, case: int = 2, seed: int = 0, repeats: int = 3) -> dict[str, Any]:
@@ -65,8 +69,10 @@ def main(argv: list[str] | None = None) -> None:
     doc = measure(args.crate, args.case, args.seed, args.repeats)
     for name, runs in doc["runs"].items():
         for r in runs:
-            print(f"{name:9s} case {args.case}: {r['steps']} steps, loop {r['wall_s']:.3f} s wall, "
-                  f"{r['cpu_s']:.3f} s CPU, solver calls {r['solve_calls_wall_s']:.3f} s wall")
+            print(
+                f"{name:9s} case {args.case}: {r['steps']} steps, loop {r['wall_s']:.3f} s wall, "
+                f"{r['cpu_s']:.3f} s CPU, solver calls {r['solve_calls_wall_s']:.3f} s wall"
+            )
     for name, runs in doc["runs"].items():
         wall = np.median([r["wall_s"] for r in runs])
         cpu = np.median([r["cpu_s"] for r in runs])

@@ -15,6 +15,7 @@ from __future__ import annotations
 import contextlib
 import hashlib
 import json
+import os
 import socket
 import subprocess
 import sys
@@ -238,8 +239,13 @@ def build(
     return {"bench_binary": bench_bin, "tcp_binary": tcp_bin, "build_s": time.perf_counter() - t0, "cached": False}
 
 
-def build_python(problem: BenchProblem, settings: dict, build_dir: Path, name: str = OPEN_NAME + "_py",
-                 log=print) -> dict:
+def build_python(
+    problem: BenchProblem,
+    settings: dict[str, Any],
+    build_dir: Path,
+    name: str = OPEN_NAME + "_py",
+    log: Callable[[str], None] = print,
+) -> dict[str, Any]:
     """OpEn's own Python bindings of the same solver (`with_build_python_bindings()`, PyO3 0.12, no TCP).
 
     Returns the path of the module file `build_dir/name/name.so` and the build time; skipped when the
@@ -303,7 +309,7 @@ def load_python(module_path: Path):  # type: ignore[no-untyped-def]
     return module.solver()
 
 
-def _solver_config(og, settings: dict):  # type: ignore[no-untyped-def]
+def _solver_config(og, settings: dict[str, Any]):  # type: ignore[no-untyped-def]
     """OpEn's SolverConfiguration with atrgen's `SolverSettings` field names."""
     return (
         og.config.SolverConfiguration()

@@ -125,8 +125,10 @@ class RunSpec:
         if self.controller in ("tcp", "inprocess") and self.solver is None:
             raise ConfigError(f"RunSpec: a {self.controller} run needs a solver (SolverSource), got none")
         if self.controller == "inprocess" and (self.solver is None or self.solver.crate_dir is None):
-            raise ConfigError("RunSpec: an inprocess run loads the crate's Python extension: its SolverSource "
-                              "needs a crate_dir, not a server")
+            raise ConfigError(
+                "RunSpec: an inprocess run loads the crate's Python extension: its SolverSource "
+                "needs a crate_dir, not a server"
+            )
         if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
             raise ConfigError(f"seed: got {self.seed!r}, expected an integer >= 0")
         object.__setattr__(self, "sim_options", tuple(sorted(self.sim_options)))
