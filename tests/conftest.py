@@ -39,12 +39,21 @@ def require_cargo() -> str:
 def atr_formation_crate(tmp_path_factory: pytest.TempPathFactory, require_cargo: str) -> Path:
     """The two-ATR solver crate, built (release) once per session; its server is `bin/atr_formation-server`."""
     from atrgen.build import build_crate
-    from atrgen.formation import FormationConfig, formation_problem
+    from atrgen.formation import FormationConfig
+    from atrgen.problems import formation_spec
     from atrgen.settings import BuildSettings
 
-    cfg = FormationConfig()
+    # as `atrgen build` (and `atrgen sim`) make it: an `atrgen sim` on a link to it finds it up to date
+    spec = formation_spec(FormationConfig())
     out = tmp_path_factory.mktemp("crates") / "atr_formation"
-    result = build_crate(formation_problem(cfg), BuildSettings(name="atr_formation", out_dir=out), cfg.solver)
+    result = build_crate(
+        spec.problem,
+        BuildSettings(name="atr_formation", out_dir=out),
+        spec.solver,
+        description=spec.description,
+        extra_manifest=spec.extra_manifest,
+        notes=spec.notes,
+    )
     assert result.binary is not None and result.binary.is_file()
     return out
 
@@ -53,14 +62,18 @@ def atr_formation_crate(tmp_path_factory: pytest.TempPathFactory, require_cargo:
 def atr_formation_python(atr_formation_crate: Path) -> Path:
     """`atr_formation_crate` with its Python extension built too (`atrgen build --python`), once per session."""
     from atrgen.build import build_crate
-    from atrgen.formation import FormationConfig, formation_problem
+    from atrgen.formation import FormationConfig
+    from atrgen.problems import formation_spec
     from atrgen.settings import BuildSettings
 
-    cfg = FormationConfig()
+    spec = formation_spec(FormationConfig())
     result = build_crate(
-        formation_problem(cfg),
+        spec.problem,
         BuildSettings(name="atr_formation", out_dir=atr_formation_crate),
-        cfg.solver,
+        spec.solver,
+        description=spec.description,
+        extra_manifest=spec.extra_manifest,
+        notes=spec.notes,
         python=True,
     )
     assert result.extension is not None and result.extension.is_file()

@@ -16,8 +16,8 @@ import pytest
 
 import atrgen
 from atrgen import constraints as C
-from atrgen.client import SolverClient, SolverError, SolveResult, SolverServer
-from atrgen.errors import ConfigError
+from atrgen.client import SolverClient, SolveResult, SolverServer
+from atrgen.errors import ConfigError, SolverError
 from atrgen.formation import FormationConfig
 from atrgen.sim.controllers import InProcessController, TcpController
 from atrgen.sim.runner import simulate
@@ -101,7 +101,10 @@ def test_every_error_code_and_message_is_the_servers(solver, server, atr_formati
     with pytest.raises(SolverError, match=r"^\[3003\] wrong length of parameter: provided 111, expected 112$"):
         solver.solve(p[:-1])
     # The faults left the object usable, and the aliases of the multipliers argument agree.
-    assert solver.solve(p, initial_lagrange_multipliers=[]).exit_status == "Converged"
+    # (the default formation has one ALM multiplier per distance-band constraint, #14)
+    n_y = len(solver.solve(p).lagrange_multipliers)
+    assert n_y > 0
+    assert solver.solve(p, initial_lagrange_multipliers=np.zeros(n_y)).exit_status == "Converged"
     with pytest.raises(ConfigError, match="both given"):
         solver.solve(p, initial_y=[], initial_lagrange_multipliers=[])
 
@@ -189,14 +192,15 @@ def test_one_object_shared_by_threads_gives_each_its_own_answer(solver):
     sequential ones (the lock serialises the solves; the GIL is released while one runs)."""
     params = parameters(120, seed=7)
     guess = np.zeros(N_U)
-    expected = [solver.solve(p, initial_guess=guess, initial_penalty=10.0) for p in params]
+    y0 = np.zeros(len(solver.solve(params[0]).lagrange_multipliers))  # the ALM multipliers' start too (#14)
+    expected = [solver.solve(p, initial_guess=guess, initial_y=y0, initial_penalty=10.0) for p in params]
     got: dict[int, SolveResult] = {}
     errors: list[BaseException] = []
 
     def work(indices: range) -> None:
         try:
             for i in indices:
-                got[i] = solver.solve(params[i], initial_guess=guess, initial_penalty=10.0)
+                got[i] = solver.solve(params[i], initial_guess=guess, initial_y=y0, initial_penalty=10.0)
         except BaseException as exc:  # reported below
             errors.append(exc)
 
