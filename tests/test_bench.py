@@ -298,13 +298,14 @@ def test_cli_bench_help_lists_its_options() -> None:
 
 @pytest.mark.cargo
 def test_bench_json_has_every_solver(
-    tmp_path: Path, atr_formation_crate: Path, monkeypatch: pytest.MonkeyPatch
+    tmp_path: Path, atr_formation_python: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     # Optimization Engine's build is too slow for the test suite: the harness must skip it, saying why.
     monkeypatch.setattr(opengen_peer, "available", lambda: False)
+    # The crate with its Python extension already built (the harness's build then skips it).
     doc = harness.run_bench(
         tmp_path / "out",
-        crate_dir=atr_formation_crate,
+        crate_dir=atr_formation_python,
         params=tiny_workload(6),
         measure_builds=False,
         log=lambda line: None,
@@ -317,6 +318,7 @@ def test_bench_json_has_every_solver(
         f"atrgen in-process warm tol {harness.TIGHT_TOLERANCE:g}",
         "atrgen TCP persistent",
         "atrgen TCP one-shot",
+        "atrgen from Python, in-process",
         "casadi ipopt warm",
         "casadi ipopt cold",
         "casadi sqpmethod warm",

@@ -251,6 +251,8 @@ def test_declared_rust_version_covers_the_locked_dependencies(atr_formation_crat
     """The crate's rust-version is at least every locked dependency's; where rustup has a toolchain of
     exactly that version, the crate also builds with it (the code's own minimum)."""
     declared = toml.loads((atr_formation_crate / "Cargo.toml").read_text())["package"]["rust-version"]
+    # Not --offline: cargo metadata reads every locked package, also those of the optional `python` feature
+    # (PyO3, numpy), which a default build never downloads -- as the builds do, it asks crates.io.
     meta = json.loads(
         subprocess.run(
             [
@@ -258,7 +260,6 @@ def test_declared_rust_version_covers_the_locked_dependencies(atr_formation_crat
                 "metadata",
                 "--format-version",
                 "1",
-                "--offline",
                 "--manifest-path",
                 str(atr_formation_crate / "Cargo.toml"),
             ],
@@ -267,7 +268,17 @@ def test_declared_rust_version_covers_the_locked_dependencies(atr_formation_crat
             check=True,
         ).stdout
     )
-    needed = {p["name"]: p["rust_version"] for p in meta["packages"] if p.get("rust_version")}
+    # The default build's packages: those reachable from the crate in the resolve graph, whose edges are the
+    # enabled dependencies (the `python` feature's are not, and need Rust 1.85: `atrgen build --python`).
+    edges = {n["id"]: [d["pkg"] for d in n["deps"]] for n in meta["resolve"]["nodes"]}
+    reachable, todo = set(), [meta["resolve"]["root"]]
+    while todo:
+        node = todo.pop()
+        if node not in reachable:
+            reachable.add(node)
+            todo.extend(edges.get(node, []))
+    assert not any(p["name"] == "pyo3" for p in meta["packages"] if p["id"] in reachable)
+    needed = {p["name"]: p["rust_version"] for p in meta["packages"] if p.get("rust_version") and p["id"] in reachable}
     assert {"serde", "serde_json", "cc"} <= set(needed)
     newest = max(needed.items(), key=lambda kv: _version(kv[1]))
     assert _version(declared) >= _version(newest[1]), f"rust-version {declared} < {newest[0]}'s {newest[1]}"

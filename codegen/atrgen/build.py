@@ -63,6 +63,7 @@ class BuildResult:
     skipped: bool  # True when nothing changed and the binary was already there
     changed_files: list[str] = field(default_factory=list)
     input_hash: str = ""
+    extension: Path | None = None  # DIR/lib/<identity>/NAME.abi3.so with python=True
     bundle: Path | None = None  # the deployment archive, with --bundle
 
 
@@ -140,14 +141,20 @@ def build_crate(
     echo: Echo | None = None,
     progress: Echo | None = None,
     bundle: BundleSettings | None = None,
+    python: bool = False,
 ) -> BuildResult:
     """Render the crate for `problem` into `build.out_dir` and (unless `no_build`) build its server.
 
     `echo` gets the status lines (what was generated, cargo's Compiling/Finished lines), `progress`
     cargo's progress bar as it redraws (for a terminal; dropped when None). With `bundle`, also write the
-    deployment archive (binary, systemd unit, manifest, README).
+    deployment archive (binary, systemd unit, manifest, README); with
+    `python`, also build the crate's CPython extension module (see `atrgen.extension`).
     """
     say = echo or (lambda _line: None)
+    if python and no_build:
+        raise ConfigError("--python: builds the extension module, so it cannot go with --no-build")
+    if python and build.target:
+        raise ConfigError(f"--python: builds for this machine's Python, so it cannot go with --target {build.target}")
     prob = as_problem(problem)
     if bundle and no_build:
         raise ConfigError("--bundle: needs the built server; drop --no-build")
@@ -164,8 +171,11 @@ def build_crate(
     binary_current = binary.is_file() and stamp.is_file() and stamp.read_text().strip() == rendered.input_hash
     if unchanged and (no_build or binary_current) and (not build.vendor or (crate_dir / "vendor").is_dir()):
         say(f"{crate_dir}: up to date (input hash {rendered.input_hash[:12]})")
+        extension = _extension(rendered, crate_dir, build, say) if python else None
         archive = _bundle(crate_dir, binary, build, bundle, say)
-        return BuildResult(crate_dir, None if no_build else binary, True, [], rendered.input_hash, archive)
+        return BuildResult(
+            crate_dir, None if no_build else binary, True, [], rendered.input_hash, extension=extension, bundle=archive
+        )
 
     changed = _write(rendered, crate_dir)
     say(f"generated {crate_dir} ({len(changed)} file(s) written)")
@@ -180,8 +190,15 @@ def build_crate(
     # rename over the old file: a server still running from it keeps its inode ("text file busy" otherwise)
     os.replace(tmp, binary)
     stamp.write_text(rendered.input_hash + "\n")
+    extension = _extension(rendered, crate_dir, build, say) if python else None
     archive = _bundle(crate_dir, binary, build, bundle, say)
-    return BuildResult(crate_dir, binary, False, changed, rendered.input_hash, archive)
+    return BuildResult(crate_dir, binary, False, changed, rendered.input_hash, extension=extension, bundle=archive)
+
+
+def _extension(rendered: RenderedCrate, crate_dir: Path, build: BuildSettings, say: Echo) -> Path:
+    from atrgen.extension import build_extension
+
+    return build_extension(crate_dir, build.name, rendered.manifest["crate_version"], debug=build.debug, echo=say)
 
 
 def _bundle(

@@ -98,6 +98,13 @@ def atrgen() -> None:
 @click.option(
     "--port", type=click.IntRange(1, 65535), default=None, help="Port of the bundled service [default: 8333]."
 )
+@click.option(
+    "--python",
+    "python",
+    is_flag=True,
+    help="Also build the crate as a Python extension module (OUT/lib/HASH/NAME.abi3.so) for "
+    "atrgen.load_solver(OUT): the solver in this Python process, no TCP.",
+)
 @quiet_option
 def build_command(
     problem: str | None,
@@ -113,6 +120,7 @@ def build_command(
     host: str | None,
     port: int | None,
     quiet: bool,
+    python: bool = False,
 ) -> None:
     """Generate a solver crate and build its server binary.
 
@@ -128,6 +136,7 @@ def build_command(
       atrgen build --config atr.toml --out /tmp/atr
       atrgen build rosenbrock.py --name rosenbrock --debug
       atrgen build --no-build --vendor --out robot/atr_formation   # copy to the robot, build offline
+      atrgen build --python        # then atrgen.load_solver("generated/atr_formation") in Python
       atrgen build --target aarch64-unknown-linux-gnu --bundle      # -> generated/atr_formation/dist/
     """
     from atrgen.build import build_crate
@@ -159,11 +168,14 @@ def build_command(
         echo=console.echo,
         progress=console.progress,
         bundle=bundle_settings,
+        python=python,
     )
     if result.binary is not None:
         click.echo(f"server: {result.binary}")
     else:
         click.echo(f"crate: {result.crate_dir} (not built; run `cargo build --release` there)")
+    if result.extension is not None:
+        click.echo(f"python: atrgen.load_solver({str(result.crate_dir)!r}) loads {result.extension}")
 
 
 from atrgen.bench.command import bench_group  # noqa: E402 - registered after the group exists

@@ -38,6 +38,7 @@ __all__ = [
     "template_files",
     "runtime_files",
     "server_files",
+    "python_files",
     "runtime_copy",
     "server_copy",
 ]
@@ -107,6 +108,11 @@ def server_files() -> list[tuple[str, bytes]]:
     return _crate_sources(_package_root("atrgen.runtime", "solver_runtime") / "server", "atrgen.runtime/server")
 
 
+def python_files() -> list[tuple[str, bytes]]:
+    """(relative path, bytes) of the Python bindings crate (`atrgen_python`), shipped as `atrgen.runtime`'s python/."""
+    return _crate_sources(_package_root("atrgen.runtime", "solver_runtime") / "python", "atrgen.runtime/python")
+
+
 def runtime_manifest(text: str, name: str, build_metadata: str = "") -> str:
     """The runtime's Cargo.toml with the package renamed to `NAME_runtime` (library still `atrgen_runtime`)
     and, given `build_metadata`, its version tagged `X.Y.Z+build_metadata`.
@@ -138,6 +144,12 @@ def _renamed_manifest(text: str, lib: str, name: str, build_metadata: str) -> st
     renamed = re.sub(
         r'^atrgen_runtime = \{ path = "\.\." \}$',
         f'atrgen_runtime = {{ path = "../runtime", package = "{name}_runtime" }}',
+        renamed,
+        flags=re.MULTILINE,
+    )
+    renamed = re.sub(
+        r'^atrgen_server = \{ path = "\.\./server" \}$',
+        f'atrgen_server = {{ path = "../server", package = "{name}_server" }}',
         renamed,
         flags=re.MULTILINE,
     )
@@ -277,6 +289,7 @@ def render_crate(
     runtime_tagged = {
         **_tagged_copies("runtime", runtime, build.name, "atrgen_runtime"),
         **_tagged_copies("server", server_files(), build.name, "atrgen_server"),
+        **_tagged_copies("python", python_files(), build.name, "atrgen_python"),
     }
 
     settings_json = json.dumps(
@@ -310,6 +323,9 @@ def render_crate(
         "atrgen_version": __version__,
         "name": build.name,
         "input_hash": input_hash,
+        # The package version, whose build metadata hashes the crate's sources; a Python extension built
+        # by `atrgen build --python` reports it, so `atrgen.load_solver` can tell a stale one.
+        "crate_version": crate_version,
         "dimensions": {"n_u": problem.n_u, "n_p": problem.n_p, "n_f1": problem.n_f1, "n_f2": problem.n_f2},
         "solver_settings": solver.to_dict(),
         "build": {"debug": build.debug, "target": build.target, "vendor": build.vendor, "static": build.static},

@@ -3,6 +3,8 @@
 Runs (each a sequence of solves of the same problems, in the closed loop's order):
 
 * atrgen in-process, warm and cold: the generated crate's `NAME-bench` binary;
+* atrgen from Python, in-process: the crate's Python extension (`atrgen build --python`,
+  `atrgen.load_solver`), one `Solver` object (warm-started per object as the server per connection);
 * atrgen over TCP from Python: a persistent line-mode connection (`atrgen.client.SolverClient`, the server
   warm-starts within the connection) and the one-shot form (`solve_one_shot`, a new connection per solve,
   the previous solution sent as `initial_guess`);
@@ -87,8 +89,9 @@ def bench_target_dir() -> Path:
     return _target_dir() / "atrgen-bench"
 
 
-def build_atrgen(crate_dir: Path, log: Log, target_dir: Path | None = None) -> dict[str, Any]:
-    """`atrgen build` of the two-ATR crate into `crate_dir` (hash-skipped when unchanged) + its bench binary.
+def build_atrgen(crate_dir: Path, log: Log, target_dir: Path | None = None, python: bool = True) -> dict[str, Any]:
+    """`atrgen build` of the two-ATR crate into `crate_dir` (hash-skipped when unchanged) + its bench binary,
+    with `python` also its Python extension (`atrgen build --python`).
 
     Built in `target_dir` (default `bench_target_dir()`).
     """
@@ -106,10 +109,17 @@ def build_atrgen(crate_dir: Path, log: Log, target_dir: Path | None = None) -> d
             description="Two-ATR constant-distance NMPC (thesis approach C)",
             extra_manifest={"formation": {k: v for k, v in cfg.to_dict().items() if k != "solver"}},
             echo=lambda line: None,
+            python=python,
         )
         build_s = time.perf_counter() - t0
         bench_bin = _bench_binary(crate_dir)
-    return {"server_binary": result.binary, "bench_binary": bench_bin, "build_s": build_s, "skipped": result.skipped}
+    return {
+        "server_binary": result.binary,
+        "bench_binary": bench_bin,
+        "build_s": build_s,
+        "skipped": result.skipped,
+        "crate_dir": Path(crate_dir),
+    }
 
 
 def _bench_binary(crate_dir: Path) -> Path:
@@ -230,6 +240,36 @@ def replay_tcp_persistent(server_binary: Path, params: np.ndarray, n_u: int) -> 
     return _results_from_replies(replies, wall, n_u), memory
 
 
+def replay_python_in_process(crate_dir: Path, params: np.ndarray, n_u: int) -> Results:
+    """One `Solver` of the crate's Python extension, called as the closed loop calls the TCP client."""
+    from atrgen.inprocess import load_solver
+
+    solver = load_solver(crate_dir)
+    replies, wall = [], []
+    for p in params:
+        t0 = time.perf_counter()
+        replies.append(solver.solve(p))
+        wall.append(time.perf_counter() - t0)
+    return _results_from_replies(replies, wall, n_u)
+
+
+def replay_open_python(module: Path, params: np.ndarray, n_u: int) -> Results:
+    """OpEn's own Python bindings: stateless, so the previous solution goes in as `initial_guess`."""
+    solver = opengen_peer.load_python(module)
+    replies, wall = [], []
+    guess = None
+    for p in params:
+        t0 = time.perf_counter()
+        response = solver.run(p, guess, None, None)
+        status = response.get()
+        wall.append(time.perf_counter() - t0)
+        if not response.is_ok():
+            raise BuildError(f"OpEn's Python bindings failed: [{status.code}] {status.message}")
+        replies.append(status)
+        guess = status.solution
+    return _results_from_replies(replies, wall, n_u)
+
+
 def replay_tcp_one_shot(port: int, params: np.ndarray, n_u: int) -> Results:
     """A new connection per solve (OpEn's form), the previous solution sent as `initial_guess`."""
     return replay_tcp_one_shot_interleaved([port], params, n_u)[0]
@@ -259,11 +299,11 @@ def measure_build_times(work: Path, cold: bool, log: Log) -> dict[str, Any]:
     with tempfile.TemporaryDirectory(prefix="atrgen-bench-build-", dir=work) as tmp:
         tmp_path = Path(tmp)
         log("timing `atrgen build` with a warm cargo cache ...")
-        warm = build_atrgen(tmp_path / "warm" / CRATE_NAME, log)
+        warm = build_atrgen(tmp_path / "warm" / CRATE_NAME, log, python=False)
         out["warm_s"] = warm["build_s"]
         if cold:
             log("timing `atrgen build` with an empty CARGO_TARGET_DIR (cold; compiles every dependency) ...")
-            res = build_atrgen(tmp_path / "cold" / CRATE_NAME, log, target_dir=tmp_path / "cold-target")
+            res = build_atrgen(tmp_path / "cold" / CRATE_NAME, log, target_dir=tmp_path / "cold-target", python=False)
             out["cold_s"] = res["build_s"]
     return out
 
@@ -551,6 +591,20 @@ def run_bench(
     extra["cache_size_bytes"] = first.get("cache_size_bytes")
     extra["cache_size_floats"] = first.get("cache_size_floats")
 
+    log("atrgen from Python, in-process ...")
+    res = replay_python_in_process(built["crate_dir"], params, problem.n_u)
+    runs.append(
+        Run(
+            "atrgen from Python, in-process",
+            "atrgen",
+            "python-in-process",
+            "warm",
+            res,
+            "atrgen in-process warm",
+            "the Python extension (atrgen build --python), one Solver object",
+        )
+    )
+
     log("atrgen over TCP ...")
     res, memory = replay_tcp_persistent(built["server_binary"], params, problem.n_u)
     runs.append(
@@ -598,6 +652,26 @@ def run_bench(
                 "its only form; previous solution as initial_guess; interleaved with atrgen's",
             )
         )
+    if ob is not None:
+        log("OpEn from Python, in-process (its own Python bindings) ...")
+        try:
+            obp = opengen_peer.build_python(problem, settings, Path(open_dir), log=log)
+        except BuildError as exc:
+            skipped["OpEn from Python, in-process"] = f"its Python bindings did not build: {str(exc)[:160]}"
+        else:
+            extra["open_python_build"] = {"build_s": obp["build_s"], "cached": obp["cached"]}
+            res = replay_open_python(obp["module"], params, problem.n_u)
+            runs.append(
+                Run(
+                    "OpEn from Python, in-process",
+                    "OpEn",
+                    "python-in-process",
+                    "warm",
+                    res,
+                    "atrgen from Python, in-process",
+                    "opengen's with_build_python_bindings() (PyO3 0.12); previous solution as initial_guess",
+                )
+            )
 
     for peer in casadi_peers.PEERS:
         for mode in ("warm", "cold"):

@@ -83,8 +83,11 @@ def _check_server_dimensions(client: SolverClient, server: str, cfg: FormationCo
         )
 
 
-def build_default_solver(cfg: FormationConfig, console: Console, out_dir: Path = DEFAULT_CRATE) -> Path:
-    """What `atrgen build [--config]` does for `cfg`: the crate in `out_dir`, rebuilt only when out of date."""
+def build_default_solver(
+    cfg: FormationConfig, console: Console, out_dir: Path = DEFAULT_CRATE, python: bool = False
+) -> Path:
+    """What `atrgen build [--config] [--python]` does for `cfg`: the crate in `out_dir`, rebuilt only when out
+    of date."""
     from atrgen.build import build_crate
     from atrgen.settings import BuildSettings
 
@@ -98,6 +101,7 @@ def build_default_solver(cfg: FormationConfig, console: Console, out_dir: Path =
         notes=spec.notes,
         echo=console.echo,
         progress=console.progress,
+        python=python,
     )
     return out_dir
 
@@ -118,6 +122,17 @@ def _tcp_controller(
         return
     with SolverServer(build_default_solver(cfg, console)) as srv, srv.client(timeout=10.0) as client:
         yield TcpController(client, cfg, initial_penalty)
+
+
+@contextlib.contextmanager
+def _inprocess_controller(
+    cfg: FormationConfig, console: Console, initial_penalty: float | None
+) -> Iterator[Controller]:
+    """An InProcessController on the default solver's Python extension, built (if needed) here."""
+    from atrgen.inprocess import load_solver
+    from atrgen.sim.controllers import InProcessController
+
+    yield InProcessController(load_solver(build_default_solver(cfg, console, python=True)), cfg, initial_penalty)
 
 
 class _RunProgress:
@@ -177,6 +192,8 @@ def _serial_runs(
     with contextlib.ExitStack() as stack:
         if name == "tcp":
             controller = stack.enter_context(_tcp_controller(server, cfg, console, solve_penalty))
+        elif name == "inprocess":
+            controller = stack.enter_context(_inprocess_controller(cfg, console, solve_penalty))
         else:
             controller = IpoptController(cfg)
         return simulate_runs(
@@ -216,10 +233,11 @@ def _check_out_dir(path: Path) -> None:
 @click.option(
     "--controller",
     "controllers",
-    type=click.Choice(["tcp", "ipopt"]),
+    type=click.Choice(["tcp", "inprocess", "ipopt"]),
     multiple=True,
-    help="tcp: the generated PANOC solver over TCP [default]; ipopt: CasADi/IPOPT with hard distance "
-    "constraints. Repeat to compare both in one table (each then writes OUT/NAME/).",
+    help="tcp: the generated PANOC solver over TCP [default]; inprocess: the same solver as a Python "
+    "extension in this process (built with `atrgen build --python` if needed); ipopt: CasADi/IPOPT with hard "
+    "distance constraints. Repeat to compare them in one table (each then writes OUT/NAME/).",
 )
 @click.option(
     "--server",
@@ -286,7 +304,7 @@ def _check_out_dir(path: Path) -> None:
     type=click.FloatRange(min=0.0, min_open=True),
     default=None,
     metavar="C",
-    help="tcp: start every solve's penalty at C (a `initial_penalty` request field) instead of the previous "
+    help="tcp, inprocess: start every solve's penalty at C (a `initial_penalty` request field) instead of the previous "
     "solve's final penalty, which the server carries over and which ratchets up while the band cannot be met.",
 )
 @click.option(
@@ -327,6 +345,7 @@ def sim_command(
     Examples:
       atrgen sim --case 2 --out out/demo            # builds and starts the default solver
       atrgen sim --case 1 --controller tcp --controller ipopt
+      atrgen sim --case 2 --controller inprocess   # no TCP: the solver runs in this process
       atrgen sim --case my_path.csv --server 127.0.0.1:8333 --runs 20 --seed 1
       atrgen sim --case 2 --disturbance push:robot=2,size=0.01,dir=-90,step=400 --estimator robust
       atrgen sim --case 2 --runs 100 --jobs 2 --noise-scale 2   # also writes OUT/runs.csv
@@ -345,7 +364,8 @@ def sim_command(
         raise ConfigError(f"--controller: got {list(controllers)}, expected each controller at most once")
     if server is not None and "tcp" not in controllers:
         raise ConfigError("--server: given, but no --controller tcp would use it")
-    cfg = _formation_config(config_path, "tcp" in controllers and server is None, console)
+    uses_default_crate = ("tcp" in controllers and server is None) or "inprocess" in controllers
+    cfg = _formation_config(config_path, uses_default_crate, console)
     case_number = int(case) if case.strip() in ("1", "2") else None
     if case_number is None and case.strip().isdigit() and not Path(case).exists():
         raise ConfigError(f"--case: got {case!r}, expected 1, 2 or a .csv/.json trajectory file")
@@ -383,6 +403,8 @@ def sim_command(
                     source = SolverSource(server=parse_server(server))
                 else:
                     source = SolverSource.for_crate(build_default_solver(cfg, console))
+            elif name == "inprocess":  # each worker loads the extension itself
+                source = SolverSource.for_crate(build_default_solver(cfg, console, python=True))
             specs = [
                 RunSpec(
                     case=str(case_number) if case_number else str(Path(case).resolve()),
@@ -392,7 +414,7 @@ def sim_command(
                     noise=noise,
                     sim_options=tuple(sim_options.items()),
                     solver=source,
-                    initial_penalty=solve_penalty if name == "tcp" else None,
+                    initial_penalty=solve_penalty if name in ("tcp", "inprocess") else None,
                 )
                 for i in range(runs)
             ]

@@ -117,13 +117,18 @@ class RunSpec:
     sim_options: tuple[tuple[str, Any], ...] = ()
     solver: SolverSource | None = None
     labels: tuple[tuple[str, Any], ...] = ()
-    initial_penalty: float | None = None  # tcp: every solve's starting penalty (None: the previous solve's)
+    initial_penalty: float | None = None  # tcp, inprocess: every solve's starting penalty (None: the previous one's)
 
     def __post_init__(self) -> None:
-        if self.controller not in ("tcp", "ipopt"):
-            raise ConfigError(f"controller: got {self.controller!r}, expected tcp or ipopt")
-        if self.controller == "tcp" and self.solver is None:
-            raise ConfigError("RunSpec: a tcp run needs a solver (SolverSource), got none")
+        if self.controller not in ("tcp", "inprocess", "ipopt"):
+            raise ConfigError(f"controller: got {self.controller!r}, expected tcp, inprocess or ipopt")
+        if self.controller in ("tcp", "inprocess") and self.solver is None:
+            raise ConfigError(f"RunSpec: a {self.controller} run needs a solver (SolverSource), got none")
+        if self.controller == "inprocess" and (self.solver is None or self.solver.crate_dir is None):
+            raise ConfigError(
+                "RunSpec: an inprocess run loads the crate's Python extension: its SolverSource "
+                "needs a crate_dir, not a server"
+            )
         if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
             raise ConfigError(f"seed: got {self.seed!r}, expected an integer >= 0")
         object.__setattr__(self, "sim_options", tuple(sorted(self.sim_options)))
@@ -207,6 +212,13 @@ def _controller(spec: RunSpec, poll_s: float | None) -> Any:
     if key not in cache:
         if spec.controller == "ipopt":
             cache[key] = IpoptController(spec.config)
+        elif spec.controller == "inprocess":
+            from atrgen.inprocess import load_solver
+            from atrgen.sim.controllers import InProcessController
+
+            assert spec.solver is not None and spec.solver.crate_dir is not None
+            # One Solver per thread and spec, like one connection: warm starts never cross threads.
+            cache[key] = InProcessController(load_solver(spec.solver.crate_dir), spec.config, spec.initial_penalty)
         else:
             assert spec.solver is not None
             clients: dict[Any, Any] = _local.__dict__.setdefault("clients", {})

@@ -10,8 +10,8 @@
 //! connection the previous solution, multipliers and penalty warm-start the next `Run` unless the
 //! request gives `initial_*` fields.
 //!
-//! Modules: [`protocol`] (parsing and encoding, error codes), `session` (a connection's solver and warm
-//! start), `connection` (framing, timeouts, closing), `server` (accept loop, connection limits, stop),
+//! Modules: [`protocol`] (parsing and encoding, error codes), [`session`] (a connection's solver and warm
+//! start, also the in-process Python bindings'), `connection` (framing, timeouts, closing), `server` (accept loop, connection limits, stop),
 //! [`cli`] (the command line), [`config`] (settings and defaults), [`bench`] (workload replay).
 #![deny(missing_docs)]
 
@@ -25,7 +25,7 @@ mod framing;
 mod limits;
 pub mod protocol;
 mod server;
-mod session;
+pub mod session;
 mod signals;
 mod validate;
 
@@ -34,4 +34,4 @@ pub use config::{ServerConfig, DEFAULT_MAX_CONNECTIONS_PER_PEER, DEFAULT_POLL_US
 pub use log::LogLevel;
 pub use protocol::{parse_request, Request, RequestError, RunRequest};
 pub use server::{run_main, serve, serve_fallible, Server};
-pub use session::MakeSolver;
+pub use session::{MakeSolver, Session, SolveInputs, Solved, Solvers};
