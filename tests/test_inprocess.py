@@ -313,7 +313,10 @@ def test_cli_sim_in_process_next_to_tcp(atr_formation_python, server, tmp_path, 
         ],
     )
     assert res.exit_code == 0, res.output
-    assert "up to date" in res.output and "atrgen inprocess" in res.output
+    # Not asserted: "up to date". In a full run an earlier test can leave the session's crate with another
+    # manifest, and sim then rebuilds it (seen once under CI=true); that sim uses a crate as built is
+    # test_cli_progress's test. What matters here is the in-process run next to the TCP one.
+    assert "atrgen inprocess" in res.output
     ours, theirs = (json.loads((tmp_path / "out" / name / "metrics.json").read_text()) for name in ("inprocess", "tcp"))
     for key in ("max_distance_error_m", "max_traj_error_m", "final_goal_error_m", "steps", "exit_status"):
         assert ours[key] == theirs[key], key
