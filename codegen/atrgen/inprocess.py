@@ -26,6 +26,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from atrgen.client.protocol import _vector_array
 from atrgen.errors import ConfigError
 from atrgen.extension import ABI3_SUFFIX, LIB_DIR, extension_path
 
@@ -44,25 +45,8 @@ def as_vector(name: str, value: Any) -> NDArray[np.float64]:
     are the TCP client's (numbers and lists of numbers convert; booleans, strings, bytes and complex
     numbers do not, as the server would not take them either).
     """
-    try:
-        raw = np.asarray(value)
-    except (TypeError, ValueError) as exc:
-        raise ConfigError(f"{name} = {value!r:.200}: expected a 1-D sequence of numbers ({exc})") from exc
-    if raw.dtype.kind not in "iufO":
-        kind = {"b": "booleans", "U": "strings", "S": "bytes", "c": "complex numbers"}.get(raw.dtype.kind, raw.dtype)
-        raise ConfigError(f"{name} = {value!r:.200}: expected a 1-D sequence of numbers, got {kind}")
-    try:
-        array = np.ascontiguousarray(raw, dtype=np.float64)
-    except (TypeError, ValueError) as exc:
-        raise ConfigError(f"{name} = {value!r:.200}: expected a 1-D sequence of numbers ({exc})") from exc
-    if array.ndim != 1:
-        raise ConfigError(f"{name} has shape {array.shape}: expected a 1-D sequence of numbers")
-    bad = np.flatnonzero(~np.isfinite(array))
-    if bad.size:
-        i = int(bad[0])
-        shown = raw[i] if raw.dtype.kind == "O" else array[i]  # None, not the nan it became
-        raise ConfigError(f"{name}[{i}] = {shown}: expected a finite number")
-    return array
+    # The TCP client's own check (one set of rules and messages), made contiguous for the extension.
+    return np.ascontiguousarray(_vector_array(name, value))
 
 
 def read_manifest(crate_dir: Path) -> dict[str, Any] | None:
