@@ -9,12 +9,17 @@ helpers are prefixed `NAME__` and the generated code keeps no mutable state):
 - only for a penalty-only problem (no F1, some F2): `NAME_psi_grad(u, p, c) -> (f, F2, grad)` with
   grad = ∇f + c J_F2ᵀ F2, the gradient of ψ = f + (c/2)‖F2‖²: f, F2 and ∇ψ share one rollout, so the
   runtime evaluates ψ with one call instead of `constraints` + `cost_grad`.
+- only for a problem with F1 in a box C and multipliers in a box Y (the built-in ALM band):
+  `NAME_alm_psi_grad(u, p, y, c1, c2, soft) -> (f, F1, F2, grad)` with grad = ∇f + J_F1ᵀ w1 + c2 J_F2ᵀ F2,
+  w1 = c1 ∘ (t − Π_C t), t = F1 + y / c1, projected onto Y when soft = 1 (the exact penalty): the weights
+  the runtime computes from F1, so F1, F2 and ∇ψ again share one rollout.
 
 Common subexpressions are eliminated (`cse`), and the output is byte-for-byte deterministic.
 """
 
 from __future__ import annotations
 
+import math
 import re
 import tempfile
 from dataclasses import dataclass
@@ -23,10 +28,19 @@ from pathlib import Path
 import casadi as ca
 
 from atrgen import __version__
+from atrgen.constraints import BallInf, Constraint, Rectangle
 from atrgen.errors import CodegenError
 from atrgen.problem import Problem
 
-__all__ = ["WorkSizes", "GeneratedC", "build_functions", "build_psi_grad", "generate_c", "generated_banner"]
+__all__ = [
+    "WorkSizes",
+    "GeneratedC",
+    "build_functions",
+    "build_psi_grad",
+    "build_alm_psi_grad",
+    "generate_c",
+    "generated_banner",
+]
 
 
 def generated_banner(comment: str = "//") -> str:
@@ -60,6 +74,8 @@ class GeneratedC:
     constraints_work: WorkSizes
     #: Buffer sizes of `NAME_psi_grad`, None when it is not generated (the problem has F1 or no F2).
     psi_grad_work: WorkSizes | None = None
+    #: Buffer sizes of `NAME_alm_psi_grad`, None when it is not generated (no F1, or C or Y not a box).
+    alm_psi_grad_work: WorkSizes | None = None
 
 
 def build_functions(problem: Problem, name: str) -> tuple[ca.Function, ca.Function]:
@@ -108,6 +124,64 @@ def build_psi_grad(problem: Problem, name: str) -> ca.Function | None:
         raise CodegenError(f"CasADi could not build the fused function of {name!r}: {err}") from None
 
 
+def _box_bounds(set_: Constraint | None, n: int) -> tuple[ca.DM, ca.DM] | None:
+    """(lower, upper) of a box set of dimension n (absent bounds as -inf/+inf), None for any other set."""
+    if isinstance(set_, Rectangle):
+        lo = [-math.inf] * n if set_.xmin is None else list(set_.xmin)
+        hi = [math.inf] * n if set_.xmax is None else list(set_.xmax)
+        return ca.DM(lo), ca.DM(hi)
+    if isinstance(set_, BallInf):
+        centre = [0.0] * n if set_.center is None else list(set_.center)
+        return ca.DM([v - set_.radius for v in centre]), ca.DM([v + set_.radius for v in centre])
+    return None
+
+
+def build_alm_psi_grad(problem: Problem, name: str) -> ca.Function | None:
+    """`NAME_alm_psi_grad(u, p, y, c1, c2, soft) -> (f, F1, F2, grad)` when C and Y are boxes, else None.
+
+    The weights are written as the runtime computes them (`AugmentedCost::penalty_terms`: t = F1 + y/c1,
+    s = t − min(max(t, lo), hi), w1 = c1 s, then clipped to Y when soft) and substituted into the gradient
+    of f + w1ᵀF1 + w2ᵀF2, so the kernel's ∇ψ is the one the two-call path would give.
+    """
+    n1 = problem.n_f1
+    if not n1:
+        return None
+    c_box = _box_bounds(problem.c_set, n1)
+    y_box = _box_bounds(problem.y_set, n1)
+    if c_box is None or y_box is None:
+        return None
+    u, p = problem.u, problem.p
+    kind = type(u)
+    f1 = problem.f1_expr()
+    f2 = problem.f2_expr()
+    y = kind.sym("y", n1)
+    c1 = kind.sym("c1", n1)
+    c2 = kind.sym("c2")
+    soft = kind.sym("soft")
+    w1 = kind.sym("w1", n1)
+    w2 = kind.sym("w2", f2.numel())
+    lagrangian = problem.cost + ca.dot(w1, f1)
+    if f2.numel():
+        lagrangian = lagrangian + ca.dot(w2, f2)
+    grad = ca.gradient(lagrangian, u)
+    t = f1 + y / c1
+    s = t - ca.fmin(ca.fmax(t, c_box[0]), c_box[1])
+    w = c1 * s
+    w = ca.if_else(soft, ca.fmin(ca.fmax(w, y_box[0]), y_box[1]), w)
+    grad = ca.substitute(grad, ca.vertcat(w1, w2), ca.vertcat(w, c2 * f2))
+    try:
+        return ca.Function(
+            f"{name}_alm_psi_grad",
+            [u, p, y, c1, c2, soft],
+            [problem.cost, f1, f2, grad],
+            ["u", "p", "y", "c1", "c2", "soft"],
+            ["f", "f1", "f2", "grad"],
+            {"cse": True},
+        )
+    except RuntimeError as err:
+        raise CodegenError(f"CasADi could not build the fused ALM function of {name!r}: {err}") from None
+
+
 def _work(header: str, fn_name: str) -> WorkSizes:
     """The buffer sizes the generated C code itself declares (`#define NAME_SZ_ARG 4` ...).
 
@@ -127,6 +201,7 @@ def generate_c(problem: Problem, name: str) -> GeneratedC:
     """Generate `NAME_functions.c` / `.h` for `problem` (in memory; `render` writes them)."""
     cost_grad, constraints = build_functions(problem, name)
     psi_grad = build_psi_grad(problem, name)
+    alm_psi_grad = build_alm_psi_grad(problem, name)
     c_name = f"{name}_functions.c"
     h_name = f"{name}_functions.h"
     opts = {
@@ -147,6 +222,8 @@ def generate_c(problem: Problem, name: str) -> GeneratedC:
         gen.add(constraints)
         if psi_grad is not None:
             gen.add(psi_grad)
+        if alm_psi_grad is not None:
+            gen.add(alm_psi_grad)
         with tempfile.TemporaryDirectory(prefix="atrgen-cg-") as tmp:
             gen.generate(tmp + "/")
             c_src = (Path(tmp) / c_name).read_text(encoding="utf-8")
@@ -163,6 +240,7 @@ def generate_c(problem: Problem, name: str) -> GeneratedC:
         cost_grad_work=_work(h_src, cost_grad.name()),
         constraints_work=_work(h_src, constraints.name()),
         psi_grad_work=None if psi_grad is None else _work(h_src, psi_grad.name()),
+        alm_psi_grad_work=None if alm_psi_grad is None else _work(h_src, alm_psi_grad.name()),
     )
 
 

@@ -238,6 +238,7 @@ def _context(
         "cost_grad_work": gen.cost_grad_work,
         "constraints_work": gen.constraints_work,
         "psi_grad_work": gen.psi_grad_work,
+        "alm_psi_grad_work": gen.alm_psi_grad_work,
         "bins": bins,
     }
 

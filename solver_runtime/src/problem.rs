@@ -15,10 +15,26 @@ pub struct Dimensions {
     pub n_f2: usize,
 }
 
+/// The outer loop's state that fixes ψ's F1 weights, for [`ProblemFunctions::augmented_cost_gradient`].
+#[derive(Clone, Copy, Debug)]
+pub struct AugmentedWeights<'a> {
+    /// The multipliers y (len n_f1).
+    pub y: &'a [f64],
+    /// Each F1 constraint's penalty c1_k (len n_f1; all equal to the penalty c unless the
+    /// optimizer keeps one per constraint).
+    pub c1: &'a [f64],
+    /// The penalty of F2.
+    pub c2: f64,
+    /// Whether the weights are projected onto Y (`Settings::exact_penalty`).
+    pub soft: bool,
+}
+
 /// `min f(u,p)  s.t.  u ∈ U,  F1(u,p) ∈ C,  F2(u,p) = 0`.
 ///
-/// For a problem with F1 (n_f1 > 0) the optimizer calls [`constraints`](Self::constraints) and
-/// then [`cost_gradient`](Self::cost_gradient) once per point it evaluates; for a penalty-only
+/// For a problem with F1 (n_f1 > 0) the optimizer calls
+/// [`augmented_cost_gradient`](Self::augmented_cost_gradient) once per point it evaluates, and
+/// when that is not provided [`constraints`](Self::constraints) and then
+/// [`cost_gradient`](Self::cost_gradient); for a penalty-only
 /// problem (n_f1 = 0) it calls [`penalty_cost_gradient`](Self::penalty_cost_gradient) instead,
 /// whose default does the same two calls. All slices have the lengths given by
 /// [`dimensions`](Self::dimensions).
@@ -61,6 +77,27 @@ pub trait ProblemFunctions {
         let f2_sq = scale_penalty_weights(c, w2);
         let f = self.cost_gradient(u, p, &[], w2, grad)?;
         Ok((f, f2_sq))
+    }
+    /// For n_f1 > 0, a fused evaluation of ψ when C and Y are boxes: returns `Some(f(u,p))`,
+    /// writes F1(u,p) into `f1`, F2(u,p) into `f2` (unscaled) and grad = ∇f + J_F1ᵀ w1 +
+    /// c2·J_F2ᵀ F2, with w1 = c1 ∘ (t − Π_C t), t = F1 + y/c1 (element-wise), then projected
+    /// onto Y when `soft`: the weights the optimizer itself derives from `f1` afterwards, so the
+    /// implementation must use the C and Y the optimizer was given.
+    ///
+    /// The default returns `None` (not provided): the optimizer then calls
+    /// [`constraints`](Self::constraints) and [`cost_gradient`](Self::cost_gradient). A generated
+    /// solver provides it, computing the rollout once for F1, f and ∇ψ.
+    fn augmented_cost_gradient(
+        &mut self,
+        u: &[f64],
+        p: &[f64],
+        weights: AugmentedWeights<'_>,
+        f1: &mut [f64],
+        f2: &mut [f64],
+        grad: &mut [f64],
+    ) -> Result<Option<f64>, SolverError> {
+        let _ = (u, p, weights, f1, f2, grad);
+        Ok(None)
     }
 }
 

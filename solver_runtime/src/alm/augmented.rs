@@ -1,9 +1,10 @@
 //! The augmented cost ψ and its gradient: one `penalty_cost_gradient` call for a penalty-only
-//! problem (n_f1 = 0), one `constraints` and one `cost_gradient` call otherwise.
+//! problem (n_f1 = 0); otherwise one `augmented_cost_gradient` call where the problem provides
+//! it, else one `constraints` and one `cost_gradient` call.
 
 use crate::constraints::Constraint;
 use crate::panoc::engine::Oracle;
-use crate::problem::scale_penalty_weights;
+use crate::problem::{scale_penalty_weights, AugmentedWeights};
 use crate::{ProblemFunctions, SolverError};
 
 /// Buffers of the outer loop: F1 values, the F1 weights w1, the multipliers y, and F2.
@@ -47,6 +48,9 @@ pub(crate) struct AugmentedCost<'a, P> {
     pub(crate) c: f64,
     /// Each F1 constraint's own penalty instead of `c` (separable C and Y only).
     pub(crate) c1: Option<&'a [f64]>,
+    /// Each F1 constraint's penalty as used: `c1` when given, else n_f1 copies of `c` (for
+    /// the fused evaluation, which takes one penalty per constraint).
+    pub(crate) c1_all: &'a [f64],
     pub(crate) f1: &'a mut [f64],
     pub(crate) w1: &'a mut [f64],
     pub(crate) y: &'a [f64],
@@ -67,6 +71,11 @@ impl<P: ProblemFunctions> AugmentedCost<'_, P> {
             return Ok((0.0, 0.0));
         }
         self.problem.constraints(u, self.p, self.f1, self.f2)?;
+        self.terms_from_values()
+    }
+
+    /// `penalty_terms` once F1 and F2 at u are in `f1` and `f2`.
+    fn terms_from_values(&mut self) -> Result<(f64, f64), SolverError> {
         let c = self.c;
         let mut dist_sq = 0.0;
         if let Some(set_c) = self.set_c {
@@ -131,6 +140,23 @@ impl<P: ProblemFunctions> Oracle for AugmentedCost<'_, P> {
             check_terms(0.0, f2_sq)?;
             self.last_terms = (0.0, f2_sq);
             return Ok((f + 0.5 * self.c * f2_sq, f));
+        }
+        if !self.f1.is_empty() {
+            // One call for F1, F2, f and ∇ψ where the problem has it (box C and Y); the weights
+            // it used are derived here again from F1, as the two-call path derives them.
+            let weights = AugmentedWeights {
+                y: self.y,
+                c1: self.c1_all,
+                c2: self.c,
+                soft: self.soft_y.is_some(),
+            };
+            let fused = self
+                .problem
+                .augmented_cost_gradient(u, self.p, weights, self.f1, self.f2, grad)?;
+            if let Some(f) = fused {
+                let (dist_sq, f2_sq) = self.terms_from_values()?;
+                return Ok((f + 0.5 * self.c * (dist_sq + f2_sq), f));
+            }
         }
         let (dist_sq, f2_sq) = self.penalty_terms(u)?;
         let f = self

@@ -223,6 +223,9 @@ impl<P: ProblemFunctions> Optimizer<P> {
         let mut converged_at: Option<f64> = None;
         for outer in 0..s.max_outer_iterations {
             let resume = dims.n_f1 == 0 && converged_at == Some(c);
+            if !per_constraint {
+                alm.c1.fill(c);
+            }
             let mut cost = AugmentedCost {
                 problem: &mut *problem,
                 p,
@@ -230,6 +233,7 @@ impl<P: ProblemFunctions> Optimizer<P> {
                 soft_y,
                 c,
                 c1: per_constraint.then_some(&alm.c1[..]),
+                c1_all: &alm.c1,
                 f1: &mut alm.f1,
                 w1: &mut alm.w1,
                 y: &alm.y,
