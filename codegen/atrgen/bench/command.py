@@ -36,7 +36,8 @@ __all__ = ["bench_group"]
     default="case2",
     show_default=True,
     help="case2: the recorded case-2 closed loop; binding: starts a few mm off the formation and the "
-    "thesis-start closed loop, where the distance band is active.",
+    "thesis-start closed loop, where the distance band is active (atrgen ALM and penalty against OpEn, "
+    "in-process, judged against IPOPT with the issue-14 targets; --quick: every 5th instance, 100 steps).",
 )
 @click.pass_context
 def bench_group(ctx: click.Context, out_dir: Path, crates_dir: Path, quick: bool, no_open: bool, workload: str) -> None:
@@ -57,17 +58,22 @@ def bench_group(ctx: click.Context, out_dir: Path, crates_dir: Path, quick: bool
         return
     from atrgen.bench.harness import CRATE_NAME, run_bench
 
-    params = meta = None
     if workload == "binding":
-        from atrgen.bench.binding import binding_workload
+        from atrgen.bench.binding_run import run_binding_bench
 
-        params, meta = binding_workload()
+        run_binding_bench(
+            out_dir,
+            crates_dir=crates_dir,
+            include_open=not no_open,
+            quick=quick,
+            log=lambda line: click.echo(line, err=True),
+            table_out=click.echo,
+        )
+        return
     run_bench(
         out_dir,
         quick=quick,
         include_open=not no_open,
-        params=params,
-        workload_meta=meta,
         log=lambda line: click.echo(line, err=True),
         crate_dir=crates_dir / "bench" / CRATE_NAME,
         open_dir=crates_dir / "bench_open",

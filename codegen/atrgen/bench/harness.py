@@ -89,22 +89,30 @@ def bench_target_dir() -> Path:
     return _target_dir() / "atrgen-bench"
 
 
-def build_atrgen(crate_dir: Path, log: Log, target_dir: Path | None = None, python: bool = True) -> dict[str, Any]:
+def build_atrgen(
+    crate_dir: Path,
+    log: Log,
+    target_dir: Path | None = None,
+    python: bool = True,
+    config: Any = None,
+    name: str = CRATE_NAME,
+) -> dict[str, Any]:
     """`atrgen build` of the two-ATR crate into `crate_dir` (hash-skipped when unchanged) + its bench binary,
     with `python` also its Python extension (`atrgen build --python`).
 
-    Built in `target_dir` (default `bench_target_dir()`).
+    Built in `target_dir` (default `bench_target_dir()`) from `config` (a `FormationConfig`, default the
+    built-in one); `name` is the crate's (another name for another config keeps their artifacts apart).
     """
     from atrgen.build import build_crate
     from atrgen.formation import FormationConfig, formation_problem
     from atrgen.settings import BuildSettings
 
-    cfg = FormationConfig()
+    cfg = config or FormationConfig()
     with cargo_target_dir(target_dir or bench_target_dir()):
         t0 = time.perf_counter()
         result = build_crate(
             formation_problem(cfg),
-            BuildSettings(name=CRATE_NAME, out_dir=crate_dir),
+            BuildSettings(name=name, out_dir=crate_dir),
             cfg.solver,
             description="Two-ATR constant-distance NMPC (thesis approach C)",
             extra_manifest={"formation": {k: v for k, v in cfg.to_dict().items() if k != "solver"}},
@@ -112,7 +120,7 @@ def build_atrgen(crate_dir: Path, log: Log, target_dir: Path | None = None, pyth
             python=python,
         )
         build_s = time.perf_counter() - t0
-        bench_bin = _bench_binary(crate_dir)
+        bench_bin = _bench_binary(crate_dir, name)
     return {
         "server_binary": result.binary,
         "bench_binary": bench_bin,
@@ -122,7 +130,7 @@ def build_atrgen(crate_dir: Path, log: Log, target_dir: Path | None = None, pyth
     }
 
 
-def _bench_binary(crate_dir: Path) -> Path:
+def _bench_binary(crate_dir: Path, name: str = CRATE_NAME) -> Path:
     """Path of `NAME-bench` (cargo already built it with `--bins`; this call is a no-op build)."""
     cmd = [
         "cargo",
@@ -132,12 +140,12 @@ def _bench_binary(crate_dir: Path) -> Path:
         "--manifest-path",
         str(Path(crate_dir).resolve() / "Cargo.toml"),
         "--bin",
-        f"{CRATE_NAME}-bench",
+        f"{name}-bench",
         "--message-format=json",
     ]
     proc = subprocess.run(cmd, capture_output=True, text=True)
     if proc.returncode != 0:
-        raise BuildError(f"cargo could not build {CRATE_NAME}-bench", cmd, proc.stderr[-3000:])
+        raise BuildError(f"cargo could not build {name}-bench", cmd, proc.stderr[-3000:])
     for line in proc.stdout.splitlines():
         try:
             msg = json.loads(line)
@@ -145,7 +153,7 @@ def _bench_binary(crate_dir: Path) -> Path:
             continue
         if msg.get("reason") == "compiler-artifact" and msg.get("executable"):
             return Path(msg["executable"])
-    raise BuildError(f"cargo built no {CRATE_NAME}-bench executable", cmd, proc.stderr[-3000:])
+    raise BuildError(f"cargo built no {name}-bench executable", cmd, proc.stderr[-3000:])
 
 
 def replay_binary(
