@@ -56,7 +56,10 @@ def formation_solver_settings(**overrides: Any) -> SolverSettings:
     """The built-in problem's solver settings: Optimization Engine's defaults, changed where the distance band
     binds (docs/BENCHMARKS.md, "Binding band"): the band is soft with an exact penalty (`exact_penalty`), the
     inner and constraint tolerances are tight enough for a band violation <= 1e-5 m and a cost within 1e-3 of
-    IPOPT's, and the per-constraint penalties start at 1000 and grow tenfold, for at most 30 outer iterations."""
+    IPOPT's, and the per-constraint penalties start at 1000 and grow tenfold, for at most 30 outer iterations.
+    The L-BFGS memory is 30 pairs instead of 10: where the band binds, the inner problems at large penalties
+    are ill-conditioned and take 38 % fewer iterations and 21 % fewer instructions (callgrind, 300 binding
+    instances; the case-2 replay is unchanged, its solves never fill 10 pairs)."""
     base: dict[str, Any] = dict(
         tolerance=1e-5,
         initial_tolerance=1e-5,
@@ -65,6 +68,7 @@ def formation_solver_settings(**overrides: Any) -> SolverSettings:
         penalty_update_factor=10.0,
         max_outer_iterations=30,
         exact_penalty=True,
+        lbfgs_memory=30,
     )
     base.update(overrides)
     return SolverSettings(**base)

@@ -50,7 +50,7 @@ PENALTY_CRATE = CRATE_NAME + "_penalty"
 CASE2 = "case-2 replay"
 #: Optimization Engine's candidate settings (atrgen's SolverSettings names, over OpEn's defaults).
 OPEN_CANDIDATES: dict[str, dict[str, Any]] = {
-    # the ALM default's tolerances and penalty schedule, on the penalty form
+    # the ALM default's tolerances, penalty schedule and L-BFGS memory, on the penalty form
     "ALM default's schedule": {
         "tolerance": 1e-5,
         "initial_tolerance": 1e-5,
@@ -58,6 +58,7 @@ OPEN_CANDIDATES: dict[str, dict[str, Any]] = {
         "initial_penalty": 1000.0,
         "penalty_update_factor": 10.0,
         "max_outer_iterations": 30,
+        "lbfgs_memory": 30,
     },
     # OpEn's defaults at tolerance 1e-5, as `atrgen bench` times it on case 2
     "defaults, tolerance 1e-5": {"tolerance": 1e-5},
