@@ -413,7 +413,10 @@ def test_two_solvers_link_into_one_binary(rosen_crate: Path, alm_crate: Path, tm
         got = [float(v) for v in line.split()[1:]]
         np.testing.assert_allclose(got, [reply["cost"], *reply["solution"]], rtol=1e-12, atol=1e-15)
     syms = subprocess.run(["nm", exe], check=True, capture_output=True, text=True).stdout
-    for name in ("itest_rosen_cost_grad", "itest_alm_cost_grad", "itest_rosen_constraints", "itest_alm_constraints"):
+    # Each solver's evaluation kernel is linked, under its own prefix: rosen is penalty-only (the fused
+    # NAME_psi_grad), itest_alm has F1 in a box C (the fused NAME_alm_psi_grad); both call NAME_constraints
+    # after an inner solve that did not end on its last point. An unused NAME_cost_grad may be dropped by the linker.
+    for name in ("itest_rosen_psi_grad", "itest_alm_alm_psi_grad", "itest_rosen_constraints", "itest_alm_constraints"):
         assert f" T {name}\n" in syms, name
 
 
