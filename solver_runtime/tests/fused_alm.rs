@@ -112,6 +112,8 @@ impl ProblemFunctions for Fused {
     ) -> Result<f64, SolverError> {
         self.inner.cost_gradient(u, p, w1, w2, g)
     }
+    // max/min as the runtime's Rectangle and BallInf projections write them (clamp differs on NaN).
+    #[allow(clippy::manual_clamp)]
     fn augmented_cost_gradient(
         &mut self,
         u: &[f64],
@@ -181,7 +183,7 @@ fn check_same_solves(settings: Settings) {
         rollout(&u_two, &p, &mut x);
         for xk in &x[1..] {
             let sq = xk * xk;
-            assert!(sq >= LO - 1e-5 && sq <= HI + 1e-5, "x² = {sq}");
+            assert!((LO - 1e-5..=HI + 1e-5).contains(&sq), "x² = {sq}");
         }
         warm = Some((two.multipliers().to_vec(), a.penalty));
     }
