@@ -8,9 +8,10 @@
 //!   order, and the connection stays open.
 
 use std::io::{self, Read, Write};
-use std::net::{IpAddr, Ipv4Addr, Shutdown, SocketAddr, TcpStream};
+use std::net::{IpAddr, Shutdown, SocketAddr, TcpStream};
 use std::panic::{catch_unwind, AssertUnwindSafe};
 use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
+use std::thread::Thread;
 use std::time::{Duration, Instant};
 
 use atrgen_runtime::ProblemFunctions;
@@ -24,6 +25,7 @@ use crate::protocol::{
     ERROR_INVALID_REQUEST,
 };
 use crate::session::{Session, Solvers};
+use crate::sockopt::{self, ConnectionOptions};
 
 /// At most this many "server busy" replies are drained at once.
 pub(crate) const MAX_REJECTING: usize = 16;
@@ -42,13 +44,71 @@ pub(crate) struct Shared<P: ProblemFunctions> {
     pub(crate) bound_ip: IpAddr,
     /// Connection threads waiting in `accept`.
     pub(crate) accepting: AtomicUsize,
+    /// Accepted connections already have the [`Shared::options`] (set on the listener, inherited).
+    pub(crate) options_inherited: bool,
+    /// The thread that waits for the stop (parked, not polling).
+    pub(crate) main_thread: Thread,
 }
 
 impl<P: ProblemFunctions> Shared<P> {
     pub(crate) fn request_stop(&self) {
         if !self.stop.swap(true, Ordering::SeqCst) {
+            self.main_thread.unpark();
             // Wake the blocking accept() so the loop sees the flag at once.
             let _ = TcpStream::connect_timeout(&self.wake_addr, Duration::from_millis(500));
+        }
+    }
+
+    /// The options every connection starts with: the write timeout, and the idle timeout to read.
+    pub(crate) fn options(&self) -> ConnectionOptions {
+        connection_options(&self.config)
+    }
+}
+
+/// The socket options of a new connection under `config`.
+pub(crate) fn connection_options(config: &ServerConfig) -> ConnectionOptions {
+    ConnectionOptions {
+        write_timeout: config.request_timeout,
+        read_timeout: whole_millis(config.idle_timeout),
+    }
+}
+
+/// `d` rounded up to whole milliseconds (at least 1): a socket timeout never fires before its deadline,
+/// and the same deadline gives the same value, so the socket's timeout is not reset on every read.
+fn whole_millis(d: Duration) -> Duration {
+    let millis = d.as_nanos().div_ceil(1_000_000).clamp(1, u64::MAX as u128) as u64;
+    Duration::from_millis(millis)
+}
+
+/// A connection thread's buffers, kept from one connection to the next: a one-shot connection
+/// allocates (and zeroes) nothing. Each is emptied before a connection starts and given back to its
+/// initial size when a connection made it large, so an idle thread holds only these few KiB.
+pub(crate) struct Buffers {
+    chunk: Vec<u8>,
+    doc: Vec<u8>,
+    reply: Vec<u8>,
+}
+
+const CHUNK_BYTES: usize = 16 * 1024;
+const DOC_BYTES: usize = 4 * 1024;
+const REPLY_BYTES: usize = 16 * 1024;
+
+impl Buffers {
+    pub(crate) fn new() -> Self {
+        Buffers {
+            chunk: vec![0u8; CHUNK_BYTES],
+            doc: Vec::with_capacity(DOC_BYTES),
+            reply: Vec::with_capacity(REPLY_BYTES),
+        }
+    }
+
+    /// Empty buffers of at most their initial size, for the next connection.
+    fn tidy(&mut self) {
+        reset_document(&mut self.doc);
+        if self.reply.capacity() > 4 * REPLY_BYTES {
+            self.reply = Vec::with_capacity(REPLY_BYTES);
+        } else {
+            self.reply.clear();
         }
     }
 }
@@ -67,8 +127,7 @@ fn answer<P: ProblemFunctions>(
     bytes: &[u8],
     session: &mut Session<P>,
     shared: &Shared<P>,
-    peer: &str,
-    peer_ip: IpAddr,
+    peer: SocketAddr,
     out: &mut Vec<u8>,
 ) -> After {
     let started = Instant::now();
@@ -90,7 +149,7 @@ fn answer<P: ProblemFunctions>(
             out.extend_from_slice(b"{\"Pong\":1}");
             After::Continue
         }
-        Request::Kill => match shared.config.kill_allowed(shared.bound_ip, peer_ip) {
+        Request::Kill => match shared.config.kill_allowed(shared.bound_ip, peer.ip()) {
             Ok(()) => {
                 log!(LogLevel::Info, "{peer}: Kill received, stopping");
                 After::Stop
@@ -195,16 +254,21 @@ fn poll_read(
     result
 }
 
-/// Serves one connection until EOF, an error, a timeout, or a stop.
+/// Serves one connection from `peer` until EOF, an error, a timeout, or a stop, with the
+/// connection thread's `buffers` (emptied first: nothing of an earlier connection is read).
 pub(crate) fn serve_connection<P: ProblemFunctions>(
     mut stream: TcpStream,
+    peer: SocketAddr,
     shared: &Shared<P>,
     slot: &mut Slot<'_>,
+    buffers: &mut Buffers,
 ) {
+    buffers.tidy();
     let mut session: Session<P> = Session::new();
-    serve_requests(&mut stream, shared, slot, &mut session);
+    serve_requests(&mut stream, peer, shared, slot, &mut session, buffers);
     session.close(&shared.solvers);
     slot.release();
+    buffers.tidy();
     drop(stream);
 }
 
@@ -224,8 +288,7 @@ impl Clock {
                 .idle_timeout
                 .saturating_sub(self.idle_since.elapsed()),
         };
-        // Whole milliseconds, so the socket's timeout is not reset on every read.
-        Duration::from_millis(left.as_millis().clamp(1, u64::MAX as u128) as u64)
+        whole_millis(left)
     }
 }
 
@@ -247,23 +310,23 @@ const EARLY_CHECK_BYTES: usize = 64 * 1024;
 /// closed: a client that has seen the close may connect again at once and must find the slot free.
 fn serve_requests<P: ProblemFunctions>(
     stream: &mut TcpStream,
+    peer: SocketAddr,
     shared: &Shared<P>,
     slot: &mut Slot<'_>,
     session: &mut Session<P>,
+    buffers: &mut Buffers,
 ) {
-    let peer_addr = stream.peer_addr().ok();
-    let peer = peer_addr.map_or_else(|| "unknown peer".to_string(), |a| a.to_string());
-    // An unknown peer counts as remote for Kill.
-    let peer_ip = peer_addr.map_or(IpAddr::V4(Ipv4Addr::UNSPECIFIED), |a| a.ip());
     log!(LogLevel::Info, "{peer}: connected");
     let config = &shared.config;
-    let _ = stream.set_nodelay(true);
-    // A client that stops reading must not hold its thread forever.
-    let _ = stream.set_write_timeout(Some(config.request_timeout));
+    // TCP_NODELAY, the write timeout (a client that stops reading must not hold its thread forever)
+    // and the idle timeout: inherited from the listener where the platform does that.
+    let options = shared.options();
+    if !shared.options_inherited {
+        sockopt::set_on_connection(stream, options);
+    }
+    let mut current_timeout: Option<Duration> = Some(options.read_timeout);
     let mut framer = Framer::default();
-    let mut doc: Vec<u8> = Vec::with_capacity(4 * 1024);
-    let mut chunk = vec![0u8; 16 * 1024];
-    let mut reply: Vec<u8> = Vec::with_capacity(16 * 1024);
+    let Buffers { chunk, doc, reply } = buffers;
     // A reply is held until the byte after its document shows the form: a newline (line mode, the
     // reply gets one), more data (sent with a newline), or the end of the stream (one-shot, sent as is).
     let mut held = false;
@@ -272,7 +335,6 @@ fn serve_requests<P: ProblemFunctions>(
         pending_since: None,
         idle_since: Instant::now(),
     };
-    let mut current_timeout: Option<Duration> = None;
     let mut answered = false;
     loop {
         if shared.stop.load(Ordering::SeqCst) {
@@ -286,14 +348,14 @@ fn serve_requests<P: ProblemFunctions>(
         // Right after a reply the next request of a closed loop is usually microseconds away.
         let polled = if answered && !held && clock.pending_since.is_none() && !config.poll.is_zero()
         {
-            poll_read(stream, &mut chunk, config.poll)
+            poll_read(stream, chunk, config.poll)
         } else {
             None
         };
         answered = false;
         let received = match polled {
             Some(result) => result,
-            None => stream.read(&mut chunk),
+            None => stream.read(chunk),
         };
         let n = match received {
             Ok(0) => {
@@ -301,7 +363,7 @@ fn serve_requests<P: ProblemFunctions>(
                 if framer.in_document() && !doc.is_empty() {
                     reply.clear();
                     shared.busy_requests.fetch_add(1, Ordering::SeqCst);
-                    let after = answer(&doc, session, shared, &peer, peer_ip, &mut reply);
+                    let after = answer(doc, session, shared, peer, reply);
                     shared.busy_requests.fetch_sub(1, Ordering::SeqCst);
                     if after == After::Stop {
                         shared.request_stop();
@@ -314,10 +376,10 @@ fn serve_requests<P: ProblemFunctions>(
                 session.close(&shared.solvers);
                 slot.release();
                 if held {
-                    let _ = stream.write_all(&reply);
-                    let _ = stream.flush();
+                    let _ = sockopt::send_before_close(stream, reply);
                 }
-                let _ = stream.shutdown(Shutdown::Both);
+                // Everything the client sent has been read: dropping the socket sends the FIN
+                // (no reset), with the reply, as a shutdown would, one system call less.
                 log!(LogLevel::Info, "{peer}: closed");
                 return;
             }
@@ -333,7 +395,7 @@ fn serve_requests<P: ProblemFunctions>(
                     // A document without newline, and the stream stays open: answer it as a line.
                     reply.push(b'\n');
                     held = false;
-                    if stream.write_all(&reply).is_err() {
+                    if stream.write_all(reply).is_err() {
                         return;
                     }
                     clock.idle_since = Instant::now();
@@ -373,7 +435,7 @@ fn serve_requests<P: ProblemFunctions>(
                 reply.push(b'\n');
                 held = false;
                 answered = true;
-                if let Err(e) = stream.write_all(&reply) {
+                if let Err(e) = stream.write_all(reply) {
                     log!(
                         LogLevel::Info,
                         "{peer}: could not send the reply ({e}); closing"
@@ -420,7 +482,7 @@ fn serve_requests<P: ProblemFunctions>(
             };
             if check {
                 checked = doc.len();
-                if let Some(error) = certain_error(&doc) {
+                if let Some(error) = certain_error(doc) {
                     // Already wrong whatever follows: answer now, drop the rest of the line.
                     log!(
                         LogLevel::Warn,
@@ -429,12 +491,12 @@ fn serve_requests<P: ProblemFunctions>(
                         error.message
                     );
                     reply.clear();
-                    write_error(&mut reply, &error);
+                    write_error(reply, &error);
                     reply.push(b'\n');
-                    if stream.write_all(&reply).is_err() {
+                    if stream.write_all(reply).is_err() {
                         return;
                     }
-                    reset_document(&mut doc);
+                    reset_document(doc);
                     checked = 0;
                     if b == b'\n' {
                         framer = Framer::default();
@@ -452,9 +514,9 @@ fn serve_requests<P: ProblemFunctions>(
             }
             reply.clear();
             shared.busy_requests.fetch_add(1, Ordering::SeqCst);
-            let after = answer(&doc, session, shared, &peer, peer_ip, &mut reply);
+            let after = answer(doc, session, shared, peer, reply);
             shared.busy_requests.fetch_sub(1, Ordering::SeqCst);
-            reset_document(&mut doc);
+            reset_document(doc);
             checked = 0;
             clock.pending_since = None;
             clock.idle_since = Instant::now();
@@ -473,7 +535,7 @@ fn serve_requests<P: ProblemFunctions>(
                 // A document that ended with its line (not an object or array): answer the line now.
                 reply.push(b'\n');
                 answered = true;
-                if stream.write_all(&reply).is_err() {
+                if stream.write_all(reply).is_err() {
                     return;
                 }
             } else {

@@ -27,6 +27,7 @@ pub mod protocol;
 mod server;
 pub mod session;
 mod signals;
+mod sockopt;
 mod validate;
 
 pub use cli::{usage, CliAction};

@@ -139,15 +139,59 @@ struct TypedRun {
     initial_penalty: Option<f64>,
 }
 
-/// `{"Run":{..}}` and nothing else; every other request takes the tree path.
+/// The value of a `Ping` or `Kill` on the fast path: a number, string, boolean or null (anything
+/// else takes the checking path, which accepts any value there too).
+struct Scalar;
+
+impl<'de> Deserialize<'de> for Scalar {
+    fn deserialize<D: serde::Deserializer<'de>>(de: D) -> Result<Scalar, D::Error> {
+        struct Visit;
+        impl serde::de::Visitor<'_> for Visit {
+            type Value = Scalar;
+            fn expecting(&self, f: &mut std::fmt::Formatter) -> std::fmt::Result {
+                f.write_str("a number, string, boolean or null")
+            }
+            fn visit_bool<E>(self, _: bool) -> Result<Scalar, E> {
+                Ok(Scalar)
+            }
+            fn visit_i64<E>(self, _: i64) -> Result<Scalar, E> {
+                Ok(Scalar)
+            }
+            fn visit_u64<E>(self, _: u64) -> Result<Scalar, E> {
+                Ok(Scalar)
+            }
+            fn visit_f64<E>(self, _: f64) -> Result<Scalar, E> {
+                Ok(Scalar)
+            }
+            fn visit_str<E>(self, _: &str) -> Result<Scalar, E> {
+                Ok(Scalar)
+            }
+            fn visit_unit<E>(self) -> Result<Scalar, E> {
+                Ok(Scalar)
+            }
+        }
+        de.deserialize_any(Visit)
+    }
+}
+
+/// `{"Run":{..}}`, `{"Ping":x}`, `{"Kill":x}` with one key; every other document takes the
+/// checking path.
 #[derive(Deserialize)]
 enum TypedRequest {
     Run(TypedRun),
+    Ping(Scalar),
+    Kill(Scalar),
 }
 
-/// The fast path of a valid `Run`: None whenever anything is off (then the tree path names the fault).
-pub(crate) fn parse_typed_run(text: &str) -> Option<RunRequest> {
-    let TypedRequest::Run(run) = serde_json::from_str::<TypedRequest>(text).ok()?;
+/// The fast path of a valid request (no error value is built when it is one, as the checking path
+/// would for its names and keys): None whenever anything is off (then the checking path names the
+/// fault).
+pub(crate) fn parse_typed(text: &str) -> Option<Request> {
+    let run = match serde_json::from_str::<TypedRequest>(text).ok()? {
+        TypedRequest::Ping(Scalar) => return Some(Request::Ping),
+        TypedRequest::Kill(Scalar) => return Some(Request::Kill),
+        TypedRequest::Run(run) => run,
+    };
     let vectors_ok = [
         Some(&run.parameter[..]),
         run.initial_guess.as_deref(),
@@ -163,12 +207,21 @@ pub(crate) fn parse_typed_run(text: &str) -> Option<RunRequest> {
     if !(vectors_ok && penalty_ok) {
         return None;
     }
-    Some(RunRequest {
+    Some(Request::Run(RunRequest {
         parameter: run.parameter,
         initial_guess: run.initial_guess,
         initial_lagrange_multipliers: run.initial_lagrange_multipliers,
         initial_penalty: run.initial_penalty,
-    })
+    }))
+}
+
+/// The fast path of a valid `Run` (see [`parse_typed`]).
+#[cfg(test)]
+pub(crate) fn parse_typed_run(text: &str) -> Option<RunRequest> {
+    match parse_typed(text)? {
+        Request::Run(run) => Some(run),
+        _ => None,
+    }
 }
 
 /// Parses one request document (the bytes of a line or of a one-shot request).
@@ -193,8 +246,8 @@ pub fn parse_request(bytes: &[u8]) -> Result<Request, RequestError> {
     if text.len() > LARGE_DOCUMENT_BYTES {
         parse_validating(text).map_err(refused)?;
     }
-    if let Some(run) = parse_typed_run(text) {
-        return Ok(Request::Run(run));
+    if let Some(request) = parse_typed(text) {
+        return Ok(request);
     }
     match parse_validating(text).map_err(refused)? {
         Asks::Ping => Ok(Request::Ping),
@@ -484,6 +537,32 @@ mod tests {
         ] {
             assert_eq!(parse_typed_run(text), None, "{text}");
         }
+        // Ping and Kill: the fast path takes scalar values, as the checking path does, and leaves
+        // everything else (other values, more keys, trailing text, faults) to it.
+        for (text, request) in [
+            (r#"{"Ping":1}"#, Request::Ping),
+            (" {\n \"Ping\" : \"x\"\n}\n", Request::Ping),
+            (r#"{"Ping":null}"#, Request::Ping),
+            (r#"{"Kill":true}"#, Request::Kill),
+            (r#"{"Kill":-2.5}"#, Request::Kill),
+        ] {
+            assert_eq!(parse_typed(text), Some(request.clone()), "{text}");
+            assert_eq!(parse_request(text.as_bytes()), Ok(request), "{text}");
+        }
+        for text in [
+            r#"{"Ping":[1]}"#,
+            r#"{"Ping":{}}"#,
+            r#"{"Ping":1,"Ping":1}"#,
+            r#"{"Ping":1,"Kill":1}"#,
+            r#"{"Ping":1} x"#,
+            r#"{"Ping":1e999}"#,
+            r#"{"ping":1}"#,
+        ] {
+            assert!(parse_typed(text).is_none(), "{text}");
+        }
+        assert_eq!(parse_request(br#"{"Ping":[1]}"#), Ok(Request::Ping));
+        assert_eq!(code_of(br#"{"Ping":1,"Ping":1}"#), ERROR_INVALID_REQUEST);
+        assert_eq!(code_of(br#"{"Ping":1,"Kill":1}"#), ERROR_INVALID_REQUEST);
     }
 
     fn code_of(bytes: &[u8]) -> u16 {

@@ -16,12 +16,15 @@ use atrgen_runtime::{Optimizer, ProblemFunctions, SolverError};
 
 use crate::cli::{usage, CliAction};
 use crate::config::ServerConfig;
-use crate::connection::{close_with, serve_connection, Shared, MAX_REJECTING};
+use crate::connection::{
+    close_with, connection_options, serve_connection, Buffers, Shared, MAX_REJECTING,
+};
 use crate::limits::{Slot, Slots};
 use crate::log::{set_log_level, LogLevel};
 use crate::protocol::{error_reply, ERROR_INVALID_REQUEST};
 use crate::session::Solvers;
 use crate::signals;
+use crate::sockopt;
 
 /// A bound server, not yet accepting; `local_addr` tells the port when it was 0.
 pub struct Server {
@@ -73,6 +76,9 @@ impl Server {
             IpAddr::V6(ip) if ip.is_unspecified() => IpAddr::V6(Ipv6Addr::LOCALHOST),
             ip => ip,
         };
+        // Set once here, the options reach every accepted connection (where the platform does that).
+        let options_inherited =
+            sockopt::set_on_listener(&self.listener, connection_options(&self.config)).is_ok();
         let shared = Arc::new(Shared {
             config: self.config.clone(),
             solvers: Solvers::new(Box::new(make_solver), self.config.max_connections),
@@ -86,6 +92,8 @@ impl Server {
             wake_addr: SocketAddr::new(wake_ip, self.addr.port()),
             bound_ip: self.addr.ip(),
             accepting: AtomicUsize::new(0),
+            options_inherited,
+            main_thread: thread::current(),
         });
         if self.config.handle_signals {
             signals::install();
@@ -112,9 +120,10 @@ impl Server {
         );
         let listener = Arc::new(self.listener);
         spawn_acceptor(&listener, &shared)?;
-        // This thread only waits for the stop; the connection threads accept and serve.
+        // This thread only waits for the stop (`request_stop` unparks it); the connection threads
+        // accept and serve.
         while !shared.stop.load(Ordering::SeqCst) {
-            thread::sleep(Duration::from_millis(5));
+            thread::park_timeout(Duration::from_secs(1));
         }
         // Give requests in flight a moment to finish; idle connections are simply dropped.
         let deadline = Instant::now() + Duration::from_secs(2);
@@ -143,11 +152,13 @@ fn spawn_acceptor<P: ProblemFunctions + Send + 'static>(
 /// connection costs one wake-up, as with a single-threaded server, not an accept wake-up plus a
 /// hand-over to another thread (each 50-100 us on a virtual machine). A thread that takes a
 /// connection while no other is waiting starts one more, so accepting never stops; there are at most
-/// about `--max-connections` + 1 of them, as many as were ever busy at once.
+/// about `--max-connections` + 1 of them, as many as were ever busy at once. Each keeps its buffers
+/// from one connection to the next.
 fn accept_and_serve<P: ProblemFunctions + Send + 'static>(
     listener: &Arc<TcpListener>,
     shared: &Arc<Shared<P>>,
 ) {
+    let mut buffers = Buffers::new();
     loop {
         shared.accepting.fetch_add(1, Ordering::SeqCst);
         let incoming = listener.accept();
@@ -161,6 +172,18 @@ fn accept_and_serve<P: ProblemFunctions + Send + 'static>(
         }
         let (stream, peer_addr) = match incoming {
             Ok(accepted) => accepted,
+            // The listener's read timeout (the idle timeout, inherited by connections) also ends
+            // a long wait in accept: nothing happened, wait again.
+            Err(e)
+                if matches!(
+                    e.kind(),
+                    io::ErrorKind::WouldBlock
+                        | io::ErrorKind::TimedOut
+                        | io::ErrorKind::Interrupted
+                ) =>
+            {
+                continue
+            }
             Err(e) => {
                 // E.g. out of file descriptors: back off instead of spinning.
                 log!(LogLevel::Warn, "accept failed: {e}");
@@ -181,7 +204,7 @@ fn accept_and_serve<P: ProblemFunctions + Send + 'static>(
         let mut slot = Slot::taken(&shared.slots, peer);
         // A panic outside the solver (caught in `answer`) ends only this connection.
         let _ = catch_unwind(AssertUnwindSafe(|| {
-            serve_connection(stream, shared, &mut slot)
+            serve_connection(stream, peer_addr, shared, &mut slot, &mut buffers)
         }));
         drop(slot);
     }
@@ -552,6 +575,64 @@ mod tests {
         let mut reply = String::new();
         stream.read_to_string(&mut reply).expect("receive");
         serde_json::from_str(&reply).expect("reply is JSON")
+    }
+
+    #[test]
+    fn connection_threads_reuse_buffers_without_carrying_bytes_and_outlive_accept_timeouts() {
+        // The idle timeout is also the listener's read timeout (inherited by connections), so
+        // accept itself times out every 100 ms here.
+        let server = Server::bind(ServerConfig {
+            port: 0,
+            handle_signals: false,
+            log_level: LogLevel::Error,
+            idle_timeout: Duration::from_millis(100),
+            max_connections: 1,
+            ..ServerConfig::default()
+        })
+        .expect("bind");
+        let addr = server.local_addr();
+        let handle = thread::spawn(move || server.run(toy));
+        // A document cut short by the end of the stream leaves bytes in the thread's buffers...
+        let cut = one_shot(addr, r#"{"Run":{"parameter":[1,2,"#);
+        assert_eq!(cut["code"], 1000, "{cut}");
+        let timeless = |mut reply: Value| {
+            reply
+                .as_object_mut()
+                .map(|fields| fields.remove("solve_time_ms"));
+            reply
+        };
+        let run = timeless(one_shot(addr, r#"{"Run":{"parameter":[1,2,0]}}"#));
+        assert_eq!(run["exit_status"], "Converged");
+        // ...and accept timed out a few times before the next connections.
+        thread::sleep(Duration::from_millis(350));
+        for _ in 0..3 {
+            assert_eq!(
+                one_shot(addr, r#"{"Ping":1}"#),
+                serde_json::json!({"Pong":1})
+            );
+            let again = timeless(one_shot(addr, r#"{"Run":{"parameter":[1,2,0]}}"#));
+            assert_eq!(again, run);
+        }
+        // The inherited idle timeout closes a silent connection (the client's own timeout only
+        // guards against a hang), and its slot, the only one, is free again afterwards.
+        let mut silent = TcpStream::connect(addr).expect("connect");
+        silent
+            .set_read_timeout(Some(Duration::from_secs(20)))
+            .expect("timeout");
+        let mut rest = Vec::new();
+        silent.read_to_end(&mut rest).expect("closed by the server");
+        assert!(rest.is_empty());
+        let mut reply = None;
+        for _ in 0..200 {
+            let answer = one_shot(addr, r#"{"Ping":1}"#);
+            if answer.get("Pong").is_some() {
+                reply = Some(answer);
+                break;
+            }
+            thread::sleep(Duration::from_millis(10));
+        }
+        assert_eq!(reply, Some(serde_json::json!({"Pong":1})));
+        kill(addr, handle);
     }
 
     #[test]

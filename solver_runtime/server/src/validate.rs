@@ -1,7 +1,7 @@
 //! The check of a request: one streaming pass with serde's visitors that names its first fault (wrong
 //! type, unknown or duplicate key, missing field) without building a JSON tree or storing a number,
 //! so a large malformed request costs its text and no more. A valid `Run` is then read by the typed
-//! fast path (`protocol::parse_typed_run`), which stores its vectors.
+//! fast path (`protocol::parse_typed`), which stores its vectors.
 //!
 //! A fault is recorded and the rest of the document is still read (as `Skip`), so a syntax
 //! error or a nesting beyond 128 anywhere in the text is reported before it, as a parser that first
