@@ -452,6 +452,26 @@ def test_latency_command_prints_median_and_p99_of_both_forms(server: SolverServe
     assert result.exit_code == 2 and "70000 is not in the range 1<=x<=65535" in result.output
 
 
+def test_interleaved_one_shot_rows_take_turns_and_refuse_a_server_that_does_not_solve(
+    server: SolverServer, params: np.ndarray
+) -> None:
+    from atrgen.bench.latency import format_interleaved, interleaved_one_shot
+    from atrgen.errors import AtrgenError
+
+    # The same server under two names: every row has both, with the kept turns only.
+    pair = [("a", "127.0.0.1", server.port), ("b", "127.0.0.1", server.port)]
+    rows = interleaved_one_shot(pair, params[:12], warmup=4)
+    assert [row.request for row in rows] == ["Ping", "Run (cold)", "Run (initial_guess)", "connect + close only"]
+    for row in rows:
+        assert sorted(row.times_us) == ["a", "b"]
+        assert all(len(t) == 8 and np.all(np.isfinite(t)) and np.all(t > 0) for t in row.times_us.values())
+    lines = format_interleaved(rows, baseline="b")
+    assert len(lines) == 4 and all(re.search(r"a median +\d+\.\d us p90 .* \(\d+\.\d\d x b\)", line) for line in lines)
+    # A Run the server refuses (wrong parameter length) is an error naming it, not a time.
+    with pytest.raises(AtrgenError, match=r"^b at 127\.0\.0\.1:\d+ did not solve the Run: .*3003"):
+        interleaved_one_shot([pair[1]], params[:12, :-1], warmup=4)
+
+
 def test_pipelined_requests_are_answered_in_order(server: SolverServer, params: np.ndarray, cold: tuple) -> None:
     conn = Line(server.port)
     try:

@@ -95,8 +95,30 @@ def bench_group(ctx: click.Context, out_dir: Path, crates_dir: Path, quick: bool
     type=click.IntRange(min=0),
     help="--poll-us of the server started here [default: the server's own, 200].",
 )
+@click.option(
+    "--open",
+    "with_open",
+    is_flag=True,
+    help="Also measure the one-shot form (Ping, cold Run, connect + close) interleaved request by request "
+    "with Optimization Engine's own server, built by opengen for the default problem, and print the ratio.",
+)
+@click.option(
+    "--open-dir",
+    type=click.Path(file_okay=False, path_type=Path),
+    default=Path("generated/bench_open"),
+    show_default=True,
+    help="Where --open generates Optimization Engine's crate (kept; rebuilt only when it changed).",
+)
 def latency_command(
-    crate: Path, host: str, port: int | None, requests: int, warmup: int, poll_s: float, server_poll_us: int | None
+    crate: Path,
+    host: str,
+    port: int | None,
+    requests: int,
+    warmup: int,
+    poll_s: float,
+    server_poll_us: int | None,
+    with_open: bool,
+    open_dir: Path,
 ) -> None:
     """Round trip of a two-robot solver server: median and p99, persistent line mode and one-shot.
 
@@ -107,16 +129,24 @@ def latency_command(
     Examples:
       atrgen bench latency
       atrgen bench latency --port 8333 --requests 500
+      atrgen bench latency --open      # one-shot rows interleaved with Optimization Engine's server
     """
-    from atrgen.bench.latency import measure_server
+    from atrgen.bench.latency import measure_against_open, measure_server
     from atrgen.client import SolverServer
+
+    def log(line: str) -> None:
+        click.echo(line, err=True)
 
     if port is not None and server_poll_us is not None:
         raise ConfigError("--server-poll-us: applies to a server started here, not to one given by --port")
     if port is not None:
         lines = measure_server(host, port, requests, warmup, poll_s)
+        if with_open:
+            lines += measure_against_open(host, port, requests, warmup, open_dir, log)
     else:
         extra = [] if server_poll_us is None else ["--poll-us", str(server_poll_us)]
         with SolverServer(crate, log_level="error", extra_args=extra) as server:
             lines = measure_server(server.host, server.port, requests, warmup, poll_s)
+            if with_open:
+                lines += measure_against_open(server.host, server.port, requests, warmup, open_dir, log)
     click.echo("\n".join(lines))
