@@ -428,7 +428,25 @@ fn serve_requests<P: ProblemFunctions>(
                 return;
             }
         };
-        for &b in &chunk[..n] {
+        let mut i = 0;
+        while i < n {
+            if framer.in_document() && !held {
+                // The bulk of a document a run at a time: bytes the per-byte path below would only
+                // append (no newline, not the last byte), up to where it checks the size.
+                let quiet_until = config
+                    .max_request_bytes
+                    .min(EARLY_CHECK_BYTES.max(2 * checked) - 1);
+                let limit = (n - i).min(quiet_until.saturating_sub(doc.len()));
+                let run = framer.inside_run(&chunk[i..i + limit]);
+                if run > 0 {
+                    clock.pending_since.get_or_insert_with(Instant::now);
+                    doc.extend_from_slice(&chunk[i..i + run]);
+                    i += run;
+                    continue;
+                }
+            }
+            let b = chunk[i];
+            i += 1;
             let step = framer.push(b);
             if held && (step != Step::Dropped || b == b'\n') {
                 // The byte after a document: send its reply as a line.

@@ -116,6 +116,46 @@ impl Framer {
         Step::Inside
     }
 
+    /// Takes the longest prefix of `bytes` whose every byte [`Framer::push`] would answer with
+    /// [`Step::Inside`] (the bulk of a document: digits, commas, names), with the same effect on the
+    /// state, and returns its length; the byte after it (a newline, the document's last byte, or a
+    /// byte outside a document) is left for `push`. So the caller copies a document a run at a time.
+    pub(crate) fn inside_run(&mut self, bytes: &[u8]) -> usize {
+        if !self.in_document || self.skipping {
+            return 0;
+        }
+        if !self.container {
+            return bytes
+                .iter()
+                .position(|&b| b == b'\n')
+                .unwrap_or(bytes.len());
+        }
+        for (taken, &b) in bytes.iter().enumerate() {
+            if b == b'\n' {
+                return taken;
+            }
+            if self.in_string {
+                if self.escaped {
+                    self.escaped = false;
+                } else if b == b'\\' {
+                    self.escaped = true;
+                } else if b == b'"' {
+                    self.in_string = false;
+                }
+                continue;
+            }
+            match b {
+                b'"' => self.in_string = true,
+                b'{' | b'[' => self.depth += 1,
+                // The bracket that ends the document is `push`'s.
+                b'}' | b']' if self.depth <= 1 => return taken,
+                b'}' | b']' => self.depth -= 1,
+                _ => {}
+            }
+        }
+        bytes.len()
+    }
+
     fn end(&mut self) -> Step {
         self.in_document = false;
         self.after_document = true;
@@ -161,6 +201,39 @@ mod tests {
             frames("{\"Run\":{\"parameter\":[1,2\n"),
             Vec::<String>::new()
         );
+    }
+
+    #[test]
+    fn a_run_of_inside_bytes_is_exactly_what_push_would_take_byte_by_byte() {
+        let texts = [
+            "{\"Run\":{\"parameter\":[1,2.5e-3,-0.25],\"initial_penalty\":1}}\n{\"Ping\":1}",
+            "{\n  \"a\": \"}{\\\"]\\\\\",\n  \"b\": [[], {\"c\": [1]}]\n}[1] 42 x\n  \"s\"\n[",
+            "[[[[\"\\\\\"]]]]]]} {}{}\r\n\n",
+        ];
+        for text in texts {
+            let bytes = text.as_bytes();
+            for start_run_at in 0..bytes.len() {
+                // Byte by byte throughout, against: byte by byte up to `start_run_at`, then runs.
+                let mut one = Framer::default();
+                let expected: Vec<Step> = bytes.iter().map(|&b| one.push(b)).collect();
+                let mut other = Framer::default();
+                let mut steps = Vec::new();
+                let mut i = 0;
+                while i < bytes.len() {
+                    if i >= start_run_at {
+                        let run = other.inside_run(&bytes[i..]);
+                        steps.extend((0..run).map(|_| Step::Inside));
+                        i += run;
+                        if i == bytes.len() {
+                            break;
+                        }
+                    }
+                    steps.push(other.push(bytes[i]));
+                    i += 1;
+                }
+                assert_eq!(steps, expected, "{text:?} from {start_run_at}");
+            }
+        }
     }
 
     #[test]
