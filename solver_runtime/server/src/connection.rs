@@ -268,8 +268,9 @@ pub(crate) fn serve_connection<P: ProblemFunctions>(
     serve_requests(&mut stream, peer, shared, slot, &mut session, buffers);
     session.close(&shared.solvers);
     slot.release();
-    buffers.tidy();
+    // Closed first: a one-shot reply waiting in the socket leaves with the close.
     drop(stream);
+    buffers.tidy();
 }
 
 /// Where the request timeout and the idle timeout stand.
