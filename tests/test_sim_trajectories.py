@@ -183,7 +183,7 @@ GOOD_ROBOT = {"X": [0, 1], "Y": [0, 0], "phi": [0, 0], "v": [0, 0], "omega": [0,
     [
         ("[1, 2]", r"got a JSON list, expected an object with keys 'robots'"),
         ('{"robots": [], "dt": 1}', r"unknown key\(s\) 'dt'"),
-        ('{"robots": [{}]}', r"robots: got .*, expected a list of 2 objects"),
+        ('{"robots": [{}]}', r"robots: got .*, expected a list of 2 to 8 objects"),
         (
             json.dumps({"robots": [GOOD_ROBOT, {**GOOD_ROBOT, "v": [0, "fast"]}]}),
             r"robots\[1\]\.v\[1\]: got 'fast', expected a finite number",

@@ -84,17 +84,21 @@ def _check_server_dimensions(client: SolverClient, server: str, cfg: FormationCo
 
 
 def build_default_solver(
-    cfg: FormationConfig, console: Console, out_dir: Path = DEFAULT_CRATE, python: bool = False
+    cfg: FormationConfig,
+    console: Console,
+    out_dir: Path = DEFAULT_CRATE,
+    python: bool = False,
+    name: str | None = None,
 ) -> Path:
-    """What `atrgen build [--config] [--python]` does for `cfg`: the crate in `out_dir`, rebuilt only when out
-    of date."""
+    """What `atrgen build [--config] [--python] [--name]` does for `cfg`: the crate in `out_dir`, rebuilt only
+    when out of date."""
     from atrgen.build import build_crate
     from atrgen.settings import BuildSettings
 
     spec = formation_spec(cfg)
     build_crate(
         spec.problem,
-        BuildSettings(name=spec.default_name, out_dir=out_dir),
+        BuildSettings(name=name or spec.default_name, out_dir=out_dir),
         spec.solver,
         description=spec.description,
         extra_manifest=spec.extra_manifest,
@@ -108,7 +112,11 @@ def build_default_solver(
 
 @contextlib.contextmanager
 def _tcp_controller(
-    server: str | None, cfg: FormationConfig, console: Console, initial_penalty: float | None = None
+    server: str | None,
+    cfg: FormationConfig,
+    console: Console,
+    initial_penalty: float | None = None,
+    crate: tuple[Path, str | None] = (DEFAULT_CRATE, None),
 ) -> Iterator[Controller]:
     """A TcpController on --server, or on the default solver built (if needed) for `cfg` and started here."""
     from atrgen.client import SolverClient, SolverServer
@@ -120,19 +128,24 @@ def _tcp_controller(
             _check_server_dimensions(client, server, cfg)
             yield TcpController(client, cfg, initial_penalty)
         return
-    with SolverServer(build_default_solver(cfg, console)) as srv, srv.client(timeout=10.0) as client:
+    built = build_default_solver(cfg, console, crate[0], name=crate[1])
+    with SolverServer(built) as srv, srv.client(timeout=10.0) as client:
         yield TcpController(client, cfg, initial_penalty)
 
 
 @contextlib.contextmanager
 def _inprocess_controller(
-    cfg: FormationConfig, console: Console, initial_penalty: float | None
+    cfg: FormationConfig,
+    console: Console,
+    initial_penalty: float | None,
+    crate: tuple[Path, str | None] = (DEFAULT_CRATE, None),
 ) -> Iterator[Controller]:
     """An InProcessController on the default solver's Python extension, built (if needed) here."""
     from atrgen.inprocess import load_solver
     from atrgen.sim.controllers import InProcessController
 
-    yield InProcessController(load_solver(build_default_solver(cfg, console, python=True)), cfg, initial_penalty)
+    built = build_default_solver(cfg, console, crate[0], python=True, name=crate[1])
+    yield InProcessController(load_solver(built), cfg, initial_penalty)
 
 
 class _RunProgress:
@@ -184,6 +197,7 @@ def _serial_runs(
     solve_penalty: float | None,
     console: Console,
     progress: _RunProgress,
+    crate: tuple[Path, str | None] = (DEFAULT_CRATE, None),
 ) -> list[RunResult]:
     """The runs one after another in this process."""
     from atrgen.sim.controllers import IpoptController
@@ -191,9 +205,9 @@ def _serial_runs(
 
     with contextlib.ExitStack() as stack:
         if name == "tcp":
-            controller = stack.enter_context(_tcp_controller(server, cfg, console, solve_penalty))
+            controller = stack.enter_context(_tcp_controller(server, cfg, console, solve_penalty, crate))
         elif name == "inprocess":
-            controller = stack.enter_context(_inprocess_controller(cfg, console, solve_penalty))
+            controller = stack.enter_context(_inprocess_controller(cfg, console, solve_penalty, crate))
         else:
             controller = IpoptController(cfg)
         return simulate_runs(
@@ -226,9 +240,10 @@ def _check_out_dir(path: Path) -> None:
     "case",
     default="2",
     show_default=True,
-    metavar="1|2|FILE",
-    help="Thesis case 1 (straight line, 1000 steps), 2 (S-curve, 3200 steps), or a trajectory "
-    ".csv/.json file (columns X1,Y1,phi1,v1,omega1,X2,Y2,phi2,v2,omega2, one row per Ts).",
+    metavar="1|2|3|FILE",
+    help="Thesis case 1 (straight line, 1000 steps), 2 (S-curve, 3200 steps), 3 (three robots carrying a "
+    "triangle along the S-curve past a person; its own solver, codegen/atrgen/sim/case3.toml), or a trajectory "
+    ".csv/.json file (columns X1,Y1,phi1,v1,omega1,X2,...,omegaN for N robots, one row per Ts).",
 )
 @click.option(
     "--controller",
@@ -349,6 +364,7 @@ def sim_command(
       atrgen sim --case my_path.csv --server 127.0.0.1:8333 --runs 20 --seed 1
       atrgen sim --case 2 --disturbance push:robot=2,size=0.01,dir=-90,step=400 --estimator robust
       atrgen sim --case 2 --runs 100 --jobs 2 --noise-scale 2   # also writes OUT/runs.csv
+      atrgen sim --case 3 --controller inprocess   # three robots, a triangle, a person in the way
     """
     from atrgen.sim.disturbances import as_disturbances
     from atrgen.sim.parallel import RunSpec, SolverSource, default_jobs
@@ -365,12 +381,27 @@ def sim_command(
     if server is not None and "tcp" not in controllers:
         raise ConfigError("--server: given, but no --controller tcp would use it")
     uses_default_crate = ("tcp" in controllers and server is None) or "inprocess" in controllers
-    cfg = _formation_config(config_path, uses_default_crate, console)
-    case_number = int(case) if case.strip() in ("1", "2") else None
+    case_number = int(case) if case.strip() in ("1", "2", "3") else None
     if case_number is None and case.strip().isdigit() and not Path(case).exists():
-        raise ConfigError(f"--case: got {case!r}, expected 1, 2 or a .csv/.json trajectory file")
-    traj = thesis_case(case_number, cfg.Ts, cfg.l) if case_number else load_trajectory(Path(case), ts=cfg.Ts)
-    check_formation(traj, cfg.l, cfg.delta, cfg.v_max, cfg.w_max)
+        raise ConfigError(f"--case: got {case!r}, expected 1, 2, 3 or a .csv/.json trajectory file")
+    obstacles = None
+    crate: tuple[Path, str | None] = (DEFAULT_CRATE, None)
+    if case_number == 3:
+        from atrgen.formation import FormationConfig
+        from atrgen.sim.fleet import CASE3_CRATE, CASE3_NAME, case3_config, case3_obstacles, case3_trajectory
+
+        cfg = FormationConfig.from_dict(read_config(config_path)) if config_path is not None else case3_config()
+        crate = (CASE3_CRATE, CASE3_NAME)
+        traj = case3_trajectory(cfg)
+        obstacles = case3_obstacles(traj, cfg.Ts)
+    else:
+        cfg = _formation_config(config_path, uses_default_crate, console)
+        if case_number:
+            traj = thesis_case(case_number, cfg.Ts, cfg.l)
+        else:
+            traj = load_trajectory(Path(case), ts=cfg.Ts, robots=cfg.robots)
+    two_robot_pair = cfg.robots == 2 and cfg.formation is None
+    check_formation(traj, cfg.l, cfg.delta, cfg.v_max, cfg.w_max, None if two_robot_pair else cfg.formation_points)
     noise = not no_noise
     disturbances = as_disturbances(disturbance_specs)
     for d in disturbances:
@@ -387,6 +418,8 @@ def sim_command(
         "estimator": estimator,
         "truth_to_controller": truth_to_controller,
     }
+    if obstacles is not None:
+        sim_options["obstacles"] = obstacles
     jobs = min(jobs or default_jobs(), runs)
     # Before the runs, so a bad --out costs no simulation time.
     for name in controllers:
@@ -402,9 +435,10 @@ def sim_command(
                 if server is not None:
                     source = SolverSource(server=parse_server(server))
                 else:
-                    source = SolverSource.for_crate(build_default_solver(cfg, console))
+                    source = SolverSource.for_crate(build_default_solver(cfg, console, crate[0], name=crate[1]))
             elif name == "inprocess":  # each worker loads the extension itself
-                source = SolverSource.for_crate(build_default_solver(cfg, console, python=True))
+                built = build_default_solver(cfg, console, crate[0], python=True, name=crate[1])
+                source = SolverSource.for_crate(built)
             specs = [
                 RunSpec(
                     case=str(case_number) if case_number else str(Path(case).resolve()),
@@ -421,7 +455,7 @@ def sim_command(
             results = _parallel_runs(specs, jobs, progress)
         else:
             results = _serial_runs(
-                name, server, cfg, traj, seed, runs, noise, sim_options, solve_penalty, console, progress
+                name, server, cfg, traj, seed, runs, noise, sim_options, solve_penalty, console, progress, crate
             )
         target = out_dir if len(controllers) == 1 else out_dir / name
         meta = {

@@ -8,9 +8,11 @@
   but the distance kept by HARD constraints ``(l - delta)^2 <= d_i^2 <= (l + delta)^2`` (the thesis's
   approach B), warm-started with the previous solution shifted by one stage.
 
-Both take the same thing each step: the state estimate ``(6,)``, the reference states ``(N+1, 6)`` and the
-reference inputs ``(N, 4)``, and return the first input ``(4,)`` with a dict of solver facts
-(``exit_status``, ``iterations``, ``solve_time_ms``; ``"Converged"`` means the solver met its tolerances).
+Both take the same thing each step: the state estimate ``(3n,)``, the reference states ``(N+1, 3n)`` and the
+reference inputs ``(N, 2n)`` (n = 2 robots: 6 and 4), and return the first input ``(2n,)`` with a dict of solver
+facts (``exit_status``, ``iterations``, ``solve_time_ms``; ``"Converged"`` means the solver met its tolerances).
+A problem with obstacles also takes their positions now (``obstacles``, ``(K, 3)`` rows of cx, cy, r), one with
+input-rate limits the input applied in the previous step (``u_prev``, ``(2n,)``), both as keywords.
 """
 
 from __future__ import annotations
@@ -51,7 +53,8 @@ class Controller(Protocol):
     def solve(
         self, x_hat: NDArray[np.float64], xref: NDArray[np.float64], uref: NDArray[np.float64]
     ) -> tuple[NDArray[np.float64], dict[str, Any]]:
-        """The input to apply now, ``(4,)``, and facts about the solve."""
+        """The input to apply now, ``(2n,)``, and facts about the solve (and `obstacles=`, `u_prev=` keywords when
+        the problem has them)."""
         ...
 
     def reset(self) -> None:
@@ -82,10 +85,15 @@ class TcpController:
             reconnect()
 
     def solve(
-        self, x_hat: NDArray[np.float64], xref: NDArray[np.float64], uref: NDArray[np.float64]
+        self,
+        x_hat: NDArray[np.float64],
+        xref: NDArray[np.float64],
+        uref: NDArray[np.float64],
+        obstacles: NDArray[np.float64] | None = None,
+        u_prev: NDArray[np.float64] | None = None,
     ) -> tuple[NDArray[np.float64], dict[str, Any]]:
-        """Send p = [x_hat | xref | uref] and apply the first stage of the solution."""
-        p = pack_parameters(x_hat, xref, uref)
+        """Send p = [x_hat | xref | uref | obstacles | u_prev] and apply the first stage of the solution."""
+        p = self.config.pack_parameters(x_hat, xref, uref, obstacles, u_prev)
         if self.initial_penalty is None:
             result = self.client.solve(p)
         else:
@@ -99,7 +107,7 @@ class TcpController:
             "cost": float(getattr(result, "cost", math.nan)),
             "penalty": float(getattr(result, "penalty", math.nan)),
         }
-        return u[:NU].copy(), info
+        return u[: self.config.nu].copy(), info
 
 
 class InProcessController(TcpController):

@@ -3,7 +3,7 @@
 * T: position error from the trajectory point of the same step (the last point once the reference ended).
 * P: position error from the path, the nearest point of the piecewise-linear reference path, regardless of time.
 * angle error to the path angle, the reference heading interpolated at that nearest point.
-* distance error |d - l| between the two robots.
+* distance error |d - l| between the two robots; for n robots |d_ij - l_ij| of every pair.
 """
 
 from __future__ import annotations
@@ -22,6 +22,7 @@ __all__ = [
     "path_errors",
     "trajectory_errors",
     "distance_errors",
+    "pair_distance_errors",
     "time_stats",
     "status_counts",
 ]
@@ -126,6 +127,21 @@ def distance_errors(states: ArrayLike, distance: float) -> NDArray[np.float64]:
     """|d - l| for formation states ``(n, 6)``."""
     x = np.asarray(states, dtype=float).reshape(-1, 6)
     errors: NDArray[np.float64] = np.abs(np.hypot(x[:, 0] - x[:, 3], x[:, 1] - x[:, 4]) - distance)
+    return errors
+
+
+def pair_distance_errors(
+    states: ArrayLike, pairs: Sequence[tuple[int, int]], distances: Sequence[float]
+) -> NDArray[np.float64]:
+    """|d_ij - l_ij| of every pair (i, j) (0-based robots) against its nominal distance, ``(T, n_pairs)``."""
+    x = np.asarray(states, dtype=float)
+    x = x.reshape(x.shape[0] if x.ndim > 1 else 1, -1)
+    errors: NDArray[np.float64] = np.column_stack(
+        [
+            np.abs(np.hypot(x[:, 3 * i] - x[:, 3 * j], x[:, 3 * i + 1] - x[:, 3 * j + 1]) - d)
+            for (i, j), d in zip(pairs, distances, strict=True)
+        ]
+    )
     return errors
 
 

@@ -104,7 +104,7 @@ class SolverSource:
 class RunSpec:
     """Everything one closed-loop run needs; `key()` names its outcome.
 
-    `case` is ``"1"``, ``"2"`` or the path of a trajectory file (.csv/.json). `sim_options` holds further keyword
+    `case` is ``"1"``, ``"2"``, ``"3"`` (the fleet case; its obstacles come in `sim_options`) or the path of a trajectory file (.csv/.json). `sim_options` holds further keyword
     arguments of `simulate` as sorted ``(name, value)`` pairs (values must pickle). `labels` are extra columns for
     a campaign's results table and play no part in the run.
     """
@@ -135,8 +135,8 @@ class RunSpec:
 
     @property
     def case_number(self) -> int | None:
-        """1 or 2 for the thesis's cases, None for a trajectory file."""
-        return int(self.case) if self.case in ("1", "2") else None
+        """1 or 2 for the thesis's cases, 3 for the fleet case, None for a trajectory file."""
+        return int(self.case) if self.case in ("1", "2", "3") else None
 
     def identity(self) -> dict[str, Any]:
         """What decides the outcome of the run (not where the solver runs, nor the labels)."""
@@ -245,7 +245,12 @@ def execute_run(spec: RunSpec, poll_s: float | None = None) -> RunResult:
     from atrgen.sim.runner import simulate
 
     digest = None if spec.case_number else file_digest(spec.case)
-    traj = _trajectory(spec.case, spec.config.Ts, spec.config.l, digest)
+    if spec.case == "3":
+        from atrgen.sim.fleet import case3_trajectory
+
+        traj = case3_trajectory(spec.config)
+    else:
+        traj = _trajectory(spec.case, spec.config.Ts, spec.config.l, digest)
     controller = _controller(spec, poll_s)
     return simulate(traj, controller, spec.config, seed=spec.seed, noise=spec.noise, **dict(spec.sim_options))
 

@@ -1,7 +1,7 @@
 """The simulated robots: differential-drive kinematics stepped exactly (thesis §3.1).
 
 A robot's state is ``[X, Y, phi]`` and its input ``[v, omega]``. Arrays may carry any number of leading
-axes, so the two robots of a formation (``(2, 3)`` states, ``(2, 2)`` inputs) step in one call.
+axes, so the n robots of a formation (``(n, 3)`` states, ``(n, 2)`` inputs) step in one call.
 """
 
 from __future__ import annotations
@@ -53,14 +53,16 @@ def unicycle_step(x: ArrayLike, u: ArrayLike, ts: float, eps: float = OMEGA_EPS)
 
 
 def formation_step(x: ArrayLike, u: ArrayLike, ts: float, eps: float = OMEGA_EPS) -> NDArray[np.float64]:
-    """Step the stacked formation state ``[X1 Y1 phi1 X2 Y2 phi2]`` with ``[v1 w1 v2 w2]``."""
+    """Step the stacked formation state ``[X1 Y1 phi1 .. Xn Yn phin]`` with ``[v1 w1 .. vn wn]`` (n robots)."""
     x = np.asarray(x, dtype=float)
     u = np.asarray(u, dtype=float)
-    if x.shape != (6,) or u.shape != (4,):
+    n = x.shape[0] // 3 if x.ndim == 1 else 0
+    if n < 1 or x.shape != (3 * n,) or u.shape != (2 * n,):
         raise ValueError(
-            f"formation_step: expected a state of shape (6,) and an input of shape (4,), got {x.shape}, {u.shape}"
+            f"formation_step: expected a state of shape (3n,) and an input of shape (2n,) for n robots, "
+            f"got {x.shape}, {u.shape}"
         )
-    return unicycle_step(x.reshape(2, 3), u.reshape(2, 2), ts, eps).reshape(6)
+    return unicycle_step(x.reshape(n, 3), u.reshape(n, 2), ts, eps).reshape(3 * n)
 
 
 def wheel_speeds(v: ArrayLike, omega: ArrayLike, b: float) -> tuple[NDArray[np.float64], NDArray[np.float64]]:

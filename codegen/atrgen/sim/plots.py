@@ -14,10 +14,10 @@ from matplotlib.figure import Figure  # noqa: E402
 
 from atrgen.sim.runner import RunResult  # noqa: E402
 
-__all__ = ["plot_paths", "plot_errors", "plot_solve_times", "plot_disturbance", "write_plots"]
+__all__ = ["plot_paths", "plot_fleet", "plot_errors", "plot_solve_times", "plot_disturbance", "write_plots"]
 
-_ROBOT_COLOURS = ("tab:blue", "tab:orange")
-_REF_COLOURS = ("navy", "goldenrod")
+_ROBOT_COLOURS = ("tab:blue", "tab:orange", "tab:purple", "tab:brown", "tab:pink", "tab:olive", "tab:cyan", "tab:grey")
+_REF_COLOURS = ("navy", "goldenrod", "indigo", "saddlebrown", "mediumvioletred", "darkolivegreen", "teal", "black")
 
 
 def _run_title(result: RunResult) -> str:
@@ -30,8 +30,10 @@ def plot_paths(result: RunResult, path: Path, n_snapshots: int = 7) -> Path:
     """Both robots' paths with their references on top, and circles of radius l around robot 1.
 
     The band l ± delta (± 5 mm at metres of path) would be two indistinguishable circles here, so one
-    circle at l is drawn and the band itself is in error_distance.png.
+    circle at l is drawn and the band itself is in error_distance.png. n robots and obstacles: `plot_fleet`.
     """
+    if result.fleet:
+        return plot_fleet(result, path)
     traj = result.trajectory
     x = result.states
     fig, ax = plt.subplots(figsize=(8, 7))
@@ -77,6 +79,73 @@ def plot_paths(result: RunResult, path: Path, n_snapshots: int = 7) -> Path:
     return _save(fig, path)
 
 
+def plot_fleet(result: RunResult, path: Path, interval_s: float = 2.0) -> Path:
+    """All robots' paths and references, the object's outline (the polygon through the robots) every
+    `interval_s` seconds, and each obstacle at those moments, shaded darker while it stands in one place."""
+    traj = result.trajectory
+    x = result.states
+    n = result.n_robots
+    fig, ax = plt.subplots(figsize=(9, 7))
+    for j in range(n):
+        ax.plot(
+            x[:, 3 * j], x[:, 3 * j + 1], "-", color=_ROBOT_COLOURS[j], lw=2.0, alpha=0.6, zorder=2, label=f"ATR{j + 1}"
+        )
+    for j in range(n):
+        ax.plot(traj.X[:, j], traj.Y[:, j], "--", color=_REF_COLOURS[j], lw=0.8, zorder=4, label=f"reference T{j + 1}")
+    every = max(1, int(round(interval_s / result.ts)))
+    snaps = list(range(0, x.shape[0], every)) + [x.shape[0] - 1]
+    theta = np.linspace(0.0, 2.0 * np.pi, 100)
+    for count, k in enumerate(snaps):
+        corners = x[k].reshape(n, 3)[:, :2]
+        outline = np.vstack([corners, corners[:1]])
+        ax.fill(outline[:, 0], outline[:, 1], color="grey", alpha=0.15, zorder=1)
+        ax.plot(
+            outline[:, 0],
+            outline[:, 1],
+            "-",
+            color="dimgrey",
+            lw=0.8,
+            zorder=3,
+            label=f"object outline every {interval_s:g} s" if count == 0 else None,
+        )
+        for j in range(n):
+            ax.plot(*_triangle(x[k, 3 * j : 3 * j + 3], 0.06), color=_ROBOT_COLOURS[j], lw=1.0, zorder=3)
+        if result.obstacle_track is not None:
+            for i, (cx, cy, r) in enumerate(result.obstacle_track[k]):
+                ax.plot(
+                    cx + r * np.cos(theta),
+                    cy + r * np.sin(theta),
+                    "-",
+                    color="tab:red",
+                    lw=0.7,
+                    alpha=0.5,
+                    zorder=3,
+                    label="obstacle at the outline's time" if count == 0 and i == 0 else None,
+                )
+                ax.annotate(f"{k * result.ts:.0f} s", (cx, cy), fontsize=6, color="tab:red", ha="center", va="center")
+    if result.obstacle_schedule is not None:
+        for i, person in enumerate(result.obstacle_schedule.obstacles):
+            cx, cy = person.stand
+            ax.fill(
+                cx + person.radius * np.cos(theta),
+                cy + person.radius * np.sin(theta),
+                color="tab:red",
+                alpha=0.25,
+                zorder=1,
+                label=f"standing {person.stand_s:g} s from {person.arrive_s:g} s" if i == 0 else None,
+            )
+            track = result.obstacle_track
+            if track is not None:
+                ax.plot(track[:, i, 0], track[:, i, 1], ":", color="tab:red", lw=0.8, zorder=1)
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.set_xlabel("X [m]")
+    ax.set_ylabel("Y [m]")
+    ax.set_title(_run_title(result))
+    ax.grid(True, lw=0.3)
+    ax.legend(loc="best", fontsize=7)
+    return _save(fig, path)
+
+
 def _triangle(pose: np.ndarray, size: float) -> tuple[np.ndarray, np.ndarray]:
     """A closed triangle pointing along the robot's heading."""
     X, Y, phi = pose
@@ -90,18 +159,19 @@ def plot_errors(result: RunResult, out_dir: Path) -> list[Path]:
     e = result.errors
     t = np.arange(result.states.shape[0]) * result.ts
     written = []
+    distance = e["pairs"] if "pairs" in e else e["distance"][:, None]
     specs = [
         ("error_trajectory.png", "error from the trajectory point", "[mm]", 1e3 * e["traj"], None),
-        ("error_distance.png", "distance error |d - l|", "[mm]", 1e3 * e["distance"][:, None], 1e3 * result.delta),
+        ("error_distance.png", "distance error |d - l|", "[mm]", 1e3 * distance, 1e3 * result.delta),
         ("error_angle.png", "angle error from the reference path", "[rad]", e["angle"], None),
         ("error_path.png", "error from the reference path", "[mm]", 1e3 * e["path"], None),
     ]
+    if "clearance" in e:
+        specs.append(("clearance.png", "clearance from the obstacle's edge", "[m]", e["clearance"][:, None], None))
     for name, what, unit, data, limit in specs:
         fig, ax = plt.subplots(figsize=(8, 3.5))
         for j in range(data.shape[1]):
-            ax.plot(
-                t, data[:, j], lw=0.8, color=_ROBOT_COLOURS[j], label=f"ATR{j + 1}" if data.shape[1] > 1 else "|d - l|"
-            )
+            ax.plot(t, data[:, j], lw=0.8, color=_ROBOT_COLOURS[j], label=_series_label(result, name, j, data.shape[1]))
         if limit is not None:
             ax.axhline(limit, color="red", ls="--", lw=0.8, label=f"δ = {limit:g} mm")
         ax.set_title(f"{what}; {_run_title(result)}", fontsize=10)
@@ -111,6 +181,16 @@ def plot_errors(result: RunResult, out_dir: Path) -> list[Path]:
         ax.legend(fontsize=8)
         written.append(_save(fig, out_dir / name))
     return written
+
+
+def _series_label(result: RunResult, name: str, j: int, columns: int) -> str:
+    """Legend of column j of an error plot: a robot, a pair of robots, or the one series."""
+    if name == "error_distance.png" and result.pairs is not None:
+        a, b = result.pairs[j]
+        return f"|d{a + 1}{b + 1} - l{a + 1}{b + 1}|"
+    if columns == 1:
+        return "min over robots" if name == "clearance.png" else "|d - l|"
+    return f"ATR{j + 1}"
 
 
 def plot_solve_times(results: list[RunResult], path: Path) -> Path:

@@ -54,8 +54,28 @@ _ROWS: list[tuple[str, str, Any]] = [
 
 
 def _fmt_change(du: list[float]) -> str:
-    """Largest step change of the speeds and of the turning rates, over both robots."""
-    return f"{_fmt(max(du[0], du[2]))} / {_fmt(max(du[1], du[3]))}"
+    """Largest step change of the speeds and of the turning rates, over all robots."""
+    return f"{_fmt(max(du[0::2]))} / {_fmt(max(du[1::2]))}"
+
+
+def _rows(n_robots: int, fleet: bool) -> list[tuple[str, str, Any]]:
+    """The table's rows: `_ROWS` for the thesis's pair; per robot and with the fleet's figures for n robots."""
+    if not fleet:
+        return _ROWS
+    per_robot: list[tuple[str, str, Any]] = []
+    for what, key, unit in (("T", "max_traj_error_m", "m"), ("P", "max_path_error_m", "m")):
+        for j in range(n_robots):
+            per_robot.append((f"max error ATR{j + 1} from {what}{j + 1} [{unit}]", "", _item(key, j)))
+    angles = [(f"max angle error ATR{j + 1} [rad]", "", _item("max_angle_error_rad", j)) for j in range(n_robots)]
+    figures: list[tuple[str, str, Any]] = [
+        ("max formation error, all pairs [m]", "", lambda a: a["max_distance_error_m"]),
+        ("min obstacle clearance [m]", "", lambda a: a.get("min_obstacle_clearance_m", math.nan)),
+    ]
+    return per_robot + figures + angles + _ROWS[7:]
+
+
+def _item(key: str, j: int) -> Any:
+    return lambda a: a[key][j]
 
 
 def _fmt_time(t: Any) -> str:
@@ -99,7 +119,8 @@ def format_table(columns: list[tuple[str, dict[str, Any]]], case: int | None) ->
         headers += [f"thesis C (PANOC) c{case}", f"thesis B (IPOPT) c{case}"]
         thesis = [THESIS[(case, "C")], THESIS[(case, "B")]]
     body = []
-    for name, key, get in _ROWS:
+    first = columns[0][1] if columns else {}
+    for name, key, get in _rows(int(first.get("robots", 2)), "robots" in first):
         row = [name] + [_fmt(get(agg)) for _, agg in columns]
         row += [_fmt(t[key]) if key else "-" for t in thesis]
         body.append(row)

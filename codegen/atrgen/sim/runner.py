@@ -5,7 +5,7 @@ input drives the true robots for one sampling period (exact arc step), the odome
 increment and the cameras the noisy pose, and the filters fuse both into the next estimate. With
 ``noise=False`` there are no sensors: the controller sees the true state.
 
-The run stops when both robots are within `goal_tolerance` (1 cm) of the end of their trajectories,
+The run stops when all robots are within `goal_tolerance` (1 cm) of the end of their trajectories,
 or after `max_steps` (by default the trajectory's length plus 1000 steps), whichever comes first.
 Run i of a batch draws its noise from ``numpy.random.default_rng(seed + i)``.
 
@@ -22,6 +22,12 @@ phantom motion to the odometry of steps ``step .. step + n - 1``. `estimator` pi
 (`KalmanFilter`, the default and reference) or ``"robust"`` (`InnovationTestFilter`). With
 ``truth_to_controller`` the sensors and the filter run and are recorded as usual, but the controller is given
 the true state (to measure the controller's own recovery apart from the estimator's).
+
+n robots (`FormationConfig.robots`, the trajectory's robots): the same loop with one filter per robot; every
+pair's distance error is measured against its nominal distance in the formation. Obstacles
+(`atrgen.sim.obstacles.ObstacleSchedule`, as many as the config's `obstacles`): each step the controller gets
+where they are at that moment, and the clearance of every robot is recorded. With input-rate limits
+(`a_max`/`alpha_max`) the controller also gets the input applied in the previous step (zero at the start).
 """
 
 from __future__ import annotations
@@ -40,6 +46,7 @@ from atrgen.sim import metrics as m
 from atrgen.sim.controllers import CONVERGED, Controller
 from atrgen.sim.disturbances import Disturbance, Push, Slip, as_disturbances
 from atrgen.sim.kalman import P0, KalmanFilter
+from atrgen.sim.obstacles import ObstacleSchedule, clearances
 from atrgen.sim.plant import unicycle_step
 from atrgen.sim.robust import InnovationTestFilter
 from atrgen.sim.sensors import Q_ODOM, R_PHOTO, Odometry, Photogrammetry, wrap_angle
@@ -56,7 +63,7 @@ __all__ = [
     "ESTIMATORS",
 ]
 
-#: Default stop rule: both robots this close [m] to the end of their trajectories.
+#: Default stop rule: all robots this close [m] to the end of their trajectories.
 GOAL_TOLERANCE = 0.01
 #: Camera frames the filter takes of the standing robots before they start (see `simulate`).
 LOCALISATION_STEPS = 100
@@ -67,8 +74,8 @@ ESTIMATORS = ("thesis", "robust")
 
 
 def _goal_gaps(x: NDArray[np.float64], end: NDArray[np.float64]) -> NDArray[np.float64]:
-    """Distance of each robot of formation state `x` ``(6,)`` from its goal `end` ``(2, 2)`` (the stop rule's test)."""
-    return np.hypot(x[[0, 3]] - end[:, 0], x[[1, 4]] - end[:, 1])
+    """Distance of each robot of formation state `x` ``(3n,)`` from its goal `end` ``(n, 2)`` (the stop rule's test)."""
+    return np.hypot(x[0::3] - end[:, 0], x[1::3] - end[:, 1])
 
 
 @dataclass
@@ -82,9 +89,9 @@ class RunResult:
     distance: float
     delta: float
     ts: float
-    states: NDArray[np.float64]  # (steps + 1, 6) true states
-    estimates: NDArray[np.float64]  # (steps + 1, 6) what the controller saw
-    inputs: NDArray[np.float64]  # (steps, 4) applied inputs
+    states: NDArray[np.float64]  # (steps + 1, 3n) true states
+    estimates: NDArray[np.float64]  # (steps + 1, 3n) what the controller saw
+    inputs: NDArray[np.float64]  # (steps, 2n) applied inputs
     exit_status: list[str]
     iterations: NDArray[np.int64]
     solve_time_ms: NDArray[np.float64]  # as the solver reports it
@@ -96,9 +103,25 @@ class RunResult:
     errors: dict[str, NDArray[np.float64]] = field(default_factory=dict)
     estimator: str = "thesis"
     truth_to_controller: bool = False
-    filtered: NDArray[np.float64] | None = None  # (steps + 1, 6) the filter's estimate (None without sensors)
+    filtered: NDArray[np.float64] | None = None  # (steps + 1, 3n) the filter's estimate (None without sensors)
     disturbances: list[Disturbance] = field(default_factory=list)
     detections: list[tuple[int, int]] = field(default_factory=list)  # (state index, robot 1|2)
+    # n robots: the pairs (i < j, 0-based) and their nominal distances; None for the thesis's pair (l apart).
+    pairs: tuple[tuple[int, int], ...] | None = None
+    pair_distances: tuple[float, ...] | None = None
+    formation: tuple[tuple[float, float], ...] | None = None  # positions in the object's frame (for the plots)
+    obstacle_track: NDArray[np.float64] | None = None  # (steps + 1, K, 3) obstacle cx, cy, r at each state
+    obstacle_schedule: ObstacleSchedule | None = None
+
+    @property
+    def n_robots(self) -> int:
+        """Number of robots."""
+        return int(self.states.shape[1] // 3)
+
+    @property
+    def fleet(self) -> bool:
+        """More than two robots or obstacles: the figures of issue 13 (pairs, clearance) are reported."""
+        return self.pairs is not None or self.obstacle_track is not None
 
     @property
     def steps(self) -> int:
@@ -109,20 +132,28 @@ class RunResult:
         """Fill `errors` with the per-step errors of the thesis (§5.4) from the true states."""
         traj = self.trajectory
         x = self.states
+        robots = range(self.n_robots)
         e: dict[str, NDArray[np.float64]] = {}
-        e["traj"] = np.column_stack([m.trajectory_errors(x[:, 3 * j : 3 * j + 2], traj.positions(j)) for j in (0, 1)])
+        e["traj"] = np.column_stack([m.trajectory_errors(x[:, 3 * j : 3 * j + 2], traj.positions(j)) for j in robots])
         path, angle = [], []
-        for j in (0, 1):
+        for j in robots:
             d, a = m.path_errors(x[:, 3 * j : 3 * j + 2], x[:, 3 * j + 2], traj.positions(j), traj.phi[:, j])
             path.append(d)
             angle.append(a)
         e["path"] = np.column_stack(path)
         e["angle"] = np.column_stack(angle)
-        e["distance"] = m.distance_errors(x, self.distance)
+        if self.pairs is None:
+            e["distance"] = m.distance_errors(x, self.distance)
+        else:
+            assert self.pair_distances is not None
+            e["pairs"] = m.pair_distance_errors(x, self.pairs, self.pair_distances)
+            e["distance"] = np.max(e["pairs"], axis=1)  # the worst pair at each step
+        if self.obstacle_track is not None:
+            e["clearance"] = clearances(x, self.obstacle_track)
         # The filter's error (what the controller saw, unless it was given the truth).
         est = self.filtered if self.filtered is not None else self.estimates
         e["estimate"] = np.column_stack(
-            [np.hypot(*(est[:, 3 * j : 3 * j + 2] - x[:, 3 * j : 3 * j + 2]).T) for j in (0, 1)]
+            [np.hypot(*(est[:, 3 * j : 3 * j + 2] - x[:, 3 * j : 3 * j + 2]).T) for j in robots]
         )
         self.errors = e
 
@@ -133,6 +164,17 @@ class RunResult:
         e = self.errors
         final = _goal_gaps(self.states[-1], self.trajectory.end_positions())
         status = m.status_counts(self.exit_status)
+        fleet: dict[str, Any] = {}
+        if self.fleet:
+            fleet["robots"] = self.n_robots
+            if "pairs" in e:
+                assert self.pairs is not None
+                worst = np.max(e["pairs"], axis=0)
+                fleet["max_pair_distance_error_m"] = {
+                    f"{i + 1}-{j + 1}": float(v) for (i, j), v in zip(self.pairs, worst, strict=True)
+                }
+            if "clearance" in e:
+                fleet["min_obstacle_clearance_m"] = float(np.min(e["clearance"]))
         return {
             "seed": self.seed,
             "noise": self.noise,
@@ -164,6 +206,7 @@ class RunResult:
             "detections": [{"step": k, "robot": j} for k, j in self.detections],
             "false_detections": len(self.false_detections()),
             "disturbances": [self.disturbance_metrics(i) for i in range(len(self.disturbances))],
+            **fleet,
         }
 
     def _window(self, i: int) -> tuple[int, int, int]:
@@ -201,7 +244,7 @@ class RunResult:
             "max_input_change": _max_input_change(self.inputs, start, stop),
             "max_abs_input": [float(v) for v in np.max(np.abs(self.inputs[start:stop]), axis=0)]
             if stop > start and start < self.steps
-            else [0.0] * 4,
+            else [0.0] * self.inputs.shape[1],
             "not_converged": int(sum(s != CONVERGED for s in self.exit_status[start:stop])),
         }
         first = [k for k, r in self.detections if r == d.robot and start <= k < stop]
@@ -242,10 +285,10 @@ def _back_within(values: NDArray[np.float64], limit: float, ts: float) -> float 
 
 
 def _max_input_change(inputs: NDArray[np.float64], start: int, stop: int) -> list[float]:
-    """Largest |u_k - u_(k-1)| per input [v1 w1 v2 w2] for k in [max(start, 1), stop)."""
+    """Largest |u_k - u_(k-1)| per input [v1 w1 v2 w2 ..] for k in [max(start, 1), stop)."""
     lo, hi = max(start, 1), min(stop, inputs.shape[0])
     if hi <= lo:
-        return [0.0] * 4
+        return [0.0] * inputs.shape[1]
     du = np.abs(np.diff(inputs[lo - 1 : hi], axis=0))
     return [float(v) for v in np.max(du, axis=0)]
 
@@ -265,11 +308,13 @@ def simulate(
     disturbances: Any = (),
     estimator: str = "thesis",
     truth_to_controller: bool = False,
+    obstacles: ObstacleSchedule | None = None,
 ) -> RunResult:
     """Run the closed loop once along `trajectory` from its first point; see the module docstring.
 
     `noise_scale` multiplies the standard deviations of both sensors' noise (1 = the thesis's); the Kalman
     filter keeps the thesis's covariances, as a filter tuned once would when the sensors turn out worse.
+    `obstacles` (as many as ``config.obstacles``) move by their schedule; the controller sees them each step.
     """
     cfg = config or FormationConfig()
     if controller.horizon != cfg.N:
@@ -277,7 +322,22 @@ def simulate(
             f"controller {controller.name!r}: horizon {controller.horizon}, "
             f"expected N = {cfg.N} of the formation config"
         )
-    check_formation(trajectory, cfg.l, cfg.delta, cfg.v_max, cfg.w_max)
+    n_robots, nu = cfg.robots, cfg.nu
+    two_robot_pair = n_robots == 2 and cfg.formation is None  # the thesis's pair, measured as before
+    if trajectory.n_robots != n_robots:
+        raise ConfigError(
+            f"{trajectory.name}: got {trajectory.n_robots} robots, expected robots = {n_robots} of the formation config"
+        )
+    check_formation(
+        trajectory, cfg.l, cfg.delta, cfg.v_max, cfg.w_max, None if two_robot_pair else cfg.formation_points
+    )
+    if obstacles is not None and not isinstance(obstacles, ObstacleSchedule):
+        raise ConfigError(f"obstacles: got {obstacles!r}, expected an ObstacleSchedule or None")
+    if (len(obstacles) if obstacles is not None else 0) != cfg.obstacles:
+        raise ConfigError(
+            f"obstacles: got {len(obstacles) if obstacles is not None else 0} obstacle(s) to simulate, expected "
+            f"{cfg.obstacles} (FormationConfig.obstacles: the solver takes that many as parameters)"
+        )
     if not goal_tolerance > 0:
         raise ConfigError(f"goal_tolerance: got {goal_tolerance!r}, expected a number > 0 (metres)")
     cap = trajectory.n_steps + EXTRA_STEPS if max_steps is None else int(max_steps)
@@ -307,13 +367,13 @@ def simulate(
     odometry = Odometry(rng, Q_ODOM * variance_scale, noise=noise)
     camera = Photogrammetry(rng, R_PHOTO * variance_scale, noise=noise)
     x = trajectory.states()[0].copy()
-    kf = (InnovationTestFilter if estimator == "robust" else KalmanFilter)(x.reshape(2, 3), P0)
+    kf = (InnovationTestFilter if estimator == "robust" else KalmanFilter)(x.reshape(n_robots, 3), P0)
     if noise:
         # The robots stand still at the start while the cameras localise them: zero odometry increment
         # (no noise, as nothing moved), one photogrammetry update per period.
         for _ in range(localisation_steps):
-            kf.predict(np.zeros((2, 3)), ds=np.zeros(2))
-            kf.update(camera.measure(x.reshape(2, 3)))
+            kf.predict(np.zeros((n_robots, 3)), ds=np.zeros(n_robots))
+            kf.update(camera.measure(x.reshape(n_robots, 3)))
         x_hat0 = kf.state
     else:
         x_hat0 = x.copy()
@@ -329,21 +389,31 @@ def simulate(
     iterations: list[int] = []
     solve_ms: list[float] = []
     step_ms: list[float] = []
+    track = [obstacles.at(0.0)] if obstacles is not None else []
+    u_prev = np.zeros(nu)  # the robots stand still before the first step
     reached = False
     controller.reset()
     t_start = time.perf_counter()
     for k in range(cap):
         x_hat = estimates[-1]  # the filter's estimate (the true state without noise), as recorded
         xref, uref = trajectory.window(k, cfg.N)
+        extras: dict[str, Any] = {}  # only what the config's problem takes: two-robot controllers see 3 arguments
+        if obstacles is not None:
+            extras["obstacles"] = track[-1]
+        if cfg.input_rate:
+            extras["u_prev"] = u_prev
         t0 = time.perf_counter()
-        u, info = controller.solve(x_hat, xref, uref)
+        u, info = controller.solve(x_hat, xref, uref, **extras)
         step_ms.append(1e3 * (time.perf_counter() - t0))
         # The motors cannot exceed their limits whatever a solver returns.
-        u = np.clip(np.asarray(u, dtype=float).reshape(4), lower, upper)
-        x_next = unicycle_step(x.reshape(2, 3), u.reshape(2, 2), cfg.Ts).reshape(6)
+        u = np.clip(np.asarray(u, dtype=float).reshape(nu), lower, upper)
+        u_prev = u
+        x_next = unicycle_step(x.reshape(n_robots, 3), u.reshape(n_robots, 2), cfg.Ts).reshape(3 * n_robots)
+        if obstacles is not None:
+            track.append(obstacles.at((k + 1) * cfg.Ts))
         if noise:
-            ds = np.abs(u[[0, 2]]) * cfg.Ts
-            dx = odometry.measure(x.reshape(2, 3), x_next.reshape(2, 3), ds)
+            ds = np.abs(u[0::2]) * cfg.Ts
+            dx = odometry.measure(x.reshape(n_robots, 3), x_next.reshape(n_robots, 3), ds)
             for slip in slips:
                 if slip.step <= k < slip.step + slip.steps(cfg.Ts):
                     dx[slip.robot - 1] += slip.phantom_increment(x[3 * slip.robot - 1], cfg.Ts)
@@ -351,7 +421,7 @@ def simulate(
             x_next[3 * push.robot - 3 : 3 * push.robot] += push.displacement(x_next[3 * push.robot - 1])
         if noise:
             kf.predict(dx)
-            kf.update(camera.measure(x_next.reshape(2, 3)))
+            kf.update(camera.measure(x_next.reshape(n_robots, 3)))
         x = x_next
         states.append(x.copy())
         filtered.append(kf.state if noise else x.copy())
@@ -376,7 +446,7 @@ def simulate(
         ts=cfg.Ts,
         states=np.array(states),
         estimates=np.array(estimates),
-        inputs=np.array(inputs).reshape(-1, 4),
+        inputs=np.array(inputs).reshape(-1, nu),
         exit_status=statuses,
         iterations=np.array(iterations, dtype=np.int64),
         solve_time_ms=np.array(solve_ms),
@@ -389,6 +459,11 @@ def simulate(
         filtered=np.array(filtered) if noise else None,
         disturbances=events,
         noise_scale=float(noise_scale) if noise else 0.0,
+        pairs=None if two_robot_pair else tuple(cfg.pairs),
+        pair_distances=None if two_robot_pair else tuple(cfg.pair_distances),
+        formation=None if two_robot_pair else tuple(cfg.formation_points),
+        obstacle_track=np.array(track) if obstacles is not None else None,
+        obstacle_schedule=obstacles,
     )
     if noise and isinstance(kf, InnovationTestFilter):
         # Update u >= localisation_steps corrected the state of index u - localisation_steps + 1.
@@ -432,14 +507,24 @@ def aggregate(results: list[RunResult]) -> dict[str, Any]:
     statuses = [s for r in results for s in r.exit_status]
     counts = m.status_counts(statuses)
     iters = np.concatenate([r.iterations for r in results])
+    robots = range(results[0].n_robots)
+    fleet: dict[str, Any] = {}
+    if results[0].fleet:
+        fleet["robots"] = results[0].n_robots
+        if "max_pair_distance_error_m" in per[0]:
+            fleet["max_pair_distance_error_m"] = {
+                k: max(p["max_pair_distance_error_m"][k] for p in per) for k in per[0]["max_pair_distance_error_m"]
+            }
+        if "min_obstacle_clearance_m" in per[0]:
+            fleet["min_obstacle_clearance_m"] = min(p["min_obstacle_clearance_m"] for p in per)
     return {
         "runs": len(results),
         "reached_goal": all(p["reached_goal"] for p in per),
         "max_distance_error_m": max(p["max_distance_error_m"] for p in per),
-        "max_traj_error_m": [max(p["max_traj_error_m"][j] for p in per) for j in (0, 1)],
-        "max_path_error_m": [max(p["max_path_error_m"][j] for p in per) for j in (0, 1)],
-        "max_angle_error_rad": [max(p["max_angle_error_rad"][j] for p in per) for j in (0, 1)],
-        "final_goal_error_m": [max(p["final_goal_error_m"][j] for p in per) for j in (0, 1)],
+        "max_traj_error_m": [max(p["max_traj_error_m"][j] for p in per) for j in robots],
+        "max_path_error_m": [max(p["max_path_error_m"][j] for p in per) for j in robots],
+        "max_angle_error_rad": [max(p["max_angle_error_rad"][j] for p in per) for j in robots],
+        "final_goal_error_m": [max(p["final_goal_error_m"][j] for p in per) for j in robots],
         "steps": int(sum(p["steps"] for p in per)),
         "steps_per_run": {"min": min(p["steps"] for p in per), "max": max(p["steps"] for p in per)},
         "total_time_s": float(sum(p["total_time_s"] for p in per)),
@@ -451,12 +536,13 @@ def aggregate(results: list[RunResult]) -> dict[str, Any]:
         },
         "exit_status": counts["exit_status"],
         "not_converged": counts["not_converged"],
-        "max_input_change": [max(p["max_input_change"][j] for p in per) for j in range(4)],
+        "max_input_change": [max(p["max_input_change"][j] for p in per) for j in range(2 * len(robots))],
         "detections": int(sum(len(p["detections"]) for p in per)),
         "false_detections": int(sum(p["false_detections"] for p in per)),
         "disturbances": [
             _worst_disturbance([p["disturbances"][i] for p in per]) for i in range(len(per[0]["disturbances"]))
         ],
+        **fleet,
     }
 
 
@@ -475,10 +561,14 @@ def _worst_disturbance(runs: list[dict[str, Any]]) -> dict[str, Any]:
         "step": first["step"],
         "max_distance_error_m": max(r["max_distance_error_m"] for r in runs),
         "back_in_band_s": worst_time("back_in_band_s"),
-        "max_traj_error_m": [max(r["max_traj_error_m"][j] for r in runs) for j in (0, 1)],
+        "max_traj_error_m": [
+            max(r["max_traj_error_m"][j] for r in runs) for j in range(len(first["max_traj_error_m"]))
+        ],
         "traj_back_under_1cm_s": worst_time("traj_back_under_1cm_s"),
-        "max_input_change": [max(r["max_input_change"][j] for r in runs) for j in range(4)],
-        "max_abs_input": [max(r["max_abs_input"][j] for r in runs) for j in range(4)],
+        "max_input_change": [
+            max(r["max_input_change"][j] for r in runs) for j in range(len(first["max_input_change"]))
+        ],
+        "max_abs_input": [max(r["max_abs_input"][j] for r in runs) for j in range(len(first["max_abs_input"]))],
         "not_converged": int(sum(r["not_converged"] for r in runs)),
         "first_detection_s": worst_time("first_detection_s"),
         "estimate_reflected_s": worst_time("estimate_reflected_s"),

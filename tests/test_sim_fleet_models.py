@@ -1,0 +1,238 @@
+"""The simulation's models for n robots (issue 13) against the two-robot ones, trajectory files of n robots, and
+the moving obstacle; no solver."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+
+from atrgen.errors import ConfigError
+from atrgen.sim.kalman import KalmanFilter
+from atrgen.sim.obstacles import ObstacleSchedule, WalkingPerson, clearances
+from atrgen.sim.plant import formation_step, unicycle_step
+from atrgen.sim.sensors import Odometry, Photogrammetry
+from atrgen.sim.trajectories import (
+    CSV_COLUMNS,
+    check_formation,
+    csv_columns,
+    fleet_case,
+    load_trajectory,
+    s_curve,
+    thesis_case,
+)
+
+TRIANGLE = [[0.0, 0.0], [0.5, 0.0], [0.25, 0.433]]
+
+
+def random_poses(rng: np.random.Generator, n: int) -> tuple[np.ndarray, np.ndarray]:
+    x = rng.uniform(-2, 2, (n, 3))
+    u = np.column_stack([rng.uniform(-1, 1, n), rng.uniform(-3, 3, n)])
+    return x, u
+
+
+@pytest.mark.parametrize("n", [3, 4, 8])
+def test_formation_step_of_n_robots_is_each_robot_stepped_alone(n):
+    rng = np.random.default_rng(n)
+    x, u = random_poses(rng, n)
+    stacked = formation_step(x.reshape(-1), u.reshape(-1), 0.05)
+    for j in range(n):
+        np.testing.assert_allclose(stacked[3 * j : 3 * j + 3], unicycle_step(x[j], u[j], 0.05), rtol=0, atol=1e-15)
+
+
+def test_formation_step_of_two_robots_is_the_first_two_of_three():
+    rng = np.random.default_rng(7)
+    x, u = random_poses(rng, 3)
+    two = formation_step(x[:2].reshape(-1), u[:2].reshape(-1), 0.01)
+    three = formation_step(x.reshape(-1), u.reshape(-1), 0.01)
+    np.testing.assert_array_equal(two, three[:6])
+
+
+@pytest.mark.parametrize("x, u", [(np.zeros(9), np.zeros(4)), (np.zeros(8), np.zeros(6)), (np.zeros((3, 3)), 0)])
+def test_formation_step_rejects_mismatched_sizes(x, u):
+    with pytest.raises(ValueError, match=r"expected a state of shape \(3n,\) and an input of shape \(2n,\)"):
+        formation_step(x, u, 0.01)
+
+
+def test_kalman_filter_of_n_robots_is_n_independent_filters():
+    # Per-robot filters, as the thesis has them: filtering three robots at once must equal three one-robot filters.
+    rng = np.random.default_rng(1)
+    x0 = rng.uniform(-1, 1, (3, 3))
+    together = KalmanFilter(x0)
+    alone = [KalmanFilter(x0[j]) for j in range(3)]
+    for _ in range(50):
+        dx = rng.normal(0, 0.002, (3, 3))
+        z = together.x + rng.normal(0, 0.004, (3, 3))
+        together.predict(dx)
+        together.update(z)
+        for j, kf in enumerate(alone):
+            kf.predict(dx[j])
+            kf.update(z[j])
+    for j, kf in enumerate(alone):
+        np.testing.assert_allclose(together.x[j], kf.x[0], rtol=0, atol=1e-15)
+        np.testing.assert_allclose(together.P[j], kf.P[0], rtol=0, atol=1e-18)
+
+
+def test_sensors_give_the_first_robots_of_a_fleet_the_noise_of_the_pair():
+    # Robot j's noise is row j of one standard-normal draw, so a fleet's first two robots see what the thesis's
+    # pair sees with the same seed: the two-robot simulation's random stream is that of the n-robot code.
+    pair = Photogrammetry(np.random.default_rng(5)).measure(np.zeros((2, 3)))
+    fleet = Photogrammetry(np.random.default_rng(5)).measure(np.zeros((3, 3)))
+    np.testing.assert_array_equal(fleet[:2], pair)
+    assert np.all(fleet[2] != 0.0)
+    ones = np.ones((3, 3))
+    pair = Odometry(np.random.default_rng(9)).measure(np.zeros((2, 3)), ones[:2], np.ones(2))
+    fleet = Odometry(np.random.default_rng(9)).measure(np.zeros((3, 3)), ones, np.ones(3))
+    np.testing.assert_array_equal(fleet[:2], pair)
+
+
+# -- trajectories ------------------------------------------------------------------------------------------------
+
+
+def test_fleet_case_holds_every_pair_and_matches_case_2_for_the_first_pair():
+    t = fleet_case(TRIANGLE, 0.01)
+    two = thesis_case(2)
+    assert t.n_robots == 3 and t.n_steps == two.n_steps == 3200
+    np.testing.assert_array_equal(t.X[:, :2], two.X)
+    np.testing.assert_array_equal(t.Y[:, :2], two.Y)
+    check_formation(t, 0.5, 1e-9, 1.0, 10.0, TRIANGLE)
+    nominal = math.hypot(0.25, 0.433)
+    np.testing.assert_allclose(t.reference_distance(0, 2), nominal, atol=1e-12)
+    # Robot 3 starts ahead of the pair (object y = ahead of the start heading, x to its right).
+    assert t.X[0, 2] == pytest.approx(0.433) and t.Y[0, 2] == pytest.approx(-0.25)
+    coarse = fleet_case(TRIANGLE, 0.05)
+    assert coarse.n_steps == 640
+    # The same path in seconds: the end points agree to the discretisation of the speed ramps.
+    np.testing.assert_allclose(coarse.end_positions(), t.end_positions(), atol=0.01)
+
+
+def test_states_and_inputs_stack_per_robot():
+    t = fleet_case(TRIANGLE, 0.05)
+    x, u = t.states(), t.inputs()
+    assert x.shape == (640, 9) and u.shape == (640, 6)
+    np.testing.assert_array_equal(x[:, 6:9], np.column_stack([t.X[:, 2], t.Y[:, 2], t.phi[:, 2]]))
+    np.testing.assert_array_equal(u[:, 4:6], np.column_stack([t.v[:, 2], t.omega[:, 2]]))
+    xr, ur = t.window(638, 5)
+    assert xr.shape == (6, 9) and ur.shape == (5, 6)
+
+
+def test_check_formation_names_the_pair_and_the_robot_count():
+    t = fleet_case(TRIANGLE, 0.05)
+    with pytest.raises(ConfigError, match=r"robots 1 and 3 are 0.499989 m apart, expected 0.6 ± 0.005"):
+        check_formation(t, 0.5, 0.005, 1.0, 10.0, [[0.0, 0.0], [0.5, 0.0], [0.0, 0.6]])
+    with pytest.raises(ConfigError, match=r"got 3 robots, expected 2 \(the two-robot formation\)"):
+        check_formation(t, 0.5, 0.005, 1.0, 10.0)
+    with pytest.raises(ConfigError, match=r"got 3 robots, expected 4"):
+        check_formation(t, 0.5, 0.005, 1.0, 10.0, TRIANGLE + [[0.0, 1.0]])
+
+
+def write_fleet_csv(path, traj, columns) -> None:
+    cells = {
+        f"{f}{j + 1}": getattr(traj, f)[:, j] for j in range(traj.n_robots) for f in ("X", "Y", "phi", "v", "omega")
+    }
+    rows = [",".join(columns)] + [",".join(repr(float(cells[c][k])) for c in columns) for k in range(traj.n_steps)]
+    path.write_text("\n".join(rows) + "\n")
+
+
+@pytest.mark.parametrize("n", [3, 4])
+def test_csv_and_json_of_n_robots_round_trip(tmp_path, n):
+    formation = [[0.0, 0.0], [0.5, 0.0], [0.25, 0.433], [0.25, -0.433]][:n]
+    t = s_curve(n_steps=400, s_length=0.5, formation=formation)
+    columns = list(csv_columns(n))
+    np.random.default_rng(n).shuffle(columns)  # any order
+    write_fleet_csv(tmp_path / "t.csv", t, columns)
+    (tmp_path / "t.json").write_text(
+        json.dumps(
+            {"robots": [{f: getattr(t, f)[:, j].tolist() for f in ("X", "Y", "phi", "v", "omega")} for j in range(n)]}
+        )
+    )
+    for name in ("t.csv", "t.json"):
+        got = load_trajectory(tmp_path / name, ts=0.01)
+        assert got.n_robots == n
+        np.testing.assert_array_equal(got.states(), t.states())
+        np.testing.assert_array_equal(got.inputs(), t.inputs())
+        got = load_trajectory(tmp_path / name, ts=0.01, robots=n)
+        assert got.n_robots == n
+
+
+def test_csv_columns_of_two_robots_are_the_thesis_header():
+    assert csv_columns(2) == CSV_COLUMNS
+
+
+@pytest.mark.parametrize(
+    "header, robots, message",
+    [
+        (",".join(csv_columns(3)[:-1]), None, r"header has missing omega3; expected the columns X1,.*\(2 to 8 robots"),
+        (",".join(csv_columns(3)), 2, r"header has unknown 'X3', 'Y3', 'phi3', 'v3', 'omega3'.*\(2 robots"),
+        (",".join(csv_columns(2)), 3, r"missing X3, Y3, phi3, v3, omega3.*\(3 robots"),
+        (",".join(csv_columns(8)) + ",X9", None, r"header has unknown 'X9'"),
+        (",".join(csv_columns(3)) + ",X2", None, r"header has repeated X2"),
+    ],
+)
+def test_csv_header_errors_name_the_columns_and_the_robots(tmp_path, header, robots, message):
+    path = tmp_path / "bad.csv"
+    path.write_text(header + "\n" + "\n".join([",".join(["0"] * len(header.split(",")))] * 2) + "\n")
+    with pytest.raises(ConfigError, match=message) as err:
+        load_trajectory(path, robots=robots)
+    assert str(path) in str(err.value)
+
+
+ROBOT = {"X": [0, 1], "Y": [0, 0], "phi": [0, 0], "v": [0, 0], "omega": [0, 0]}
+
+
+@pytest.mark.parametrize(
+    "doc, robots, message",
+    [
+        ({"robots": [ROBOT]}, None, r"robots: got .*, expected a list of 2 to 8 objects"),
+        ({"robots": [ROBOT] * 9}, None, r"expected a list of 2 to 8 objects"),
+        ({"robots": [ROBOT] * 3}, 2, r"expected a list of 2 objects"),
+        ({"robots": [ROBOT, ROBOT, {**ROBOT, "omega": [0, "x"]}]}, None, r"robots\[2\]\.omega\[1\]: got 'x'"),
+        ({"robots": [ROBOT, ROBOT, {**ROBOT, "X": [0]}]}, 3, r"robots\[2\]\.X: got 1 values, expected 2"),
+    ],
+)
+def test_json_errors_of_n_robots_name_the_field(tmp_path, doc, robots, message):
+    path = tmp_path / "bad.json"
+    path.write_text(json.dumps(doc))
+    with pytest.raises(ConfigError, match=message) as err:
+        load_trajectory(path, ts=0.01, robots=robots)
+    assert str(path) in str(err.value)
+
+
+# -- the person ---------------------------------------------------------------------------------------------------
+
+
+def test_walking_person_walks_in_stands_and_walks_away():
+    p = WalkingPerson(start=(4.0, 0.0), stand=(1.0, 0.0), leave_to=(1.0, 2.0), arrive_s=5.0, stand_s=3.0, speed=1.5)
+    assert p.centre(0.0) == (4.0, 0.0)  # waits: sets off at 5 - 3 / 1.5 = 3 s
+    assert p.centre(3.0) == (4.0, 0.0)
+    assert p.centre(4.0) == pytest.approx((2.5, 0.0))
+    assert p.centre(5.0) == (1.0, 0.0) and p.centre(8.0) == (1.0, 0.0)
+    assert p.centre(8.0 + 2.0 / 3.0) == pytest.approx((1.0, 1.0))
+    assert p.centre(100.0) == (1.0, 2.0)
+    schedule = ObstacleSchedule((p, WalkingPerson((0, 0), (0, 0), (0, 0), 0.0, radius=0.5)))
+    np.testing.assert_array_equal(schedule.at(6.0), [[1.0, 0.0, 0.3], [0.0, 0.0, 0.5]])
+
+
+@pytest.mark.parametrize(
+    "kwargs, message",
+    [
+        ({"speed": 0.0}, r"WalkingPerson.speed: got 0.0, expected a finite number > 0"),
+        ({"radius": -1.0}, r"WalkingPerson.radius: got -1.0"),
+        ({"stand_s": float("nan")}, r"WalkingPerson.stand_s: got nan, expected a finite number >= 0"),
+        ({"stand": (1.0,)}, r"WalkingPerson.stand: got \(1.0,\), expected a point \[x, y\]"),
+        ({"start": (0.0, math.inf)}, r"WalkingPerson.start: got .*, expected finite coordinates"),
+    ],
+)
+def test_walking_person_rejects_bad_fields(kwargs, message):
+    fields = {"start": (0.0, 0.0), "stand": (1.0, 0.0), "leave_to": (0.0, 0.0), "arrive_s": 1.0, **kwargs}
+    with pytest.raises(ConfigError, match=message):
+        WalkingPerson(**fields)
+
+
+def test_clearance_is_the_nearest_robot_to_the_nearest_edge():
+    states = np.array([[0.0, 0.0, 0.0, 2.0, 0.0, 0.0, 5.0, 5.0, 0.0]])
+    obstacles = np.array([[[1.0, 0.0, 0.3], [2.0, 1.0, 0.5]]])
+    # robot 1: 1 - 0.3 = 0.7 from the first; robot 2: 1 - 0.3 = 0.7 from the first, 1 - 0.5 = 0.5 from the second.
+    np.testing.assert_allclose(clearances(states, obstacles), [0.5])
