@@ -109,14 +109,17 @@ def read_config(path: Path) -> dict[str, Any]:
 
 
 def formation_spec(config: FormationConfig) -> ProblemSpec:
-    """The two-ATR problem of `config`, as `atrgen build` and `atrgen sim` build it."""
+    """The formation problem of `config` (two ATRs by default), as `atrgen build` and `atrgen sim` build it."""
     from atrgen.formation import formation_notes, formation_problem
 
     return ProblemSpec(
         default_name=DEFAULT_PROBLEM,
         problem=formation_problem(config),
         solver=config.solver,
-        description="Two-ATR constant-distance NMPC (thesis approach C)",
+        description="Two-ATR constant-distance NMPC (thesis approach C)"
+        if config.is_two_robot_default
+        else f"{config.robots}-ATR formation NMPC ({config.obstacles} obstacles"
+        f"{', input-rate limits' if config.input_rate else ''})",
         extra_manifest={"formation": {k: v for k, v in config.to_dict().items() if k != "solver"}},
         notes=formation_notes(config),
     )
@@ -132,7 +135,8 @@ register(
     BuiltinProblem(
         name=DEFAULT_PROBLEM,
         summary="two differential-drive ATRs carrying one object at 0.5 m ± 5 mm (thesis approach C)",
-        config_keys="N, Ts, q, qf, r, l, delta, v_max, w_max, discretisation, Q, Qf, R and a [solver] table",
+        config_keys="N, Ts, q, qf, r, l, delta, v_max, w_max, discretisation, Q, Qf, R, distance_constraint, "
+        "band_penalty_weight, robots, formation, obstacles, obstacle_margin, a_max, alpha_max and a [solver] table",
         make=_formation_from_config,
     )
 )
