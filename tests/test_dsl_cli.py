@@ -132,8 +132,8 @@ def test_bad_options_exit_2(tmp_path: Path) -> None:
 def test_a_config_error_shows_the_usage_of_the_failing_subcommand(tmp_path: Path) -> None:
     code, out = _run("build", "--no-build", "--name", "Bad Name", "--out", str(tmp_path / "o"))
     assert code == 2 and out.startswith("Usage: atrgen build [OPTIONS] [PROBLEM]")
-    code, out = _run("sim", "--case", "3")
-    assert code == 2 and out.startswith("Usage: atrgen sim [OPTIONS]") and "--case: got '3'" in out
+    code, out = _run("sim", "--case", "4")
+    assert code == 2 and out.startswith("Usage: atrgen sim [OPTIONS]") and "--case: got '4'" in out
 
 
 def test_help_has_examples() -> None:

@@ -166,7 +166,7 @@ def test_cli_sim_with_ipopt_on_a_trajectory_file(tmp_path):
 @pytest.mark.parametrize(
     "args, message",
     [
-        (["--case", "3"], "--case: got '3', expected 1, 2 or a .csv/.json trajectory file"),
+        (["--case", "4"], "--case: got '4', expected 1, 2, 3 or a .csv/.json trajectory file"),
         (["--case", "missing.csv"], "does not exist"),
         (["--case", "1", "--seed", "-1"], "x>=0"),
         (["--case", "1", "--server", "nohost"], "--server: got 'nohost'"),

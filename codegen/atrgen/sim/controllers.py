@@ -26,12 +26,11 @@ import numpy as np
 from numpy.typing import NDArray
 
 from atrgen.formation import (
-    NU,
-    NX,
     FormationConfig,
     euler_step,
     exact_unicycle_step,
-    pack_parameters,
+    obstacle_clearance_squared,
+    pair_distances_squared,
     rk4_step,
     unicycle_rhs,
 )
@@ -124,17 +123,23 @@ class InProcessController(TcpController):
 
 
 class IpoptController:
-    """Approach B: IPOPT through CasADi, single shooting, the distance as hard constraints."""
+    """Approach B: IPOPT through CasADi, single shooting, the distance as hard constraints.
+
+    n robots: every pair's distance in its band, every robot's obstacle clearance and the input-rate limits
+    (first stage against u_prev) as hard constraints too, stage by stage.
+    """
 
     name = "ipopt"
 
     def __init__(self, config: FormationConfig | None = None, ipopt_options: dict[str, Any] | None = None) -> None:
         self.config = cfg = config or FormationConfig()
         self.horizon = n = cfg.N
-        u = ca.SX.sym("u", NU * n)
-        p = ca.SX.sym("p", NX + NX * (n + 1) + NU * n)
-        xref = p[NX : NX + NX * (n + 1)]
-        uref = p[NX + NX * (n + 1) :]
+        nx, nu, lay = cfg.nx, cfg.nu, cfg.layout
+        u = ca.SX.sym("u", nu * n)
+        p = ca.SX.sym("p", cfg.n_parameters)
+        xref = p[nx : lay.uref_offset]
+        uref = p[lay.uref_offset : lay.obstacles_offset]
+        obstacles = p[lay.obstacles_offset : lay.u_prev_offset]
         q = ca.diag(ca.DM(cfg.q_diag))
         qf = ca.diag(ca.DM(cfg.qf_diag))
         r = ca.diag(ca.DM(cfg.r_diag))
@@ -146,25 +151,46 @@ class IpoptController:
                 return euler_step(unicycle_rhs, x, ui, cfg.Ts)
             return exact_unicycle_step(x, ui, cfg.Ts)
 
-        x = p[:NX]
+        x = p[:nx]
         cost = 0
-        g = []
+        g: list[Any] = []
+        lbg: list[float] = []
+        ubg: list[float] = []
+        band_lo = [(d - cfg.delta) ** 2 for d in cfg.pair_distances]
+        band_hi = [(d + cfg.delta) ** 2 for d in cfg.pair_distances]
+        clear_rows = cfg.obstacles * cfg.robots
         for i in range(n):
-            ui = u[NU * i : NU * (i + 1)]
-            xt = x - xref[NX * i : NX * (i + 1)]
-            ut = ui - uref[NU * i : NU * (i + 1)]
+            ui = u[nu * i : nu * (i + 1)]
+            xt = x - xref[nx * i : nx * (i + 1)]
+            ut = ui - uref[nu * i : nu * (i + 1)]
             cost += 0.5 * (ca.bilin(q, xt, xt) + ca.bilin(r, ut, ut))
             x = step(x, ui)
-            g.append((x[0] - x[3]) ** 2 + (x[1] - x[4]) ** 2)
-        xt = x - xref[NX * n : NX * (n + 1)]
+            g.append(pair_distances_squared(x, cfg.pairs))
+            lbg += band_lo
+            ubg += band_hi
+            if cfg.obstacles:
+                g.append(obstacle_clearance_squared(x, obstacles, cfg.robots, cfg.obstacle_margin))
+                lbg += [0.0] * clear_rows
+                ubg += [math.inf] * clear_rows
+        if cfg.input_rate:
+            previous = p[lay.u_prev_offset : lay.length]
+            limits = [(j, lim * cfg.Ts) for j, lim in enumerate((cfg.a_max, cfg.alpha_max)) if lim is not None]
+            for i in range(n):
+                ui = u[nu * i : nu * (i + 1)]
+                for robot in range(cfg.robots):
+                    for j, bound in limits:
+                        g.append(ui[2 * robot + j] - previous[2 * robot + j])
+                        lbg.append(-bound)
+                        ubg.append(bound)
+                previous = ui
+        xt = x - xref[nx * n : nx * (n + 1)]
         cost += 0.5 * ca.bilin(qf, xt, xt)
         options = {"ipopt.print_level": 0, "print_time": False, "ipopt.sb": "yes"}
         options.update(ipopt_options or {})
         self._solver = ca.nlpsol("atr_ipopt", "ipopt", {"x": u, "p": p, "f": cost, "g": ca.vertcat(*g)}, options)
-        bound = np.tile([cfg.v_max, cfg.w_max, cfg.v_max, cfg.w_max], n)
+        bound = np.tile([cfg.v_max, cfg.w_max], cfg.robots * n)
         self._lbx, self._ubx = -bound, bound
-        self._lbg = np.full(n, (cfg.l - cfg.delta) ** 2)
-        self._ubg = np.full(n, (cfg.l + cfg.delta) ** 2)
+        self._lbg, self._ubg = np.array(lbg), np.array(ubg)
         self._previous: NDArray[np.float64] | None = None
 
     def reset(self) -> None:
@@ -172,14 +198,20 @@ class IpoptController:
         self._previous = None
 
     def solve(
-        self, x_hat: NDArray[np.float64], xref: NDArray[np.float64], uref: NDArray[np.float64]
+        self,
+        x_hat: NDArray[np.float64],
+        xref: NDArray[np.float64],
+        uref: NDArray[np.float64],
+        obstacles: NDArray[np.float64] | None = None,
+        u_prev: NDArray[np.float64] | None = None,
     ) -> tuple[NDArray[np.float64], dict[str, Any]]:
         """Solve from the previous solution shifted by one stage (the reference inputs at the first step)."""
-        p = pack_parameters(x_hat, xref, uref)
+        p = self.config.pack_parameters(x_hat, xref, uref, obstacles, u_prev)
+        nu = self.config.nu
         if self._previous is None:
             guess = np.asarray(uref, dtype=float).reshape(-1)
         else:
-            guess = np.concatenate([self._previous[NU:], self._previous[-NU:]])
+            guess = np.concatenate([self._previous[nu:], self._previous[-nu:]])
         guess = np.clip(guess, self._lbx, self._ubx)
         t0 = time.perf_counter()
         with sigint_after_call():  # IPOPT would swallow Ctrl-C
@@ -196,4 +228,4 @@ class IpoptController:
             "solve_time_ms": elapsed_ms,
             "cost": float(sol["f"]),
         }
-        return u[:NU].copy(), info
+        return u[:nu].copy(), info

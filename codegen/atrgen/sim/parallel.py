@@ -104,9 +104,10 @@ class SolverSource:
 class RunSpec:
     """Everything one closed-loop run needs; `key()` names its outcome.
 
-    `case` is ``"1"``, ``"2"``, ``"3"`` (the fleet case; its obstacles come in `sim_options`) or the path of a trajectory file (.csv/.json). `sim_options` holds further keyword
-    arguments of `simulate` as sorted ``(name, value)`` pairs (values must pickle). `labels` are extra columns for
-    a campaign's results table and play no part in the run.
+    `case` is ``"1"``, ``"2"``, ``"3"`` (the fleet case; its obstacles come in `sim_options`) or the path of a
+    trajectory file (.csv/.json). `sim_options` holds further keyword arguments of `simulate` as sorted
+    ``(name, value)`` pairs (values must pickle). `labels` are extra columns for a campaign's results table and
+    play no part in the run.
     """
 
     case: str

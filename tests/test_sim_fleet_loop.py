@@ -1,0 +1,85 @@
+"""Case 3 in closed loop (issue 13): three robots carry a triangle along the S-curve past a person, with the
+generated solver in this process (the case's own crate, built once per module), over 10 seeds."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from atrgen.sim.controllers import InProcessController
+from atrgen.sim.fleet import case3_config, case3_obstacles, case3_trajectory
+from atrgen.sim.report import format_table
+from atrgen.sim.runner import aggregate, simulate
+
+pytestmark = pytest.mark.cargo
+
+SEEDS = range(10)
+
+
+@pytest.fixture(scope="module")
+def case3_crate(tmp_path_factory: pytest.TempPathFactory, require_cargo: str):
+    from atrgen.build import build_crate
+    from atrgen.problems import formation_spec
+    from atrgen.settings import BuildSettings
+
+    spec = formation_spec(case3_config())
+    out = tmp_path_factory.mktemp("crates") / "atr_fleet3"
+    result = build_crate(
+        spec.problem,
+        BuildSettings(name="atr_fleet3", out_dir=out),
+        spec.solver,
+        description=spec.description,
+        extra_manifest=spec.extra_manifest,
+        notes=spec.notes,
+        python=True,
+    )
+    assert result.extension is not None
+    return out
+
+
+@pytest.fixture(scope="module")
+def case3_runs(case3_crate):
+    from atrgen.inprocess import load_solver
+
+    cfg = case3_config()
+    traj = case3_trajectory(cfg)
+    person = case3_obstacles(traj, cfg.Ts)
+    controller = InProcessController(load_solver(case3_crate), cfg)
+    return [simulate(traj, controller, cfg, seed=seed, obstacles=person) for seed in SEEDS]
+
+
+def test_case_3_keeps_the_formation_and_the_clearance_on_every_seed(case3_runs):
+    cfg = case3_config()
+    for r in case3_runs:
+        m = r.metrics()
+        assert m["reached_goal"], (r.seed, m["final_goal_error_m"])
+        assert m["not_converged"] == 0, (r.seed, m["exit_status"])
+        # Every pair within its band, with room: the filter's ~1 mm noise is the error's source.
+        assert m["max_distance_error_m"] < 0.8 * cfg.delta, (r.seed, m["max_pair_distance_error_m"])
+        # The robots' centres stay outside the person's circle and keep most of the margin.
+        assert m["min_obstacle_clearance_m"] > 0.5 * cfg.obstacle_margin, (r.seed, m["min_obstacle_clearance_m"])
+
+
+def test_case_3_the_person_holds_the_robots_back(case3_runs):
+    # Without the person the robots would track their reference within millimetres; the person stands in the
+    # path, so while they stand the robots fall behind by more than the person's diameter: they stopped short
+    # or went around, and did not drive through.
+    cfg = case3_config()
+    r = case3_runs[0]
+    person = r.obstacle_schedule.obstacles[0]
+    standing = slice(int(person.arrive_s / cfg.Ts), int((person.arrive_s + person.stand_s) / cfg.Ts))
+    assert np.max(r.errors["traj"][standing]) > 2 * person.radius
+    # Before the person walks in, the robots are on their references (an unobstructed formation).
+    assert np.max(r.errors["traj"][: int(4.0 / cfg.Ts)]) < 0.01
+
+
+def test_case_3_table_and_metrics_have_the_fleet_figures(case3_runs):
+    agg = aggregate(case3_runs)
+    assert agg["robots"] == 3 and agg["runs"] == len(SEEDS)
+    assert set(agg["max_pair_distance_error_m"]) == {"1-2", "1-3", "2-3"}
+    assert agg["max_distance_error_m"] == max(agg["max_pair_distance_error_m"].values())
+    assert len(agg["max_traj_error_m"]) == len(agg["max_path_error_m"]) == 3
+    assert len(agg["max_input_change"]) == 6
+    table = format_table([("atrgen inprocess", agg)], 3)
+    for row in ("max error ATR3 from T3", "max error ATR3 from P3", "max formation error, all pairs", "min obstacle"):
+        assert row in table
