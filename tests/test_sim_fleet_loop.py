@@ -45,7 +45,7 @@ def case3_runs(case3_crate):
     traj = case3_trajectory(cfg)
     person = case3_obstacles(traj, cfg.Ts)
     controller = InProcessController(load_solver(case3_crate), cfg)
-    return [simulate(traj, controller, cfg, seed=seed, obstacles=person) for seed in SEEDS]
+    return [simulate(traj, controller, cfg, seed=seed, obstacles=person, reference="planner") for seed in SEEDS]
 
 
 def test_case_3_keeps_the_formation_and_the_clearance_on_every_seed(case3_runs):
@@ -60,17 +60,18 @@ def test_case_3_keeps_the_formation_and_the_clearance_on_every_seed(case3_runs):
         assert m["min_obstacle_clearance_m"] > 0.5 * cfg.obstacle_margin, (r.seed, m["min_obstacle_clearance_m"])
 
 
-def test_case_3_the_person_holds_the_robots_back(case3_runs):
-    # Without the person the robots would track their reference within millimetres; the person stands in the
-    # path, so while they stand the robots fall behind by more than the person's diameter: they stopped short
-    # or went around, and did not drive through.
+def test_case_3_the_robots_wait_at_the_clearance_circle(case3_runs):
+    # The planner stops the reference at the solver's circle (radius r + margin) and waits while the person
+    # stands there: the robots come up to the circle (their clearance nearly the margin) and stand for a while.
     cfg = case3_config()
-    r = case3_runs[0]
-    person = r.obstacle_schedule.obstacles[0]
-    standing = slice(int(person.arrive_s / cfg.Ts), int((person.arrive_s + person.stand_s) / cfg.Ts))
-    assert np.max(r.errors["traj"][standing]) > 2 * person.radius
-    # Before the person walks in, the robots are on their references (an unobstructed formation).
-    assert np.max(r.errors["traj"][: int(4.0 / cfg.Ts)]) < 0.01
+    for r in case3_runs:
+        m = r.metrics()
+        assert m["reference_held_s"] > 0.5, (r.seed, m["reference_held_s"])
+        assert m["min_obstacle_clearance_m"] < cfg.obstacle_margin + 0.02, (r.seed, m["min_obstacle_clearance_m"])
+        # Slowing down, waiting and speeding up within the rate limits: the robots stay on the planner's reference.
+        assert max(m["max_traj_error_m"]) < 0.01 and max(m["max_path_error_m"]) < 0.005, (r.seed, m)
+        du = np.array(m["max_input_change"])
+        assert np.all(du[0::2] <= cfg.a_max * cfg.Ts * 1.01) and np.all(du[1::2] <= cfg.alpha_max * cfg.Ts * 1.01)
 
 
 def test_case_3_table_and_metrics_have_the_fleet_figures(case3_runs):

@@ -419,7 +419,9 @@ def sim_command(
         "truth_to_controller": truth_to_controller,
     }
     if obstacles is not None:
+        # The fleet case's planner stops the reference short of the person (sim/obstacles.py, WaitingPlanner).
         sim_options["obstacles"] = obstacles
+        sim_options["reference"] = "planner"
     jobs = min(jobs or default_jobs(), runs)
     # Before the runs, so a bad --out costs no simulation time.
     for name in controllers:

@@ -11,13 +11,14 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from atrgen.errors import ConfigError
 
-__all__ = ["WalkingPerson", "ObstacleSchedule", "PERSON_RADIUS", "clearances"]
+__all__ = ["WalkingPerson", "ObstacleSchedule", "WaitingPlanner", "PERSON_RADIUS", "clearances"]
 
 #: A standing person seen from above, as a circle [m] (shoulders ~0.5 m wide, plus some room for arms).
 PERSON_RADIUS = 0.3
@@ -120,3 +121,78 @@ def clearances(states: ArrayLike, obstacles: ArrayLike) -> NDArray[np.float64]:
     gap = np.hypot(*np.moveaxis(pos - obs[:, None, :, :2], -1, 0)) - obs[:, None, :, 2]
     result: NDArray[np.float64] = gap.min(axis=(1, 2))
     return result
+
+
+class WaitingPlanner:
+    """The reference as a planner that sees the obstacles gives it: the trajectory re-timed so that it slows down
+    and stops short of every obstacle's clearance circle widened by `buffer` (radius r + `margin` + `buffer`),
+    waits while the way is blocked and speeds up again when it is clear.
+
+    The planner's state is a progress index sigma along the trajectory (fractional: points between samples are
+    interpolated linearly) and a pace s in [0, 1] (trajectory samples per step; 1 = the trajectory's own timing).
+    The pace changes by at most `pace_step` per step, the trajectory's top speed times that per Ts being
+    `decel` m/s^2, and is capped so that the reference can stop before the first blocked sample. A reference that
+    ran on through a person would pull the robots into the constraint ever harder, and one that stopped at once
+    would ask the robots to brake harder than their rate limits allow: the solver then mostly stops at its
+    iteration limit (docs/BENCHMARKS.md). The windows' reference inputs are the trajectory's scaled by the pace.
+    """
+
+    def __init__(self, trajectory: Any, margin: float, ts: float, buffer: float = 0.0, decel: float = 0.25) -> None:
+        self.trajectory = trajectory
+        self.radius_extra = float(margin) + float(buffer)
+        self._states = trajectory.states()
+        self._inputs = trajectory.inputs()
+        self._x = np.asarray(trajectory.X)
+        self._y = np.asarray(trajectory.Y)
+        top = float(np.max(np.abs(trajectory.v))) or 1.0
+        self.pace_step = float(decel) * ts / top
+        self.sigma = 0.0
+        self.pace = 0.0
+
+    def reset(self) -> None:
+        """Back to the trajectory's start, standing."""
+        self.sigma, self.pace = 0.0, 0.0
+
+    def _stop_index(self, lookahead: int, obstacles: NDArray[np.float64]) -> float:
+        """The last sample before the first one (from sigma on, `lookahead` samples) inside a widened circle."""
+        last = self.trajectory.n_steps - 1
+        first = int(math.floor(self.sigma))
+        idx = np.arange(first, min(first + lookahead, last) + 1)
+        obs = np.asarray(obstacles, dtype=float).reshape(-1, 3)
+        gap = np.hypot(self._x[idx][:, :, None] - obs[:, 0], self._y[idx][:, :, None] - obs[:, 1])
+        inside = np.any(gap < obs[:, 2] + self.radius_extra, axis=(1, 2))
+        if not inside.any():
+            return float(last)
+        return max(self.sigma, float(idx[int(np.argmax(inside))] - 1))
+
+    def _advance(self, sigma: float, pace: float, stop: float) -> tuple[float, float]:
+        braking = math.sqrt(2.0 * self.pace_step * max(0.0, stop - sigma))
+        pace = max(0.0, min(1.0, pace + self.pace_step, braking))
+        return min(sigma + pace, stop), pace
+
+    def _point(self, sigma: float, pace: float) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        k = int(math.floor(sigma))
+        k1 = min(k + 1, self.trajectory.n_steps - 1)
+        f = sigma - k
+        state = (1.0 - f) * self._states[k] + f * self._states[k1]
+        return state, pace * ((1.0 - f) * self._inputs[k] + f * self._inputs[k1])
+
+    def reference_state(self) -> NDArray[np.float64]:
+        """The reference state at the current progress (what the trajectory error is measured from)."""
+        return self._point(self.sigma, self.pace)[0]
+
+    def window(self, horizon: int, obstacles: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """References ``(N+1, 3n)``, ``(N, 2n)`` with `obstacles` ``(K, 3)`` where they are now; the planner then
+        moves on by one step."""
+        stop = self._stop_index(3 * horizon, obstacles)
+        sigma, pace = self.sigma, self.pace
+        states, inputs = [], []
+        for i in range(horizon + 1):
+            next_sigma, next_pace = self._advance(sigma, pace, stop)
+            x, u = self._point(sigma, next_pace)
+            states.append(x)
+            inputs.append(u)
+            if i == 0:
+                self.sigma, self.pace = next_sigma, next_pace
+            sigma, pace = next_sigma, next_pace
+        return np.array(states), np.array(inputs[:-1])

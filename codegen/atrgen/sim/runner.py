@@ -26,7 +26,9 @@ the true state (to measure the controller's own recovery apart from the estimato
 n robots (`FormationConfig.robots`, the trajectory's robots): the same loop with one filter per robot; every
 pair's distance error is measured against its nominal distance in the formation. Obstacles
 (`atrgen.sim.obstacles.ObstacleSchedule`, as many as the config's `obstacles`): each step the controller gets
-where they are at that moment, and the clearance of every robot is recorded. With input-rate limits
+where they are at that moment, and the clearance of every robot is recorded; ``reference="planner"`` takes the
+reference windows from a `WaitingPlanner`, which stops the reference short of an obstacle and waits (the trajectory
+error is then measured from the reference point the planner gave at each step). With input-rate limits
 (`a_max`/`alpha_max`) the controller also gets the input applied in the previous step (zero at the start).
 """
 
@@ -46,7 +48,7 @@ from atrgen.sim import metrics as m
 from atrgen.sim.controllers import CONVERGED, Controller
 from atrgen.sim.disturbances import Disturbance, Push, Slip, as_disturbances
 from atrgen.sim.kalman import P0, KalmanFilter
-from atrgen.sim.obstacles import ObstacleSchedule, clearances
+from atrgen.sim.obstacles import ObstacleSchedule, WaitingPlanner, clearances
 from atrgen.sim.plant import unicycle_step
 from atrgen.sim.robust import InnovationTestFilter
 from atrgen.sim.sensors import Q_ODOM, R_PHOTO, Odometry, Photogrammetry, wrap_angle
@@ -61,6 +63,7 @@ __all__ = [
     "GOAL_TOLERANCE",
     "LOCALISATION_STEPS",
     "ESTIMATORS",
+    "REFERENCES",
 ]
 
 #: Default stop rule: all robots this close [m] to the end of their trajectories.
@@ -71,6 +74,8 @@ LOCALISATION_STEPS = 100
 EXTRA_STEPS = 1000
 #: The state estimators a run can use (see the module docstring).
 ESTIMATORS = ("thesis", "robust")
+#: Where the reference windows come from: the trajectory by time, or a planner that waits for obstacles.
+REFERENCES = ("time", "planner")
 
 
 def _goal_gaps(x: NDArray[np.float64], end: NDArray[np.float64]) -> NDArray[np.float64]:
@@ -112,6 +117,8 @@ class RunResult:
     formation: tuple[tuple[float, float], ...] | None = None  # positions in the object's frame (for the plots)
     obstacle_track: NDArray[np.float64] | None = None  # (steps + 1, K, 3) obstacle cx, cy, r at each state
     obstacle_schedule: ObstacleSchedule | None = None
+    planned: NDArray[np.float64] | None = None  # (steps + 1, 3n) the planner's reference at each state
+    reference_held_s: float = 0.0  # time the planner's reference stood still before the end
 
     @property
     def n_robots(self) -> int:
@@ -134,7 +141,15 @@ class RunResult:
         x = self.states
         robots = range(self.n_robots)
         e: dict[str, NDArray[np.float64]] = {}
-        e["traj"] = np.column_stack([m.trajectory_errors(x[:, 3 * j : 3 * j + 2], traj.positions(j)) for j in robots])
+        if self.planned is None:
+            e["traj"] = np.column_stack(
+                [m.trajectory_errors(x[:, 3 * j : 3 * j + 2], traj.positions(j)) for j in robots]
+            )
+        else:
+            ref = self.planned
+            e["traj"] = np.column_stack(
+                [np.hypot(x[:, 3 * j] - ref[:, 3 * j], x[:, 3 * j + 1] - ref[:, 3 * j + 1]) for j in robots]
+            )
         path, angle = [], []
         for j in robots:
             d, a = m.path_errors(x[:, 3 * j : 3 * j + 2], x[:, 3 * j + 2], traj.positions(j), traj.phi[:, j])
@@ -175,6 +190,8 @@ class RunResult:
                 }
             if "clearance" in e:
                 fleet["min_obstacle_clearance_m"] = float(np.min(e["clearance"]))
+            if self.planned is not None:
+                fleet["reference_held_s"] = self.reference_held_s
         return {
             "seed": self.seed,
             "noise": self.noise,
@@ -309,6 +326,7 @@ def simulate(
     estimator: str = "thesis",
     truth_to_controller: bool = False,
     obstacles: ObstacleSchedule | None = None,
+    reference: str = "time",
 ) -> RunResult:
     """Run the closed loop once along `trajectory` from its first point; see the module docstring.
 
@@ -338,6 +356,11 @@ def simulate(
             f"obstacles: got {len(obstacles) if obstacles is not None else 0} obstacle(s) to simulate, expected "
             f"{cfg.obstacles} (FormationConfig.obstacles: the solver takes that many as parameters)"
         )
+    if reference not in REFERENCES:
+        raise ConfigError(f"reference: got {reference!r}, expected one of {list(REFERENCES)}")
+    if reference == "planner" and obstacles is None:
+        raise ConfigError("reference: got 'planner', which waits for obstacles, but the run has none")
+    planner = WaitingPlanner(trajectory, cfg.obstacle_margin, cfg.Ts) if reference == "planner" else None
     if not goal_tolerance > 0:
         raise ConfigError(f"goal_tolerance: got {goal_tolerance!r}, expected a number > 0 (metres)")
     cap = trajectory.n_steps + EXTRA_STEPS if max_steps is None else int(max_steps)
@@ -391,12 +414,20 @@ def simulate(
     step_ms: list[float] = []
     track = [obstacles.at(0.0)] if obstacles is not None else []
     u_prev = np.zeros(nu)  # the robots stand still before the first step
+    planned = [trajectory.states()[0]]  # the planner's reference at each state
+    held_steps = 0
     reached = False
     controller.reset()
     t_start = time.perf_counter()
     for k in range(cap):
         x_hat = estimates[-1]  # the filter's estimate (the true state without noise), as recorded
-        xref, uref = trajectory.window(k, cfg.N)
+        if planner is None:
+            xref, uref = trajectory.window(k, cfg.N)
+        else:
+            before = planner.sigma
+            xref, uref = planner.window(cfg.N, track[-1])
+            planned.append(planner.reference_state())
+            held_steps += planner.sigma == before and before < trajectory.n_steps - 1
         extras: dict[str, Any] = {}  # only what the config's problem takes: two-robot controllers see 3 arguments
         if obstacles is not None:
             extras["obstacles"] = track[-1]
@@ -464,6 +495,8 @@ def simulate(
         formation=None if two_robot_pair else tuple(cfg.formation_points),
         obstacle_track=np.array(track) if obstacles is not None else None,
         obstacle_schedule=obstacles,
+        planned=np.array(planned[: len(states)]) if planner is not None else None,
+        reference_held_s=held_steps * cfg.Ts,
     )
     if noise and isinstance(kf, InnovationTestFilter):
         # Update u >= localisation_steps corrected the state of index u - localisation_steps + 1.
@@ -517,6 +550,8 @@ def aggregate(results: list[RunResult]) -> dict[str, Any]:
             }
         if "min_obstacle_clearance_m" in per[0]:
             fleet["min_obstacle_clearance_m"] = min(p["min_obstacle_clearance_m"] for p in per)
+        if "reference_held_s" in per[0]:
+            fleet["reference_held_s"] = max(p["reference_held_s"] for p in per)
     return {
         "runs": len(results),
         "reached_goal": all(p["reached_goal"] for p in per),
