@@ -236,3 +236,115 @@ def test_clearance_is_the_nearest_robot_to_the_nearest_edge():
     obstacles = np.array([[[1.0, 0.0, 0.3], [2.0, 1.0, 0.5]]])
     # robot 1: 1 - 0.3 = 0.7 from the first; robot 2: 1 - 0.3 = 0.7 from the first, 1 - 0.5 = 0.5 from the second.
     np.testing.assert_allclose(clearances(states, obstacles), [0.5])
+
+
+# -- the planner and the n-robot loop (no solver) ----------------------------------------------------------------
+
+
+def test_planner_stops_short_of_the_circle_within_its_deceleration_and_goes_on():
+    from atrgen.sim.obstacles import WaitingPlanner
+
+    traj = s_curve(n_steps=1500, s_length=0.8, straight_before=1.5, formation=TRIANGLE)  # 2.7 m along X first
+    ts, margin = 0.01, 0.15
+    planner = WaitingPlanner(traj, margin, ts)
+    person = np.array([[1.5, -0.25, 0.3]])  # on the path ahead of the triangle
+    away = np.array([[50.0, 50.0, 0.3]])
+    paces, held = [], 0
+    for k in range(1400):
+        obstacles = person if k < 900 else away
+        before = planner.sigma
+        xref, uref = planner.window(20, obstacles)
+        assert xref.shape == (21, 9) and uref.shape == (20, 6)
+        paces.append(planner.pace)
+        held += planner.sigma == before
+        if k == 899:
+            waited_at = planner.sigma
+        # No reference point of the window is ever inside the circle.
+        gaps = np.hypot(xref[:, 0::3] - obstacles[0, 0], xref[:, 1::3] - obstacles[0, 1])
+        assert gaps.min() >= obstacles[0, 2] + margin - 1e-12
+    assert np.max(np.abs(np.diff(paces))) <= planner.pace_step + 1e-12
+    assert held > 300  # it waited for the person
+    assert planner.sigma > waited_at + 400  # and went on at the trajectory's pace once they had gone (500 steps)
+    # The windows' reference inputs are the trajectory's at the planner's pace: standing while it waits.
+    planner.reset()
+    for _ in range(800):
+        xref, uref = planner.window(20, person)
+    np.testing.assert_allclose(uref, 0.0, atol=1e-12)
+
+
+class FeedForward:
+    """The reference input straight through, taking the fleet's keywords."""
+
+    name = "feedforward"
+
+    def __init__(self, horizon):
+        self.horizon = horizon
+        self.seen = []
+
+    def reset(self):
+        self.seen = []
+
+    def solve(self, x_hat, xref, uref, obstacles=None, u_prev=None):
+        self.seen.append((obstacles, u_prev))
+        return uref[0].copy(), {"exit_status": "Converged", "iterations": 0, "solve_time_ms": 0.0}
+
+
+def fleet_config(**overrides):
+    from atrgen.formation import FormationConfig
+
+    fields = {"robots": 3, "formation": TRIANGLE, "obstacles": 1, "a_max": 0.5, "alpha_max": 4.0, **overrides}
+    return FormationConfig(**fields)
+
+
+def test_n_robot_loop_without_noise_reproduces_the_reference_and_passes_obstacles_and_u_prev():
+    from atrgen.sim.runner import simulate
+
+    cfg = fleet_config()
+    traj = s_curve(n_steps=600, s_length=0.8, straight_before=0.2, formation=TRIANGLE)
+    person = ObstacleSchedule((WalkingPerson((5.0, 5.0), (4.0, 5.0), (5.0, 5.0), arrive_s=2.0),))
+    ctrl = FeedForward(cfg.N)
+    r = simulate(traj, ctrl, cfg, noise=False, obstacles=person)
+    assert r.reached_goal
+    np.testing.assert_allclose(r.states[: traj.n_steps], traj.states()[: r.states.shape[0]], atol=1e-12)
+    m = r.metrics()
+    assert m["robots"] == 3 and set(m["max_pair_distance_error_m"]) == {"1-2", "1-3", "2-3"}
+    assert m["max_distance_error_m"] < 1e-12
+    expected = np.hypot(r.states[:, 0::3, None] - 4.0, r.states[:, 1::3, None] - 5.0).min() - 0.3
+    assert m["min_obstacle_clearance_m"] == pytest.approx(min(expected, m["min_obstacle_clearance_m"]), abs=0.05)
+    # The controller got the person where they were at each step, and the input applied just before.
+    np.testing.assert_array_equal(ctrl.seen[0][0], person.at(0.0))
+    np.testing.assert_array_equal(ctrl.seen[250][0], person.at(250 * cfg.Ts))
+    np.testing.assert_array_equal(ctrl.seen[0][1], np.zeros(6))
+    np.testing.assert_array_equal(ctrl.seen[10][1], r.inputs[9])
+
+
+@pytest.mark.parametrize(
+    "kwargs, message",
+    [
+        ({"obstacles": None}, r"obstacles: got 0 obstacle\(s\) to simulate, expected 1"),
+        ({"reference": "clock"}, r"reference: got 'clock', expected one of \['time', 'planner'\]"),
+    ],
+)
+def test_n_robot_loop_rejects_a_run_that_does_not_fit_the_config(kwargs, message):
+    from atrgen.sim.runner import simulate
+
+    traj = s_curve(n_steps=400, s_length=0.5, formation=TRIANGLE)
+    person = ObstacleSchedule((WalkingPerson((5.0, 5.0), (4.0, 5.0), (5.0, 5.0), arrive_s=2.0),))
+    options = {"obstacles": person, **kwargs}
+    with pytest.raises(ConfigError, match=message):
+        simulate(traj, FeedForward(10), fleet_config(), noise=False, **options)
+
+
+def test_n_robot_loop_rejects_a_trajectory_of_other_robots():
+    from atrgen.sim.runner import simulate
+
+    with pytest.raises(ConfigError, match=r"got 2 robots, expected robots = 3 of the formation config"):
+        simulate(s_curve(n_steps=400, s_length=0.5), FeedForward(10), fleet_config(), noise=False)
+    with pytest.raises(ConfigError, match=r"reference: got 'planner', which waits for obstacles, but the run has none"):
+        simulate(
+            s_curve(n_steps=400, s_length=0.5, formation=TRIANGLE),
+            FeedForward(10),
+            fleet_config(obstacles=0),
+            noise=False,
+            reference="planner",
+        )

@@ -166,8 +166,11 @@ class WaitingPlanner:
         return max(self.sigma, float(idx[int(np.argmax(inside))] - 1))
 
     def _advance(self, sigma: float, pace: float, stop: float) -> tuple[float, float]:
-        braking = math.sqrt(2.0 * self.pace_step * max(0.0, stop - sigma))
-        pace = max(0.0, min(1.0, pace + self.pace_step, braking))
+        # Moving p now and then p - a, p - 2a, .. 0 (a = pace_step) covers about p^2 / 2a + p / 2 samples: the
+        # largest p that still stops at `stop`.
+        a = self.pace_step
+        braking = a * (math.sqrt(0.25 + 2.0 * max(0.0, stop - sigma) / a) - 0.5)
+        pace = max(0.0, min(1.0, pace + a, braking))
         return min(sigma + pace, stop), pace
 
     def _point(self, sigma: float, pace: float) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
@@ -184,7 +187,7 @@ class WaitingPlanner:
     def window(self, horizon: int, obstacles: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
         """References ``(N+1, 3n)``, ``(N, 2n)`` with `obstacles` ``(K, 3)`` where they are now; the planner then
         moves on by one step."""
-        stop = self._stop_index(3 * horizon, obstacles)
+        stop = self._stop_index(3 * horizon + int(math.ceil(0.5 / self.pace_step)) + 1, obstacles)
         sigma, pace = self.sigma, self.pace
         states, inputs = [], []
         for i in range(horizon + 1):
