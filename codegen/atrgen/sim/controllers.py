@@ -188,8 +188,8 @@ class IpoptController:
         options = {"ipopt.print_level": 0, "print_time": False, "ipopt.sb": "yes"}
         options.update(ipopt_options or {})
         self._solver = ca.nlpsol("atr_ipopt", "ipopt", {"x": u, "p": p, "f": cost, "g": ca.vertcat(*g)}, options)
-        bound = np.tile([cfg.v_max, cfg.w_max], cfg.robots * n)
-        self._lbx, self._ubx = -bound, bound
+        box = np.tile([cfg.v_max, cfg.w_max], cfg.robots * n)
+        self._lbx, self._ubx = -box, box
         self._lbg, self._ubg = np.array(lbg), np.array(ubg)
         self._previous: NDArray[np.float64] | None = None
 

@@ -70,6 +70,7 @@ def _rows(n_robots: int, fleet: bool) -> list[tuple[str, str, Any]]:
     figures: list[tuple[str, str, Any]] = [
         ("max formation error, all pairs [m]", "", lambda a: a["max_distance_error_m"]),
         ("min obstacle clearance [m]", "", lambda a: a.get("min_obstacle_clearance_m", math.nan)),
+        ("reference held for obstacles [s]", "", lambda a: a.get("reference_held_s", math.nan)),
     ]
     return per_robot + figures + angles + _ROWS[7:]
 
