@@ -165,12 +165,16 @@ def build(
     build_dir: Path,
     name: str = OPEN_NAME,
     log: Callable[[str], None] = print,
+    og_problem: Any = None,
+    fingerprint: str = "",
 ) -> dict[str, Any]:
     """Generate and build the OpEn solver, its TCP server and the in-process replay program.
 
     `settings` uses atrgen's `SolverSettings` field names. Skipped when the inputs' hash has not
     changed and the binaries exist. Returns the paths of the two binaries and the build time. `name`
     (the OpEn optimizer's name) keeps differently-configured builds apart in the shared target dir.
+    `og_problem` (an `opengen.builder.Problem`, with `fingerprint` a digest of what it holds) replaces the
+    penalty-form problem made from `problem` (the fleet benchmark gives OpEn its ALM form this way).
     """
     import opengen as og
 
@@ -179,17 +183,18 @@ def build(
     bench_bin = target / "release" / f"{name}-bench"
     tcp_bin = target / "release" / f"tcp_iface_{name}"
     stamp = build_dir / f"{name}.atrgen-bench.hash"
-    digest = _fingerprint(problem, settings) + name
+    digest = _fingerprint(problem, settings) + name + fingerprint
     if stamp.exists() and stamp.read_text() == digest and bench_bin.exists() and tcp_bin.exists():
         return {"bench_binary": bench_bin, "tcp_binary": tcp_bin, "build_s": 0.0, "cached": True}
 
     t0 = time.perf_counter()
     with cargo_target_dir(target):
-        og_problem = (
-            og.builder.Problem(problem.u, problem.p, problem.cost)
-            .with_penalty_constraints(problem.f2)
-            .with_constraints(og.constraints.Rectangle(problem.umin.tolist(), problem.umax.tolist()))
-        )
+        if og_problem is None:
+            og_problem = (
+                og.builder.Problem(problem.u, problem.p, problem.cost)
+                .with_penalty_constraints(problem.f2)
+                .with_constraints(og.constraints.Rectangle(problem.umin.tolist(), problem.umax.tolist()))
+            )
         meta = og.config.OptimizerMeta().with_optimizer_name(name)
         tcp = og.config.TcpServerConfiguration(bind_port=8334)
         build_config = (

@@ -1,0 +1,481 @@
+"""Fleet instances (issue 13): n robots carrying one object past circular obstacles, with input-rate limits.
+
+An instance is one parameter vector of a fleet `FormationConfig`: a rigid-formation reference (the robots at
+their formation positions, moving at 0.1-0.4 m/s on a straight or gently curved path), a start a fraction of a
+millimetre off it, a previously applied input `u_prev` that differs from the reference input by more than one
+step's allowed change (so the rate limits bind at the first stage), and an obstacle ahead of one robot whose
+clearance circle (radius + margin) that robot's reference enters within the horizon, near enough its end that
+braking within the rate limits keeps it clear (so the clearance binds). The second obstacle is either ahead of
+another robot in the same way or parked far away (the documented way to leave an obstacle slot unused).
+
+`FleetIpopt` is the reference: IPOPT through CasADi on the same cost and rollout with every constraint HARD
+(`formation_problem(cfg)`'s F1 rows with their box as `g`, the input box as bounds). The instances kept by
+`feasible_instances` are those on which IPOPT succeeds and on which the obstacle clearance binds at its solution.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import casadi as ca
+import numpy as np
+
+from atrgen.constraints import Rectangle
+from atrgen.errors import BuildError, ConfigError
+
+__all__ = [
+    "TRIANGLE",
+    "SQUARE",
+    "fleet_config",
+    "FleetInstance",
+    "generate_instances",
+    "FleetIpopt",
+    "FleetSolution",
+    "FleetVerdict",
+    "judge",
+    "feasible_instances",
+    "run_fleet_bench",
+    "format_fleet_table",
+]
+
+#: Three robots at the corners of an equilateral triangle of side 0.5 m (the issue's example, rounded as there).
+TRIANGLE = ((0.0, 0.0), (0.5, 0.0), (0.25, 0.433))
+#: Four robots at the corners of a 0.5 m square.
+SQUARE = ((0.0, 0.0), (0.5, 0.0), (0.5, 0.5), (0.0, 0.5))
+#: Where an unused obstacle is parked [m] (radius 0): every clearance row is then ~1e6 m^2 and inactive.
+PARKED = 1.0e3
+
+
+def fleet_config(robots: int, **overrides: Any) -> Any:
+    """The benchmark's and the tests' fleet problem: N = 10, Ts = 0.01 s, the triangle (3) or the square (4),
+    two obstacles with a 5 cm margin, |dv| <= 3 m/s^2 Ts and |domega| <= 20 rad/s^2 Ts per step."""
+    from atrgen.formation import FormationConfig
+
+    shapes = {3: TRIANGLE, 4: SQUARE}
+    if robots not in shapes:
+        raise ConfigError(f"robots: got {robots!r}, expected 3 or 4 (the benchmarked fleets)")
+    base: dict[str, Any] = dict(robots=robots, formation=shapes[robots], obstacles=2, a_max=3.0, alpha_max=20.0)
+    base.update(overrides)
+    return FormationConfig(**base)
+
+
+@dataclass(frozen=True)
+class FleetInstance:
+    """One parameter vector and how it was made."""
+
+    p: np.ndarray
+    speed: float  # reference speed of the object's centre [m/s]
+    turn_rate: float  # [rad/s]
+    second_obstacle_near: bool
+
+
+def _rigid_reference(cfg: Any, rng: np.random.Generator, speed: float, turn: float) -> tuple[np.ndarray, np.ndarray]:
+    """xref (N+1, 3n), uref (N, 2n): the formation as a rigid body moving at `speed`, turning at `turn`."""
+    n, ts, k = cfg.N, cfg.Ts, cfg.robots
+    pts = np.array(cfg.formation_points)
+    pts = pts - pts.mean(axis=0)  # body frame about the object's centre
+    x, y, th = rng.uniform(-2, 2), rng.uniform(-2, 2), rng.uniform(-math.pi, math.pi)
+    xref = np.empty((n + 1, 3 * k))
+    uref = np.empty((n, 2 * k))
+    for i in range(n + 1):
+        c, s = math.cos(th), math.sin(th)
+        for j, (bx, by) in enumerate(pts):
+            xref[i, 3 * j : 3 * j + 3] = [x + c * bx - s * by, y + s * bx + c * by, th]
+        if i < n:
+            for j, (_, by) in enumerate(pts):
+                # a point of a rigid body turning at `turn`, heading along the body: v = speed - turn * lateral offset
+                uref[i, 2 * j : 2 * j + 2] = [speed - turn * by, turn]
+            x += speed * ts * math.cos(th + turn * ts / 2)
+            y += speed * ts * math.sin(th + turn * ts / 2)
+            th += turn * ts
+    return xref, uref
+
+
+def _obstacle_ahead(cfg: Any, rng: np.random.Generator, x0: np.ndarray, speed: float, robot: int) -> list[float]:
+    """An obstacle ahead of `robot` whose clearance circle (r + margin) its straight path enters after
+    75-95 % of the reference's travel over the horizon: braking within the rate limit keeps it clear, so the
+    clearance binds (and the rest of the formation brakes with it)."""
+    px, py, th = x0[3 * robot : 3 * robot + 3]
+    ahead, side = np.array([math.cos(th), math.sin(th)]), np.array([-math.sin(th), math.cos(th)])
+    radius = float(rng.uniform(0.05, 0.3))
+    reach = radius + cfg.obstacle_margin
+    entry = float(rng.uniform(0.75, 0.95)) * speed * cfg.N * cfg.Ts
+    offset = float(rng.uniform(-0.6, 0.6)) * reach
+    cx, cy = np.array([px, py]) + ahead * (entry + math.sqrt(reach**2 - offset**2)) + side * offset
+    return [float(cx), float(cy), radius]
+
+
+def generate_instances(config: Any, count: int = 100, seed: int = 0) -> list[FleetInstance]:
+    """`count` instances of the fleet problem `config` (needs obstacles >= 1 and rate limits)."""
+    if isinstance(count, bool) or not isinstance(count, int) or count < 1:
+        raise ConfigError(f"count: got {count!r}, expected an integer >= 1")
+    cfg = config
+    if cfg.obstacles < 1 or not cfg.input_rate:
+        raise ConfigError(
+            f"config: got obstacles = {cfg.obstacles}, rate limits {'on' if cfg.input_rate else 'off'}; expected "
+            "at least one obstacle and a_max or alpha_max (the instances make both bind)"
+        )
+    rng = np.random.default_rng(seed)
+    out = []
+    for _ in range(count):
+        speed = float(rng.uniform(0.1, 0.4))
+        turn = float(rng.choice([0.0, rng.uniform(-0.5, 0.5)]))
+        xref, uref = _rigid_reference(cfg, rng, speed, turn)
+        first = int(rng.integers(cfg.robots))
+        obstacles = [_obstacle_ahead(cfg, rng, xref[0], speed, first)]
+        second_near = False
+        for _k in range(1, cfg.obstacles):
+            if rng.uniform() < 0.5:
+                other = int((first + rng.integers(1, cfg.robots)) % cfg.robots)
+                obstacles.append(_obstacle_ahead(cfg, rng, xref[0], speed, other))
+                second_near = True
+            else:
+                obstacles.append([PARKED, PARKED, 0.0])
+        x0 = xref[0] + rng.normal(0.0, 0.0002, xref.shape[1]) * np.tile([1.0, 1.0, 5.0], cfg.robots)
+        # the last applied input: off the reference by up to ~3 allowed steps, so stage 0's rate rows bind
+        step = np.tile([cfg.a_max or 0.0, cfg.alpha_max or 0.0], cfg.robots) * cfg.Ts
+        u_prev = uref[0] + rng.uniform(-3.0, 3.0, uref.shape[1]) * step
+        p = cfg.pack_parameters(x0, xref, uref, np.array(obstacles), u_prev if cfg.input_rate else None)
+        out.append(FleetInstance(p, speed, turn, second_near))
+    return out
+
+
+@dataclass(frozen=True)
+class FleetSolution:
+    """IPOPT's answer to one instance, or a solver's solution measured the same way."""
+
+    u: np.ndarray
+    cost: float
+    band_violation_m: float  # max over stages and pairs of |d - d_nominal| - delta, clipped at 0
+    clearance_violation_m: float  # max of (r + margin) - ||p - c||, clipped at 0
+    rate_violation: float  # max of |du| - bound [m/s or rad/s], clipped at 0
+    min_clearance_slack_m: float  # min of ||p - c|| - (r + margin): ~0 where the clearance binds
+    max_rate_use: float  # max of |du| / bound: 1 where a rate limit binds
+    success: bool  # IPOPT reported success (for a solver's solution: not used)
+
+
+class FleetIpopt:
+    """IPOPT with every constraint of the fleet problem hard, and the metrics every solution is judged by."""
+
+    def __init__(self, config: Any) -> None:
+        from atrgen.formation import formation_problem
+
+        self.config = cfg = config.with_overrides(distance_constraint="alm")
+        prob = formation_problem(cfg)
+        c_set, u_set = prob.c_set, prob.u_set
+        if not isinstance(c_set, Rectangle) or not isinstance(u_set, Rectangle):
+            raise ConfigError(f"the fleet problem's sets: got {c_set!r}, {u_set!r}, expected Rectangles")
+        self.problem = prob
+        self.lbg = np.asarray(c_set.xmin, dtype=float)
+        self.ubg = np.asarray(c_set.xmax, dtype=float)
+        self.umin = np.asarray(u_set.xmin, dtype=float)
+        self.umax = np.asarray(u_set.xmax, dtype=float)
+        opts = {
+            "print_time": False,
+            "ipopt": {
+                "print_level": 0,
+                "tol": 1e-12,
+                "acceptable_tol": 1e-10,
+                "constr_viol_tol": 1e-10,
+                "max_iter": 3000,
+                "sb": "yes",
+            },
+        }
+        nlp = {"x": prob.u, "p": prob.p, "f": prob.cost, "g": prob.f1}
+        self._solver = ca.nlpsol("fleet_hard", "ipopt", nlp, opts)
+        self._metrics = ca.Function("fleet_metrics", [prob.u, prob.p], [prob.cost, prob.f1])
+        n, k = cfg.N, cfg.robots
+        self._rows = {
+            "band": n * len(cfg.pairs),
+            "clearance": n * cfg.obstacles * k,
+        }
+        self._nominal = np.tile(cfg.pair_distances, n)
+        self._rate_bound = self.ubg[self._rows["band"] + self._rows["clearance"] :]
+
+    def evaluate(self, u: np.ndarray, p: np.ndarray, success: bool = True) -> FleetSolution:
+        """The cost and every violation of the inputs u, in physical units."""
+        cfg = self.config
+        cost, f1 = self._metrics(np.asarray(u, dtype=float), p)
+        rows = np.asarray(f1, dtype=float).reshape(-1)
+        nb, nc = self._rows["band"], self._rows["clearance"]
+        d = np.sqrt(np.maximum(rows[:nb], 0.0))
+        band = np.max(np.abs(d - self._nominal)) - cfg.delta
+        # clearance rows are ||p - c||^2 - R^2 with R = r + margin, R from the parameters
+        layout = cfg.layout
+        obs = np.asarray(p, dtype=float)[layout.obstacles_offset : layout.u_prev_offset].reshape(-1, 3)
+        radius = np.tile(np.repeat(obs[:, 2] + cfg.obstacle_margin, cfg.robots), cfg.N)
+        dist = np.sqrt(np.maximum(rows[nb : nb + nc] + radius**2, 0.0))
+        slack = dist - radius
+        rate = np.abs(rows[nb + nc :])
+        return FleetSolution(
+            np.asarray(u, dtype=float),
+            float(cost),
+            float(max(band, 0.0)),
+            float(max(-slack.min(), 0.0)),
+            float(max((rate - self._rate_bound).max(), 0.0)) if rate.size else 0.0,
+            float(slack.min()),
+            float((rate / self._rate_bound).max()) if rate.size else 0.0,
+            success,
+        )
+
+    def initial_guess(self, p: np.ndarray) -> np.ndarray:
+        """The reference inputs, clipped to the box (a cold start)."""
+        lay = self.config.layout
+        uref = np.asarray(p, dtype=float)[lay.uref_offset : lay.obstacles_offset]
+        guess: np.ndarray = np.clip(uref, self.umin, self.umax)
+        return guess
+
+    def solve(self, p: np.ndarray, u0: np.ndarray | None = None) -> FleetSolution:
+        """IPOPT from `u0` (default: the reference inputs)."""
+        start = self.initial_guess(p) if u0 is None else np.clip(np.asarray(u0, dtype=float), self.umin, self.umax)
+        r = self._solver(x0=start, p=p, lbx=self.umin, ubx=self.umax, lbg=self.lbg, ubg=self.ubg)
+        u = np.asarray(r["x"], dtype=float).reshape(-1)
+        return self.evaluate(u, p, bool(self._solver.stats()["success"]))
+
+
+def feasible_instances(
+    reference: FleetIpopt, instances: list[FleetInstance]
+) -> list[tuple[FleetInstance, FleetSolution]]:
+    """The instances IPOPT solves with every hard constraint held (1e-9) and the obstacle clearance binding."""
+    out = []
+    for inst in instances:
+        sol = reference.solve(inst.p)
+        held = max(sol.band_violation_m, sol.clearance_violation_m, sol.rate_violation) <= 1e-9
+        if sol.success and held and sol.min_clearance_slack_m <= 1e-6:
+            out.append((inst, sol))
+    return out
+
+
+#: A solve is within the targets when the band and the rate limits hold to this [m, m/s, rad/s] ...
+VIOLATION_TOLERANCE = 1e-5
+#: ... the clearance to this [m]: the solver stops at a residual of delta_tolerance = 5e-6 on the row
+#: ||p - c||^2 - R^2, i.e. 5e-6 / (2 R) m, up to 2.5e-5 m for the smallest R = r + margin = 0.1 m here ...
+CLEARANCE_TOLERANCE = 3e-5
+#: ... and its cost is within this relative gap of IPOPT's (or lower).
+COST_TOLERANCE = 1e-3
+
+
+@dataclass(frozen=True)
+class FleetVerdict:
+    """How one solve compares with IPOPT's answer to the same instance."""
+
+    converged: bool
+    max_violation: float  # the largest of the band, clearance and rate violations
+    cost_gap: float  # (cost - reference cost) / max(|reference cost|, 1e-9)
+    constraints_within: bool  # every violation within its tolerance
+    ok: bool
+
+
+def judge(reference: FleetSolution, exit_status: str, solution: FleetSolution) -> FleetVerdict:
+    """Converged, band and rates within VIOLATION_TOLERANCE, clearance within CLEARANCE_TOLERANCE, cost within
+    COST_TOLERANCE of IPOPT's (or lower)."""
+    converged = exit_status == "Converged"
+    violation = max(solution.band_violation_m, solution.clearance_violation_m, solution.rate_violation)
+    within = max(solution.band_violation_m, solution.rate_violation) <= VIOLATION_TOLERANCE
+    within = within and solution.clearance_violation_m <= CLEARANCE_TOLERANCE
+    gap = (solution.cost - reference.cost) / max(abs(reference.cost), 1e-9)
+    ok = converged and within and gap <= COST_TOLERANCE
+    return FleetVerdict(converged, violation, gap, within, ok)
+
+
+# -- the benchmark: atrgen against Optimization Engine on the same instances ---------------------------------
+
+#: OpEn's templates print the bounds as Python writes floats, so C's +inf becomes this (every clearance row of
+#: an instance is below 4e6 m^2, the parked obstacles' included).
+OPEN_INFINITY = 1e12
+
+
+def _open_problem(reference: FleetIpopt) -> tuple[Any, str]:
+    """The fleet problem for opengen in its ALM form: the same cost, F1, C and input box; and a digest of it.
+
+    The multipliers' set Y is OpEn's default (a box of 1e12): OpEn has no exact-penalty mode, and atrgen's
+    BallInf(band_penalty_weight) there only clips the multipliers, after which OpEn's stopping rule reports
+    convergence at infeasible points (measured: 0 of 15 within the targets with it)."""
+    import hashlib
+
+    import opengen as og
+
+    prob = reference.problem
+    upper = np.minimum(reference.ubg, OPEN_INFINITY)
+    og_problem = (
+        og.builder.Problem(prob.u, prob.p, prob.cost)
+        .with_aug_lagrangian_constraints(
+            prob.f1,
+            og.constraints.Rectangle(reference.lbg.tolist(), upper.tolist()),
+        )
+        .with_constraints(og.constraints.Rectangle(reference.umin.tolist(), reference.umax.tolist()))
+    )
+    digest = hashlib.sha256((str(prob.cost) + str(prob.f1)).encode() + reference.lbg.tobytes() + upper.tobytes())
+    return og_problem, digest.hexdigest()
+
+
+def _build_atrgen(cfg: Any, out: Path, log: Callable[[str], None]) -> Path:
+    """The atrgen crate of `cfg` in `out`, built in the benchmark's target dir; its in-process bench binary."""
+    from atrgen.bench.cargo_env import cargo_target_dir
+    from atrgen.bench.harness import bench_target_dir
+    from atrgen.build import build_crate
+    from atrgen.problems import formation_spec
+    from atrgen.settings import BuildSettings
+
+    spec = formation_spec(cfg)
+    name = out.name
+    log(f"building the atrgen crate {name} (release) ...")
+    with cargo_target_dir(bench_target_dir()):
+        build_crate(
+            spec.problem,
+            BuildSettings(name=name, out_dir=out),
+            spec.solver,
+            description=spec.description,
+            extra_manifest=spec.extra_manifest,
+            notes=spec.notes,
+            echo=lambda line: None,
+        )
+    binary = bench_target_dir() / "release" / f"{name}-bench"
+    if not binary.is_file():
+        raise BuildError(f"the atrgen build of {name} left no {binary}")
+    return binary
+
+
+def run_fleet_bench(
+    robots: int, out: Path, count: int = 60, seed: int = 0, repeats: int = 5, log: Callable[[str], None] = print
+) -> dict[str, Any]:
+    """atrgen and OpEn, in-process and cold (u = 0, y = 0, the initial penalty), on the instances IPOPT keeps.
+
+    Both solvers get the same problem (ALM form), the same settings (the built-in problem's) and the same
+    workload; each program replays it `repeats` times, interleaved, and each solve's time is its median over
+    the passes (`harness.replay_interleaved`). Every solution is judged against IPOPT by `judge`.
+    """
+    from atrgen.bench import opengen_peer, stats
+    from atrgen.bench.formulation import BenchProblem
+    from atrgen.bench.harness import Run, replay_interleaved
+    from atrgen.bench.records import write_workload
+
+    cfg = fleet_config(robots)
+    out = Path(out).resolve()
+    work = out / f"fleet{robots}"
+    work.mkdir(parents=True, exist_ok=True)
+    reference = FleetIpopt(cfg)
+    log(f"n = {robots}: {count} instances, IPOPT references (hard constraints) ...")
+    kept = feasible_instances(reference, generate_instances(cfg, count, seed=seed))
+    if not kept:
+        raise ConfigError(f"count: got {count}, of which IPOPT kept none; expected a larger count")
+    params = np.array([inst.p for inst, _ in kept])
+    workload = work / "workload.f64"
+    write_workload(workload, params)
+
+    atrgen_bin = _build_atrgen(cfg, work / f"atr_fleet{robots}", log)
+    log(f"building Optimization Engine's solver for the same problem (opengen {opengen_peer.__name__}) ...")
+    og_problem, digest = _open_problem(reference)
+    prob = reference.problem
+    stand_in = BenchProblem(
+        prob.u,
+        prob.p,
+        prob.cost,
+        prob.f1,
+        ca.SX(0, 1),
+        reference.umin,
+        reference.umax,
+        0.0,
+        cfg.delta,
+        cfg.N,
+        "atrgen.bench.fleet",
+    )
+    open_build = opengen_peer.build(
+        stand_in, cfg.solver.to_dict(), work / "open", f"open_fleet{robots}", log, og_problem, digest
+    )
+    runs = [
+        Run(f"atrgen in-process cold n={robots}", "atrgen", "in-process", "cold", None, ""),
+        Run(f"OpEn in-process cold n={robots}", "OpEn", "in-process", "cold", None, ""),
+    ]
+    log(f"replaying {len(kept)} problems, {repeats} interleaved passes ...")
+    replay_interleaved(
+        [(runs[0], atrgen_bin, "cold", ()), (runs[1], open_build["bench_binary"], "cold", ())],
+        workload,
+        work,
+        repeats,
+    )
+    summary: dict[str, Any] = {
+        "robots": robots,
+        "instances_generated": count,
+        "instances_kept": len(kept),
+        "seed": seed,
+        "repeats": repeats,
+        "config": {k: v for k, v in cfg.to_dict().items() if k != "solver"},
+        "solver_settings": cfg.solver.to_dict(),
+        "runs": {},
+    }
+    for run in runs:
+        res = run.results
+        assert res is not None
+        verdicts = [
+            judge(sol, res.exit_status[k], reference.evaluate(res.solutions[k], params[k]))
+            for k, (_, sol) in enumerate(kept)
+        ]
+        summary["runs"][run.name] = {
+            "wall": stats.time_summary(res.wall_s),
+            "inner_iterations": stats.iteration_summary(res.inner_iterations),
+            "outer_iterations": stats.iteration_summary(res.outer_iterations),
+            "converged": sum(v.converged for v in verdicts),
+            "within_targets": sum(v.ok for v in verdicts),
+            "max_violation": max(v.max_violation for v in verdicts),
+            "max_cost_gap": max(v.cost_gap for v in verdicts),
+            "solves": len(verdicts),
+        }
+    a, o = (summary["runs"][r.name] for r in runs)
+    summary["open_over_atrgen_median"] = stats.ratio(o["wall"]["median_us"], a["wall"]["median_us"])
+    return summary
+
+
+def format_fleet_table(summaries: list[dict[str, Any]]) -> str:
+    """The Markdown rows of docs/BENCHMARKS.md's fleet table."""
+    head = (
+        "| run | problems | median µs | p90 µs | max µs | inner it. median / max | converged | within targets "
+        "| max violation | max cost gap | OpEn / atrgen (median) |\n"
+        "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|\n"
+    )
+    rows = []
+    for s in summaries:
+        for name, r in s["runs"].items():
+            ratio = f"{s['open_over_atrgen_median']:.2f}" if name.startswith("OpEn") else "—"
+            rows.append(
+                f"| {name} | {r['solves']} | {r['wall']['median_us']:.1f} | {r['wall']['p90_us']:.1f} | "
+                f"{r['wall']['max_us']:.1f} | {r['inner_iterations']['median']:.0f} / "
+                f"{r['inner_iterations']['max']:.0f} | {r['converged']}/{r['solves']} | "
+                f"{r['within_targets']}/{r['solves']} | {r['max_violation']:.1e} | {r['max_cost_gap']:+.1e} | {ratio} |"
+            )
+    return head + "\n".join(rows) + "\n"
+
+
+def main(argv: list[str] | None = None) -> None:
+    """`python -m atrgen.bench.fleet [--robots 3 --robots 4] [--count 60] [--repeats 5] --out DIR`: the fleet rows
+    of docs/BENCHMARKS.md, printed and written to DIR/fleet.md and DIR/fleet.json."""
+    import json
+
+    import click
+
+    @click.command()
+    @click.option("--robots", "robots", type=click.IntRange(3, 4), multiple=True, default=(3, 4), show_default=True)
+    @click.option("--count", type=click.IntRange(1, 10_000), default=60, show_default=True)
+    @click.option("--seed", type=int, default=0, show_default=True)
+    @click.option("--repeats", type=click.IntRange(1, 50), default=5, show_default=True)
+    @click.option("--out", type=click.Path(file_okay=False, path_type=Path), default=Path("out/bench-fleet"))
+    def command(robots: tuple[int, ...], count: int, seed: int, repeats: int, out: Path) -> None:
+        def log(line: str) -> None:
+            click.echo(line, err=True)
+
+        summaries = [run_fleet_bench(n, out, count, seed, repeats, log) for n in robots]
+        table = format_fleet_table(summaries)
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "fleet.md").write_text(table, encoding="utf-8")
+        (out / "fleet.json").write_text(json.dumps(summaries, indent=1, default=str), encoding="utf-8")
+        click.echo(table)
+
+    command.main(args=argv, prog_name="python -m atrgen.bench.fleet", standalone_mode=True)
+
+
+if __name__ == "__main__":
+    main()
