@@ -38,6 +38,7 @@ __all__ = [
     "FleetVerdict",
     "judge",
     "feasible_instances",
+    "closed_loop_workload",
     "run_fleet_bench",
     "format_fleet_table",
 ]
@@ -237,6 +238,11 @@ class FleetIpopt:
         return self.evaluate(u, p, bool(self._solver.stats()["success"]))
 
 
+def _held(sol: FleetSolution) -> bool:
+    """IPOPT succeeded with every hard constraint held (to 1e-9)."""
+    return sol.success and max(sol.band_violation_m, sol.clearance_violation_m, sol.rate_violation) <= 1e-9
+
+
 def feasible_instances(
     reference: FleetIpopt, instances: list[FleetInstance]
 ) -> list[tuple[FleetInstance, FleetSolution]]:
@@ -244,8 +250,7 @@ def feasible_instances(
     out = []
     for inst in instances:
         sol = reference.solve(inst.p)
-        held = max(sol.band_violation_m, sol.clearance_violation_m, sol.rate_violation) <= 1e-9
-        if sol.success and held and sol.min_clearance_slack_m <= 1e-6:
+        if _held(sol) and sol.min_clearance_slack_m <= 1e-6:
             out.append((inst, sol))
     return out
 
@@ -280,6 +285,65 @@ def judge(reference: FleetSolution, exit_status: str, solution: FleetSolution) -
     gap = (solution.cost - reference.cost) / max(abs(reference.cost), 1e-9)
     ok = converged and within and gap <= COST_TOLERANCE
     return FleetVerdict(converged, violation, gap, within, ok)
+
+
+# -- a closed-loop workload: the formation stops short of a person, then goes on ------------------------------
+
+#: The closed loop's reference speed [m/s], how far ahead of robot 1 the person's clearance circle begins [m] and
+#: their radius [m], the steps during which they stand there (parked away before and after), and how far robot
+#: 1's reference runs into the clearance circle before it waits for the person to go [m].
+LOOP_SPEED, LOOP_DISTANCE, LOOP_RADIUS = 0.3, 0.15, 0.1
+LOOP_STEPS, LOOP_PERSON, LOOP_OVERRUN = 300, (20, 200), 0.01
+
+
+def closed_loop_workload(config: Any) -> tuple[np.ndarray, list[FleetSolution]]:
+    """The parameters of every step of a short closed loop, and IPOPT's solution of each.
+
+    The formation's reference drives along +X at LOOP_SPEED; from step LOOP_PERSON[0] to LOOP_PERSON[1] a person
+    (radius LOOP_RADIUS) stands ahead of robot 1, and the reference, as a planner that sees them would, stops
+    with robot 1's point LOOP_OVERRUN inside the clearance circle and waits until they are gone. So the robots
+    brake within the rate limits, wait at the circle with the clearance binding, and accelerate again within the
+    limits. (A reference that runs on while the robots are blocked pulls them into the circle ever harder: there
+    the solver mostly stops at the iteration limit, docs/BENCHMARKS.md.) The plant is the controller's own
+    model (RK4), the controller IPOPT (hard constraints, warm-started), u_prev the input it applied last.
+    """
+    from atrgen.formation import rk4_step, unicycle_rhs
+
+    cfg = config
+    reference = FleetIpopt(cfg)
+    k, n, ts = cfg.robots, cfg.N, cfg.Ts
+    pts = np.array(cfg.formation_points)
+    pts = pts - pts.mean(axis=0)
+    total = LOOP_STEPS + n + 1
+    # the reference's speed per step: on, off from where robot 1's point is LOOP_OVERRUN inside the circle until
+    # the person has gone, on again
+    pause = int(round((LOOP_DISTANCE + LOOP_OVERRUN) / (LOOP_SPEED * ts)))
+    speed = np.full(total, LOOP_SPEED)
+    speed[pause : LOOP_PERSON[1]] = 0.0
+    travelled = np.concatenate([[0.0], np.cumsum(speed[:-1] * ts)])
+    xref = np.zeros((total, 3 * k))
+    for j, (bx, by) in enumerate(pts):
+        xref[:, 3 * j] = bx + travelled
+        xref[:, 3 * j + 1] = by
+    uref = np.zeros((total, 2 * k))
+    uref[:, 0::2] = speed[:, None]
+    person = [pts[0, 0] + LOOP_DISTANCE + LOOP_RADIUS + cfg.obstacle_margin, pts[0, 1], LOOP_RADIUS]
+    parked = [PARKED, PARKED, 0.0]
+    x, u_prev = xref[0].copy(), uref[0].copy()
+    guess = None
+    params, solutions = [], []
+    for step in range(LOOP_STEPS):
+        near = LOOP_PERSON[0] <= step < LOOP_PERSON[1]
+        obstacles = np.array([person if near else parked] + [parked] * (cfg.obstacles - 1))
+        p = cfg.pack_parameters(x, xref[step : step + n + 1], uref[step : step + n], obstacles, u_prev)
+        sol = reference.solve(p, guess)
+        params.append(p)
+        solutions.append(sol)
+        u0 = sol.u[: cfg.nu]
+        x = rk4_step(unicycle_rhs, x, u0, ts)
+        u_prev = u0.copy()
+        guess = np.concatenate([sol.u[cfg.nu :], sol.u[-cfg.nu :]])
+    return np.array(params), solutions
 
 
 # -- the benchmark: atrgen against Optimization Engine on the same instances ---------------------------------
@@ -340,14 +404,38 @@ def _build_atrgen(cfg: Any, out: Path, log: Callable[[str], None]) -> Path:
     return binary
 
 
+def _judged(res: Any, params: np.ndarray, refs: list[FleetSolution], reference: FleetIpopt) -> dict[str, Any]:
+    """The figures of one replay: times and iterations of every solve, the verdicts against IPOPT on the problems
+    IPOPT solves with every constraint held (the others have no hard-constrained reference)."""
+    from atrgen.bench import stats
+
+    verdicts = [
+        judge(sol, res.exit_status[k], reference.evaluate(res.solutions[k], params[k]))
+        for k, sol in enumerate(refs)
+        if _held(sol)
+    ]
+    return {
+        "wall": stats.time_summary(res.wall_s),
+        "inner_iterations": stats.iteration_summary(res.inner_iterations),
+        "outer_iterations": stats.iteration_summary(res.outer_iterations),
+        "converged": sum(v.converged for v in verdicts),
+        "within_targets": sum(v.ok for v in verdicts),
+        "max_violation": max(v.max_violation for v in verdicts),
+        "max_cost_gap": max(v.cost_gap for v in verdicts),
+        "solves": len(verdicts),
+    }
+
+
 def run_fleet_bench(
     robots: int, out: Path, count: int = 60, seed: int = 0, repeats: int = 5, log: Callable[[str], None] = print
 ) -> dict[str, Any]:
-    """atrgen and OpEn, in-process and cold (u = 0, y = 0, the initial penalty), on the instances IPOPT keeps.
+    """atrgen and OpEn, in-process, on two workloads of the fleet problem: the closed loop of
+    `closed_loop_workload` (warm: each solve from the previous one's solution, as in a controller) and the random
+    instances IPOPT keeps (cold: u = 0, y = 0, the initial penalty).
 
     Both solvers get the same problem (ALM form), the same settings (the built-in problem's) and the same
     workload; each program replays it `repeats` times, interleaved, and each solve's time is its median over
-    the passes (`harness.replay_interleaved`). Every solution is judged against IPOPT by `judge`.
+    the passes (`harness.replay_interleaved`). Every solution is judged against IPOPT's by `judge`.
     """
     from atrgen.bench import opengen_peer, stats
     from atrgen.bench.formulation import BenchProblem
@@ -359,16 +447,19 @@ def run_fleet_bench(
     work = out / f"fleet{robots}"
     work.mkdir(parents=True, exist_ok=True)
     reference = FleetIpopt(cfg)
-    log(f"n = {robots}: {count} instances, IPOPT references (hard constraints) ...")
+    log(f"n = {robots}: the closed loop ({LOOP_STEPS} steps, IPOPT controller) ...")
+    loop_params, loop_refs = closed_loop_workload(cfg)
+    log(f"n = {robots}: {count} random instances, IPOPT references (hard constraints) ...")
     kept = feasible_instances(reference, generate_instances(cfg, count, seed=seed))
     if not kept:
         raise ConfigError(f"count: got {count}, of which IPOPT kept none; expected a larger count")
-    params = np.array([inst.p for inst, _ in kept])
-    workload = work / "workload.f64"
-    write_workload(workload, params)
+    inst_params = np.array([inst.p for inst, _ in kept])
+    loop_file, inst_file = work / "loop.f64", work / "instances.f64"
+    write_workload(loop_file, loop_params)
+    write_workload(inst_file, inst_params)
 
     atrgen_bin = _build_atrgen(cfg, work / f"atr_fleet{robots}", log)
-    log(f"building Optimization Engine's solver for the same problem (opengen {opengen_peer.__name__}) ...")
+    log("building Optimization Engine's solver for the same problem ...")
     og_problem, digest = _open_problem(reference)
     prob = reference.problem
     stand_in = BenchProblem(
@@ -387,19 +478,10 @@ def run_fleet_bench(
     open_build = opengen_peer.build(
         stand_in, cfg.solver.to_dict(), work / "open", f"open_fleet{robots}", log, og_problem, digest
     )
-    runs = [
-        Run(f"atrgen in-process cold n={robots}", "atrgen", "in-process", "cold", None, ""),
-        Run(f"OpEn in-process cold n={robots}", "OpEn", "in-process", "cold", None, ""),
-    ]
-    log(f"replaying {len(kept)} problems, {repeats} interleaved passes ...")
-    replay_interleaved(
-        [(runs[0], atrgen_bin, "cold", ()), (runs[1], open_build["bench_binary"], "cold", ())],
-        workload,
-        work,
-        repeats,
-    )
     summary: dict[str, Any] = {
         "robots": robots,
+        "loop_steps": len(loop_refs),
+        "loop_steps_ipopt_feasible": sum(_held(s) for s in loop_refs),
         "instances_generated": count,
         "instances_kept": len(kept),
         "seed": seed,
@@ -407,26 +489,24 @@ def run_fleet_bench(
         "config": {k: v for k, v in cfg.to_dict().items() if k != "solver"},
         "solver_settings": cfg.solver.to_dict(),
         "runs": {},
+        "open_over_atrgen_median": {},
     }
-    for run in runs:
-        res = run.results
-        assert res is not None
-        verdicts = [
-            judge(sol, res.exit_status[k], reference.evaluate(res.solutions[k], params[k]))
-            for k, (_, sol) in enumerate(kept)
+    for label, mode, workload, params, refs in (
+        ("closed loop, warm", "warm", loop_file, loop_params, loop_refs),
+        ("random instances, cold", "cold", inst_file, inst_params, [sol for _, sol in kept]),
+    ):
+        runs = [
+            Run(f"atrgen n={robots} {label}", "atrgen", "in-process", mode, None, ""),
+            Run(f"OpEn n={robots} {label}", "OpEn", "in-process", mode, None, ""),
         ]
-        summary["runs"][run.name] = {
-            "wall": stats.time_summary(res.wall_s),
-            "inner_iterations": stats.iteration_summary(res.inner_iterations),
-            "outer_iterations": stats.iteration_summary(res.outer_iterations),
-            "converged": sum(v.converged for v in verdicts),
-            "within_targets": sum(v.ok for v in verdicts),
-            "max_violation": max(v.max_violation for v in verdicts),
-            "max_cost_gap": max(v.cost_gap for v in verdicts),
-            "solves": len(verdicts),
-        }
-    a, o = (summary["runs"][r.name] for r in runs)
-    summary["open_over_atrgen_median"] = stats.ratio(o["wall"]["median_us"], a["wall"]["median_us"])
+        log(f"replaying {label}: {len(refs)} problems, {repeats} interleaved passes ...")
+        replay_interleaved(
+            [(runs[0], atrgen_bin, mode, ()), (runs[1], open_build["bench_binary"], mode, ())], workload, work, repeats
+        )
+        for run in runs:
+            summary["runs"][run.name] = _judged(run.results, params, refs, reference)
+        a, o = (summary["runs"][r.name]["wall"]["median_us"] for r in runs)
+        summary["open_over_atrgen_median"][label] = stats.ratio(o, a)
     return summary
 
 
@@ -440,7 +520,8 @@ def format_fleet_table(summaries: list[dict[str, Any]]) -> str:
     rows = []
     for s in summaries:
         for name, r in s["runs"].items():
-            ratio = f"{s['open_over_atrgen_median']:.2f}" if name.startswith("OpEn") else "—"
+            label = name.split(" ", 2)[2]
+            ratio = f"{s['open_over_atrgen_median'][label]:.2f}" if name.startswith("OpEn") else "—"
             rows.append(
                 f"| {name} | {r['solves']} | {r['wall']['median_us']:.1f} | {r['wall']['p90_us']:.1f} | "
                 f"{r['wall']['max_us']:.1f} | {r['inner_iterations']['median']:.0f} / "
