@@ -74,7 +74,7 @@ def test_two_robots_step_at_once_like_one_by_one():
     both = formation_step(x, u, 0.01)
     np.testing.assert_allclose(both[:3], arc_by_geometry(tuple(x[:3]), 0.2, 0.5, 0.01), atol=1e-14)
     np.testing.assert_allclose(both[3:], euler_step(x[3:], u[2:], 0.01), atol=1e-15)
-    with pytest.raises(ValueError, match=r"\(6,\)"):
+    with pytest.raises(ValueError, match=r"shape \(3n,\) and an input of shape \(2n,\).*got \(5,\), \(4,\)"):
         formation_step(x[:5], u, 0.01)
 
 
