@@ -348,3 +348,16 @@ def test_n_robot_loop_rejects_a_trajectory_of_other_robots():
             noise=False,
             reference="planner",
         )
+
+
+def test_cli_case_3_rejects_a_config_without_the_obstacle_before_building(tmp_path):
+    from click.testing import CliRunner
+
+    from atrgen.cli import atrgen
+
+    config = tmp_path / "two.toml"
+    config.write_text("N = 10\n")
+    result = CliRunner().invoke(atrgen, ["sim", "--case", "3", "--config", str(config), "--out", str(tmp_path / "o")])
+    assert result.exit_code == 2
+    assert "--config: obstacles = 0, expected 1 for case 3 (the person)" in result.output
+    assert not (tmp_path / "o").exists()

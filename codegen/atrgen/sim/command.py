@@ -394,6 +394,10 @@ def sim_command(
         crate = (CASE3_CRATE, CASE3_NAME)
         traj = case3_trajectory(cfg)
         obstacles = case3_obstacles(traj, cfg.Ts)
+        if cfg.obstacles != len(obstacles):
+            raise ConfigError(
+                f"--config: obstacles = {cfg.obstacles}, expected {len(obstacles)} for case 3 (the person)"
+            )
     else:
         cfg = _formation_config(config_path, uses_default_crate, console)
         if case_number:
