@@ -361,3 +361,36 @@ def test_cli_case_3_rejects_a_config_without_the_obstacle_before_building(tmp_pa
     assert result.exit_code == 2
     assert "--config: obstacles = 0, expected 1 for case 3 (the person)" in result.output
     assert not (tmp_path / "o").exists()
+
+
+def test_ipopt_baseline_of_n_robots_holds_every_constraint_hard():
+    from atrgen.formation import rk4_step, unicycle_rhs
+    from atrgen.sim.controllers import IpoptController
+
+    cfg = fleet_config(N=10, Ts=0.05)
+    traj = s_curve(n_steps=300, ts=0.05, n_accel=5, n_decel=10, formation=TRIANGLE)
+    xref, uref = traj.window(40, cfg.N)
+    x0 = xref[0].copy()
+    # A person whose circle robot 3's reference enters at the end of the window, and an applied input slower than
+    # the reference's: the clearance and the rate limits both bind.
+    person = np.array([[xref[-1, 6] + 0.3 + cfg.obstacle_margin - 0.05, xref[-1, 7], 0.3]])
+    u_prev = uref[0] * 0.8
+    ctrl = IpoptController(cfg)
+    u0, info = ctrl.solve(x0, xref, uref, obstacles=person, u_prev=u_prev)
+    assert info["exit_status"] == "Converged"
+    u = np.asarray(ctrl._previous).reshape(cfg.N, cfg.nu)
+    np.testing.assert_array_equal(u0, u[0])
+    x, previous = x0, u_prev
+    for k in range(cfg.N):
+        du = u[k] - previous
+        assert np.all(np.abs(du[0::2]) <= cfg.a_max * cfg.Ts + 1e-6)
+        assert np.all(np.abs(du[1::2]) <= cfg.alpha_max * cfg.Ts + 1e-6)
+        previous = u[k]
+        x = np.asarray(rk4_step(unicycle_rhs, x, u[k], cfg.Ts), dtype=float).reshape(-1)
+        for (i, j), d in zip(cfg.pairs, cfg.pair_distances, strict=True):
+            assert abs(math.hypot(x[3 * i] - x[3 * j], x[3 * i + 1] - x[3 * j + 1]) - d) <= cfg.delta + 1e-6
+        gaps = np.hypot(x[0::3] - person[0, 0], x[1::3] - person[0, 1]) - person[0, 2]
+        assert gaps.min() >= cfg.obstacle_margin - 1e-6  # IPOPT meets its constraints to ~1e-8
+    assert gaps.min() < cfg.obstacle_margin + 0.01  # the clearance binds at the end of the horizon
+    # The rate limit binds at the first stage: the robots cannot speed up to the reference at once.
+    assert np.max(np.abs(u[0, 0::2] - u_prev[0::2])) == pytest.approx(cfg.a_max * cfg.Ts, abs=1e-6)
