@@ -7,6 +7,7 @@ import json
 import math
 import os
 import signal
+import socket
 import time
 
 import numpy as np
@@ -101,8 +102,11 @@ def test_jobs_give_the_serial_figures_with_a_server_per_worker(atr_formation_cra
             load_trajectory(short_csv), TcpController(client, cfg), cfg, seed=0, runs=3, localisation_steps=20
         )
     assert [outcome(parallel[i]["metrics"]) for i in range(3)] == [outcome(r.metrics()) for r in serial]
-    # Two workers, each with its own server process started once for all its runs.
-    assert len({parallel[i]["worker"] for i in range(3)}) == 2
+    # Ran in worker processes, at most `jobs` of them. How many of the two a run reaches is the scheduler's
+    # choice: under load one worker can take all three runs before the second has started (seen once).
+    workers = {parallel[i]["worker"] for i in range(3)}
+    assert 1 <= len(workers) <= 2
+    assert f"{socket.gethostname()}:{os.getpid()}" not in workers
 
 
 def test_ipopt_runs_in_workers_give_the_serial_figures(short_csv):
