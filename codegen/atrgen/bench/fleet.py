@@ -427,11 +427,17 @@ def _judged(res: Any, params: np.ndarray, refs: list[FleetSolution], reference: 
 
 
 def run_fleet_bench(
-    robots: int, out: Path, count: int = 60, seed: int = 0, repeats: int = 5, log: Callable[[str], None] = print
+    robots: int,
+    out: Path,
+    count: int = 60,
+    seed: int = 0,
+    repeats: int = 5,
+    log: Callable[[str], None] = print,
+    loop: bool = True,
 ) -> dict[str, Any]:
     """atrgen and OpEn, in-process, on two workloads of the fleet problem: the closed loop of
     `closed_loop_workload` (warm: each solve from the previous one's solution, as in a controller) and the random
-    instances IPOPT keeps (cold: u = 0, y = 0, the initial penalty).
+    instances IPOPT keeps (cold: u = 0, y = 0, the initial penalty). `loop=False` leaves the closed loop out.
 
     Both solvers get the same problem (ALM form), the same settings (the built-in problem's) and the same
     workload; each program replays it `repeats` times, interleaved, and each solve's time is its median over
@@ -447,15 +453,18 @@ def run_fleet_bench(
     work = out / f"fleet{robots}"
     work.mkdir(parents=True, exist_ok=True)
     reference = FleetIpopt(cfg)
-    log(f"n = {robots}: the closed loop ({LOOP_STEPS} steps, IPOPT controller) ...")
-    loop_params, loop_refs = closed_loop_workload(cfg)
+    loop_params, loop_refs = np.zeros((0, cfg.n_parameters)), list[FleetSolution]()
+    if loop:
+        log(f"n = {robots}: the closed loop ({LOOP_STEPS} steps, IPOPT controller) ...")
+        loop_params, loop_refs = closed_loop_workload(cfg)
     log(f"n = {robots}: {count} random instances, IPOPT references (hard constraints) ...")
     kept = feasible_instances(reference, generate_instances(cfg, count, seed=seed))
     if not kept:
         raise ConfigError(f"count: got {count}, of which IPOPT kept none; expected a larger count")
     inst_params = np.array([inst.p for inst, _ in kept])
     loop_file, inst_file = work / "loop.f64", work / "instances.f64"
-    write_workload(loop_file, loop_params)
+    if loop:
+        write_workload(loop_file, loop_params)
     write_workload(inst_file, inst_params)
 
     atrgen_bin = _build_atrgen(cfg, work / f"atr_fleet{robots}", log)
@@ -491,10 +500,10 @@ def run_fleet_bench(
         "runs": {},
         "open_over_atrgen_median": {},
     }
-    for label, mode, workload, params, refs in (
-        ("closed loop, warm", "warm", loop_file, loop_params, loop_refs),
-        ("random instances, cold", "cold", inst_file, inst_params, [sol for _, sol in kept]),
-    ):
+    workloads = [("random instances, cold", "cold", inst_file, inst_params, [sol for _, sol in kept])]
+    if loop:
+        workloads.insert(0, ("closed loop, warm", "warm", loop_file, loop_params, loop_refs))
+    for label, mode, workload, params, refs in workloads:
         runs = [
             Run(f"atrgen n={robots} {label}", "atrgen", "in-process", mode, None, ""),
             Run(f"OpEn n={robots} {label}", "OpEn", "in-process", mode, None, ""),
@@ -513,7 +522,7 @@ def run_fleet_bench(
 def format_fleet_table(summaries: list[dict[str, Any]]) -> str:
     """The Markdown rows of docs/BENCHMARKS.md's fleet table."""
     head = (
-        "| run | problems | median µs | p90 µs | max µs | inner it. median / max | converged | within targets "
+        "| run | solves | median µs | p90 µs | max µs | inner it. median / max | converged | within targets (judged) "
         "| max violation | max cost gap | OpEn / atrgen (median) |\n"
         "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|\n"
     )
@@ -523,7 +532,7 @@ def format_fleet_table(summaries: list[dict[str, Any]]) -> str:
             label = name.split(" ", 2)[2]
             ratio = f"{s['open_over_atrgen_median'][label]:.2f}" if name.startswith("OpEn") else "—"
             rows.append(
-                f"| {name} | {r['solves']} | {r['wall']['median_us']:.1f} | {r['wall']['p90_us']:.1f} | "
+                f"| {name} | {r['wall']['n']} | {r['wall']['median_us']:.1f} | {r['wall']['p90_us']:.1f} | "
                 f"{r['wall']['max_us']:.1f} | {r['inner_iterations']['median']:.0f} / "
                 f"{r['inner_iterations']['max']:.0f} | {r['converged']}/{r['solves']} | "
                 f"{r['within_targets']}/{r['solves']} | {r['max_violation']:.1e} | {r['max_cost_gap']:+.1e} | {ratio} |"
@@ -532,7 +541,7 @@ def format_fleet_table(summaries: list[dict[str, Any]]) -> str:
 
 
 def main(argv: list[str] | None = None) -> None:
-    """`python -m atrgen.bench.fleet [--robots 3 --robots 4] [--count 60] [--repeats 5] --out DIR`: the fleet rows
+    """`python -m atrgen.bench.fleet [--robots 3 --robots 4] [--count 60] [--repeats 5] [--no-loop] --out DIR`: the rows
     of docs/BENCHMARKS.md, printed and written to DIR/fleet.md and DIR/fleet.json."""
     import json
 
@@ -544,11 +553,12 @@ def main(argv: list[str] | None = None) -> None:
     @click.option("--seed", type=int, default=0, show_default=True)
     @click.option("--repeats", type=click.IntRange(1, 50), default=5, show_default=True)
     @click.option("--out", type=click.Path(file_okay=False, path_type=Path), default=Path("out/bench-fleet"))
-    def command(robots: tuple[int, ...], count: int, seed: int, repeats: int, out: Path) -> None:
+    @click.option("--loop/--no-loop", default=True, show_default=True, help="Replay the closed loop too.")
+    def command(robots: tuple[int, ...], count: int, seed: int, repeats: int, out: Path, loop: bool) -> None:
         def log(line: str) -> None:
             click.echo(line, err=True)
 
-        summaries = [run_fleet_bench(n, out, count, seed, repeats, log) for n in robots]
+        summaries = [run_fleet_bench(n, out, count, seed, repeats, log, loop) for n in robots]
         table = format_fleet_table(summaries)
         out.mkdir(parents=True, exist_ok=True)
         (out / "fleet.md").write_text(table, encoding="utf-8")
