@@ -21,7 +21,10 @@ impl Ball1 {
 /// Soft threshold θ ≥ 0 with Σ max(|v_i| − θ, 0) = r, for Σ|v_i| > r.
 ///
 /// Michelot's algorithm: θ only grows and the active set only shrinks, so it ends in at most
-/// n passes and needs no sorting and no scratch memory.
+/// n passes and needs no sorting and no scratch memory. In floating point θ can come out one
+/// ulp lower when an entry ties with it, re-admitting that entry: the loop stops as soon as
+/// the active set does not shrink (`>=`, not `==`), else it could alternate between two sets
+/// for ever (it did, e.g. for (−0.7, −0.5, −0.1) and r = 1).
 pub(crate) fn l1_threshold(v: &[f64], r: f64) -> f64 {
     let mut count = v.len();
     let mut theta = (v.iter().map(|a| a.abs()).sum::<f64>() - r) / count as f64;
@@ -31,7 +34,7 @@ pub(crate) fn l1_threshold(v: &[f64], r: f64) -> f64 {
             sum += a;
             active += 1;
         }
-        if active == count || active == 0 {
+        if active >= count || active == 0 {
             return theta;
         }
         count = active;

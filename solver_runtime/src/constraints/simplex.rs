@@ -18,7 +18,9 @@ impl Simplex {
     }
 }
 
-/// θ with Σ max(v_i − θ, 0) = alpha, by Michelot's algorithm (no sorting, no scratch).
+/// θ with Σ max(v_i − θ, 0) = alpha, by Michelot's algorithm (no sorting, no scratch); it
+/// stops once the active set does not shrink, as the 1-norm ball's threshold does, so that a
+/// tie rounded both ways cannot make it cycle (it did for (0.1, 0.1, 0.6) and alpha = 0.5).
 fn simplex_threshold(v: &[f64], alpha: f64) -> f64 {
     let mut count = v.len();
     let mut theta = (v.iter().sum::<f64>() - alpha) / count as f64;
@@ -28,7 +30,7 @@ fn simplex_threshold(v: &[f64], alpha: f64) -> f64 {
             sum += a;
             active += 1;
         }
-        if active == count || active == 0 {
+        if active >= count || active == 0 {
             return theta;
         }
         count = active;
