@@ -48,11 +48,11 @@ bench: setup
 	$(ATRGEN) bench --out out/bench
 
 # Mutation testing of the optimizer (docs/TESTING.md): not part of `make test`, it takes
-# about two hours for the 766 mutants on the shared two-core machine. cargo-mutants copies
-# the crate and builds each copy in its own target directory, so the shared CARGO_TARGET_DIR
-# is unset for it (mutated builds must not land there). Doctests are left out (`--tests`):
-# they only restate the README example; so is debug info (CARGO_PROFILE_DEV_DEBUG=0), which
-# only slows down linking the test binaries.
+# about 1.5 hours for the 817 mutants with one job on the loaded two-core machine
+# (2026-12-15). cargo-mutants copies the crate and builds each copy in its own target
+# directory, so the shared CARGO_TARGET_DIR is unset for it (mutated builds must not land
+# there). Doctests are left out (`--tests`): they only restate the README example; so is
+# debug info (CARGO_PROFILE_DEV_DEBUG=0), which only slows down linking the test binaries.
 MUTANTS_VERSION := 27.1.0
 MUTANTS_JOBS    ?= 2
 mutants:
