@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 
+import numpy as np
 import pytest
 from click.testing import CliRunner
 
@@ -93,17 +94,41 @@ def test_cli_sim_over_a_running_server(server, tmp_path):
     assert (out / "paths.png").is_file() and (out / "solve_time_hist.png").is_file()
 
 
-@pytest.mark.parametrize("seed", [0, 3, 11])
-def test_thesis_start_without_localisation_holds_the_band_and_converges(tcp, seed):
-    """The thesis's start (issue 14): no camera frames before the robots move, so the first estimates carry the
-    camera's full noise and the band looks out of reach. Every solve converges, the object is held, and the
-    first-steps reaction settles below 3 mm within 2 s. Seeds 0, 3, 11 measured 1.34 / 0.64 / 1.0 cm, 0.095 /
-    0.001 / 0.008 rad, 1.45 / 0.54 / 1.66 mm; the worst of 20 seeds (seed 9) was 2.04 cm, 0.2 rad, 3.99 mm."""
+@pytest.mark.parametrize("seed", [0, 3, 9, 11])
+def test_thesis_start_without_localisation_stays_within_a_centimetre(tcp, seed):
+    """The thesis's start (issues 14, 15): no camera frames before the robots move; the filter starts from the
+    pose the robots were placed at (P0_PLACED, the default without frames). Every solve converges, the object
+    is held and no robot leaves its trajectory by more than 1 cm (the issue's target; the bound has a margin of
+    2x over the worst of 20 seeds, 1.6 mm), and the inputs change smoothly from the first step. Measured on seeds
+    0, 3, 9, 11: 1.14 / 1.07 / 0.76 / 1.01 mm from the trajectory, 1.42 / 0.54 / 0.87 / 1.68 mm distance error,
+    largest input change 0.019 rad/s per step."""
     result = simulate(thesis_case(2), tcp, seed=seed, noise=True, localisation_steps=0, max_steps=600)
     m = result.metrics()
+    assert m["initial_covariance"] == "placed"
     assert m["not_converged"] == 0, m["exit_status"]
-    assert m["max_distance_error_m"] < 0.0025, m
-    traj = result.errors["traj"].reshape(result.errors["traj"].shape[0], -1).max(axis=1)
-    angle = result.errors["angle"].reshape(result.errors["angle"].shape[0], -1).max(axis=1)
-    assert traj.max() < 0.02 and traj[200:].max() < 0.003, (traj.max(), traj[200:].max())
-    assert angle.max() < 0.15 and angle[200:].max() < 0.01, (angle.max(), angle[200:].max())
+    assert m["max_distance_error_m"] < 0.0035, m
+    assert max(m["max_traj_error_m"]) < 0.005, m["max_traj_error_m"]
+    assert max(m["max_angle_error_rad"]) < 0.01, m["max_angle_error_rad"]
+    assert max(m["max_input_change"][0::2]) < 0.1 and max(m["max_input_change"][1::2]) < 0.5, m["max_input_change"]
+
+
+@pytest.mark.parametrize("seed", [0, 9])
+def test_thesis_start_with_the_thesis_p0_holds_the_band_but_jerks(tcp, seed):
+    """The same start with the thesis's P0 (5.42): the first update takes ~98 % of one camera frame, the band
+    looks out of reach by up to ~4 mm, and the solver answers that phantom violation with its least violation,
+    full-speed, full-turn steps. Every solve still converges and the object is held; the reaction settles below
+    3 mm within 2 s. Seeds 0, 9 measured 1.34 / 2.04 cm, 0.095 / 0.2 rad, 1.45 / 3.99 mm (the worst of 20 seeds is
+    seed 9)."""
+    result = simulate(
+        thesis_case(2), tcp, seed=seed, noise=True, localisation_steps=0, max_steps=600, initial_covariance="thesis"
+    )
+    m = result.metrics()
+    assert m["not_converged"] == 0, m["exit_status"]
+    assert m["max_distance_error_m"] < 0.005, m
+    traj = result.errors["traj"].max(axis=1)
+    angle = np.abs(result.errors["angle"]).max(axis=1)
+    assert m["initial_covariance"] == "thesis"
+    # the first estimate is (almost) the first camera frame: seed 9 puts robot 2 8.5 mm off
+    assert result.errors["estimate"][1].max() > (0.005 if seed == 9 else 0.001), result.errors["estimate"][1]
+    assert traj.max() < 0.03 and traj[200:].max() < 0.003, (traj.max(), traj[200:].max())
+    assert angle.max() < 0.3 and angle[200:].max() < 0.01, (angle.max(), angle[200:].max())

@@ -275,6 +275,7 @@ def binding_workload(seed: int = 0) -> tuple[np.ndarray, dict[str, Any]]:
         seed=seed,
         noise=True,
         localisation_steps=0,
+        initial_covariance="thesis",  # the thesis's own start: the first estimates carry the camera noise
         max_steps=THESIS_START_STEPS,
     )
     params = np.vstack([np.array([i.p for i in insts]), np.array(rec.params)])

@@ -274,7 +274,15 @@ def _check_out_dir(path: Path) -> None:
     show_default=True,
     type=click.IntRange(min=0),
     help="Camera frames the Kalman filter takes of the standing robots before they start; "
-    "0 starts at once as in the thesis (the first solves are then often infeasible).",
+    "0 starts at once as in the thesis, from the pose the robots were placed at (see --initial-covariance).",
+)
+@click.option(
+    "--initial-covariance",
+    "initial_covariance",
+    type=click.Choice(["thesis", "placed"]),
+    default=None,
+    help="The Kalman filter's P0: thesis = (5.42), a start known to ~3 cm that the camera frames replace; "
+    "placed = a start pose known to 1 mm / 1 mrad [default: placed with --localise-steps 0, else thesis].",
 )
 @click.option(
     "--disturbance",
@@ -327,6 +335,7 @@ def sim_command(
     noise_scale: float,
     jobs: int | None,
     localisation_steps: int,
+    initial_covariance: str | None,
     disturbance_specs: tuple[str, ...],
     estimator: str,
     truth_to_controller: bool,
@@ -382,6 +391,7 @@ def sim_command(
     # The simulate() keywords of every run, serial or parallel (a new run option is added here once).
     sim_options = {
         "localisation_steps": localisation_steps,
+        "initial_covariance": initial_covariance,
         "noise_scale": noise_scale,
         "disturbances": tuple(disturbance_specs),
         "estimator": estimator,
@@ -431,6 +441,7 @@ def sim_command(
             "noise": noise,
             "noise_scale": noise_scale if noise else 0.0,
             "localisation_steps": localisation_steps if noise else 0,
+            "initial_covariance": results[0].initial_covariance if noise else None,
             "estimator": estimator,
             "truth_to_controller": truth_to_controller or not noise,
             "solve_penalty": solve_penalty,
@@ -443,6 +454,8 @@ def sim_command(
         columns.append((f"atrgen {name}", aggregate(results)))
         console.echo(f"{name}: wrote {target / 'metrics.json'}, runs.csv and {len(pngs)} plots in {target}")
     start = f"{localisation_steps} localisation frames" if noise else "true state to the controller"
+    if noise and results:
+        start += f", P0 {results[0].initial_covariance}"
     if noise:
         start += ", true state to the controller" if truth_to_controller else f", {estimator} estimator"
     click.echo(

@@ -17,10 +17,13 @@ from numpy.typing import ArrayLike, NDArray
 
 from atrgen.sim.sensors import Q_ODOM, R_PHOTO, wrap_angle
 
-__all__ = ["P0", "KalmanFilter"]
+__all__ = ["P0", "P0_PLACED", "KalmanFilter"]
 
-#: Initial state covariance, (5.42).
+#: Initial state covariance, (5.42): a start pose known to ~3 cm and ~0.013 rad, for the cameras to localise.
 P0 = np.diag([0.001, 0.001, 0.0001745])
+#: Initial covariance of a start pose the robots were placed at, known to 1 mm and 1 mrad (standard deviations):
+#: the filter's prior when the robots start at once, with no camera frames first (see `atrgen.sim.runner`).
+P0_PLACED = np.diag([1e-6, 1e-6, 1e-6])
 
 
 class KalmanFilter:

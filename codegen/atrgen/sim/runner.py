@@ -10,11 +10,16 @@ or after `max_steps` (by default the trajectory's length plus 1000 steps), which
 Run i of a batch draws its noise from ``numpy.random.default_rng(seed + i)``.
 
 Before the robots move, the filter takes `localisation_steps` camera frames of the standing robots
-(default 100, one second), as a real system localises its robots before a mission. The thesis starts
-the controller at once (``localisation_steps=0``): its P0 then makes the first update take ~98 % of one
+(default 100, one second), as a real system localises its robots before a mission; the filter then starts
+from the thesis's P0 (5.42), a start pose known only to ~3 cm, which the frames replace. The thesis starts
+the controller at once (``localisation_steps=0``). With (5.42) the first update then takes ~98 % of one
 camera frame, whose ~4.5 mm noise on each robot shows the controller a formation up to a centimetre off,
-which no input can correct within one sampling period. Those first problems are infeasible, so the
-solver reports them as not converged and the robots jerk to correct a distance error that is not there.
+which no input can correct within one sampling period: the solver answers that phantom violation with
+full-speed, full-turn steps (the least violation, issue 14) and the robots leave their trajectories by up to
+2 cm. A start without frames only makes sense from a start pose that is known, the one the robots were
+placed at; the filter is given exactly that pose, so by default (``initial_covariance=None``) it starts with
+`P0_PLACED` (1 mm, 1 mrad) when there are no frames and with (5.42) when there are. ``"thesis"`` or
+``"placed"`` choose one explicitly (``"thesis"`` with no frames is the thesis's own start).
 
 Disturbances (`atrgen.sim.disturbances`): a push displaces the true robot after the plant step into its
 `step` (the odometry of that step sees only the driven motion, the camera the new pose); a slip adds its
@@ -39,7 +44,7 @@ from atrgen.formation import FormationConfig, input_bounds
 from atrgen.sim import metrics as m
 from atrgen.sim.controllers import CONVERGED, Controller
 from atrgen.sim.disturbances import Disturbance, Push, Slip, as_disturbances
-from atrgen.sim.kalman import P0, KalmanFilter
+from atrgen.sim.kalman import P0, P0_PLACED, KalmanFilter
 from atrgen.sim.plant import unicycle_step
 from atrgen.sim.robust import InnovationTestFilter
 from atrgen.sim.sensors import Q_ODOM, R_PHOTO, Odometry, Photogrammetry, wrap_angle
@@ -54,6 +59,7 @@ __all__ = [
     "GOAL_TOLERANCE",
     "LOCALISATION_STEPS",
     "ESTIMATORS",
+    "INITIAL_COVARIANCES",
 ]
 
 #: Default stop rule: both robots this close [m] to the end of their trajectories.
@@ -64,6 +70,8 @@ LOCALISATION_STEPS = 100
 EXTRA_STEPS = 1000
 #: The state estimators a run can use (see the module docstring).
 ESTIMATORS = ("thesis", "robust")
+#: The filter's initial covariance: the thesis's (5.42) or that of a placed start pose (see the module docstring).
+INITIAL_COVARIANCES = {"thesis": P0, "placed": P0_PLACED}
 
 
 def _goal_gaps(x: NDArray[np.float64], end: NDArray[np.float64]) -> NDArray[np.float64]:
@@ -99,6 +107,7 @@ class RunResult:
     filtered: NDArray[np.float64] | None = None  # (steps + 1, 6) the filter's estimate (None without sensors)
     disturbances: list[Disturbance] = field(default_factory=list)
     detections: list[tuple[int, int]] = field(default_factory=list)  # (state index, robot 1|2)
+    initial_covariance: str = "thesis"  # a key of INITIAL_COVARIANCES
 
     @property
     def steps(self) -> int:
@@ -159,6 +168,7 @@ class RunResult:
             "exit_status": status["exit_status"],
             "not_converged": status["not_converged"],
             "estimator": self.estimator,
+            "initial_covariance": self.initial_covariance,
             "truth_to_controller": self.truth_to_controller,
             "max_input_change": _max_input_change(self.inputs, 0, self.steps),
             "detections": [{"step": k, "robot": j} for k, j in self.detections],
@@ -265,6 +275,7 @@ def simulate(
     disturbances: Any = (),
     estimator: str = "thesis",
     truth_to_controller: bool = False,
+    initial_covariance: str | None = None,
 ) -> RunResult:
     """Run the closed loop once along `trajectory` from its first point; see the module docstring.
 
@@ -290,6 +301,12 @@ def simulate(
         raise ConfigError(f"seed: got {seed!r}, expected an integer >= 0")
     if estimator not in ESTIMATORS:
         raise ConfigError(f"estimator: got {estimator!r}, expected one of {list(ESTIMATORS)}")
+    if initial_covariance is None:
+        initial_covariance = "placed" if localisation_steps == 0 else "thesis"
+    if initial_covariance not in INITIAL_COVARIANCES:
+        raise ConfigError(
+            f"initial_covariance: got {initial_covariance!r}, expected one of {list(INITIAL_COVARIANCES)} or None"
+        )
     events = as_disturbances(disturbances)
     for d in events:
         if d.step >= cap:
@@ -307,7 +324,9 @@ def simulate(
     odometry = Odometry(rng, Q_ODOM * variance_scale, noise=noise)
     camera = Photogrammetry(rng, R_PHOTO * variance_scale, noise=noise)
     x = trajectory.states()[0].copy()
-    kf = (InnovationTestFilter if estimator == "robust" else KalmanFilter)(x.reshape(2, 3), P0)
+    kf = (InnovationTestFilter if estimator == "robust" else KalmanFilter)(
+        x.reshape(2, 3), INITIAL_COVARIANCES[initial_covariance]
+    )
     if noise:
         # The robots stand still at the start while the cameras localise them: zero odometry increment
         # (no noise, as nothing moved), one photogrammetry update per period.
@@ -385,6 +404,7 @@ def simulate(
         reached_goal=reached,
         localisation_steps=localisation_steps if noise else 0,
         estimator=estimator,
+        initial_covariance=initial_covariance,
         truth_to_controller=bool(truth_to_controller or not noise),
         filtered=np.array(filtered) if noise else None,
         disturbances=events,
