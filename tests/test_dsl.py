@@ -515,6 +515,21 @@ def test_formation_config_toml_and_overrides(tmp_path) -> None:
         SolverSettings(exact_penalty=1)
 
 
+def test_band_margin_tightens_the_controllers_band_only() -> None:
+    """band_margin (issue 15): the solver keeps d in l +- (delta - margin); delta, the object's band, is kept."""
+    tight = FormationConfig(band_margin=0.002)
+    assert tight.delta == 0.005 and tight.controller_delta == pytest.approx(0.003)
+    band = formation_problem(tight).c_set
+    np.testing.assert_allclose(band.xmin, [(0.5 - 0.003) ** 2] * 10, rtol=1e-15)
+    np.testing.assert_allclose(band.xmax, [(0.5 + 0.003) ** 2] * 10, rtol=1e-15)
+    default = formation_problem().c_set
+    np.testing.assert_allclose(default.xmin, [0.495**2] * 10, rtol=1e-15)
+    with pytest.raises(ConfigError, match=r"^FormationConfig.band_margin: got 0.005, expected a number < delta"):
+        FormationConfig(band_margin=0.005)
+    with pytest.raises(ConfigError, match=r"^FormationConfig.band_margin: got -0.001, expected a finite number >= 0"):
+        FormationConfig(band_margin=-0.001)
+
+
 def test_pack_parameters_checks_shapes() -> None:
     with pytest.raises(ConfigError, match=r"^x0: got shape \(5,\), expected \(6,\)"):
         pack_parameters(np.zeros(5), np.zeros((11, 6)), np.zeros((10, 4)))

@@ -90,6 +90,36 @@ def test_noise_is_seeded():
     assert 0 < a.metrics()["max_estimate_error_m"][0] < 2.5e-3  # measured 8.4e-4 m (seed 5)
 
 
+def test_initial_covariance_of_a_start_without_localisation_frames():
+    """Without frames the filter starts from the placed start pose (P0_PLACED), with frames from (5.42); the
+    thesis's own start (P0 (5.42), no frames) makes the first estimate ~98 % of one camera frame."""
+    from atrgen.sim.kalman import P0, P0_PLACED
+    from atrgen.sim.sensors import R_PHOTO
+
+    traj = straight_line(n_steps=300)
+    placed = simulate(traj, ReferenceFollower(), seed=9, localisation_steps=0, max_steps=50)
+    thesis = simulate(
+        traj, ReferenceFollower(), seed=9, localisation_steps=0, max_steps=50, initial_covariance="thesis"
+    )
+    framed = simulate(traj, ReferenceFollower(), seed=9, localisation_steps=5, max_steps=50)
+    assert (placed.initial_covariance, thesis.initial_covariance, framed.initial_covariance) == (
+        "placed",
+        "thesis",
+        "thesis",
+    )
+    assert placed.metrics()["initial_covariance"] == "placed"
+    # the same noise, so the same first camera frame: the thesis's gain takes ~98 % of it, the placed one ~5 %
+    gain_thesis = P0[0, 0] / (P0[0, 0] + R_PHOTO[0, 0])
+    gain_placed = P0_PLACED[0, 0] / (P0_PLACED[0, 0] + R_PHOTO[0, 0])
+    assert gain_thesis > 0.97 and gain_placed < 0.06
+    step1_thesis = thesis.errors["estimate"][1]
+    step1_placed = placed.errors["estimate"][1]
+    assert np.all(step1_placed < 0.1 * step1_thesis), (step1_placed, step1_thesis)
+    assert max(placed.metrics()["max_estimate_error_m"]) < max(thesis.metrics()["max_estimate_error_m"])
+    with pytest.raises(ConfigError, match=r"^initial_covariance: got 'exact', expected one of \['thesis', 'placed'\]"):
+        simulate(traj, ReferenceFollower(), initial_covariance="exact")
+
+
 def test_ipopt_keeps_the_distance_on_a_short_s_curve(ipopt):
     traj = s_curve(n_steps=600, s_length=0.6, straight_before=0.1)
     results = simulate_runs(traj, ipopt, runs=2, seed=0)
@@ -173,6 +203,7 @@ def test_cli_sim_with_ipopt_on_a_trajectory_file(tmp_path):
         (["--case", "1", "--controller", "ipopt", "--server", "127.0.0.1:1"], "no --controller tcp would use it"),
         (["--case", "1", "--controller", "ipopt", "--controller", "ipopt"], "at most once"),
         (["--case", "1", "--runs", "0"], "x>=1"),
+        (["--case", "1", "--initial-covariance", "exact"], "Invalid value for '--initial-covariance'"),
     ],
 )
 def test_cli_sim_rejects_bad_options(tmp_path, args, message):

@@ -103,6 +103,10 @@ class FormationConfig:
     distance_constraint: "alm" (default) keeps d_i^2 in [(l - delta)^2, (l + delta)^2] as augmented-Lagrangian
     constraints, soft with an exact penalty of weight band_penalty_weight (per m^2 of d^2 outside the band) where
     the band is out of reach; "penalty" is the thesis's form, max(0, ...) = 0 by the quadratic penalty method.
+
+    band_margin tightens the controller's band to delta - band_margin (constraint tightening for the error of the
+    state estimate: a plan that keeps the estimated distance that far inside the band keeps the true one inside it
+    while the estimate is off by less); the object's band, the simulation's judge, stays delta. Default 0.
     """
 
     N: int = 10
@@ -120,6 +124,7 @@ class FormationConfig:
     R: tuple[float, ...] | None = None
     distance_constraint: str = "alm"
     band_penalty_weight: float = 1e5
+    band_margin: float = 0.0
     solver: SolverSettings = field(default_factory=formation_solver_settings)
 
     def __post_init__(self) -> None:
@@ -141,6 +146,11 @@ class FormationConfig:
                 f"expected one of {list(DISTANCE_CONSTRAINTS)}"
             )
         object.__setattr__(self, "band_penalty_weight", _positive("band_penalty_weight", self.band_penalty_weight))
+        object.__setattr__(self, "band_margin", _positive("band_margin", self.band_margin, allow_zero=True))
+        if self.band_margin >= self.delta:
+            raise ConfigError(
+                f"FormationConfig.band_margin: got {self.band_margin!r}, expected a number < delta = {self.delta!r}"
+            )
         for name, n in (("Q", NX), ("Qf", NX), ("R", NU)):
             v = getattr(self, name)
             if v is not None:
@@ -164,6 +174,11 @@ class FormationConfig:
     def r_diag(self) -> tuple[float, ...]:
         """Diagonal of the input weight R."""
         return self.R if self.R is not None else (self.r,) * NU
+
+    @property
+    def controller_delta(self) -> float:
+        """Half-width of the band the controller keeps: delta - band_margin."""
+        return self.delta - self.band_margin
 
     @property
     def n_parameters(self) -> int:
@@ -280,10 +295,11 @@ def formation_ocp(config: FormationConfig | None = None, **overrides: Any) -> Op
     ocp = OptimalControlProblem(NX, NU, n, cfg.Ts, unicycle_rhs, discretisation, parameter_length(n) - NX)
     box = input_bounds(cfg)
     ocp = ocp.with_stage_cost(stage_cost).with_terminal_cost(terminal_cost).with_input_bounds(box.xmin, box.xmax)
+    half = cfg.controller_delta
     if cfg.distance_constraint == "alm":
-        band = Rectangle(((cfg.l - cfg.delta) ** 2,), ((cfg.l + cfg.delta) ** 2,))
+        band = Rectangle(((cfg.l - half) ** 2,), ((cfg.l + half) ** 2,))
         return ocp.with_alm_constraint(lambda x, u, params, i: distance_squared(x), band, range(1, n + 1))
-    return ocp.with_penalty_constraint(lambda x, u, params, i: distance_penalty(x, cfg.l, cfg.delta), range(1, n + 1))
+    return ocp.with_penalty_constraint(lambda x, u, params, i: distance_penalty(x, cfg.l, half), range(1, n + 1))
 
 
 def formation_problem(config: FormationConfig | None = None, **overrides: Any) -> Problem:
@@ -298,7 +314,8 @@ def formation_problem(config: FormationConfig | None = None, **overrides: Any) -
     prob = formation_ocp(cfg).to_problem()
     if cfg.distance_constraint == "alm":
         n = cfg.N
-        band = Rectangle(((cfg.l - cfg.delta) ** 2,) * n, ((cfg.l + cfg.delta) ** 2,) * n)
+        half = cfg.controller_delta
+        band = Rectangle(((cfg.l - half) ** 2,) * n, ((cfg.l + half) ** 2,) * n)
         prob = prob.with_aug_lagrangian_constraints(prob.f1, band, BallInf(cfg.band_penalty_weight))
     return prob
 
@@ -314,12 +331,18 @@ def formation_notes(config: FormationConfig) -> str:
     return (
         f"Two ATRs, state `[X1 Y1 phi1 X2 Y2 phi2]`, input `[v1 w1 v2 w2]`, horizon N = {n}, Ts = {config.Ts} s, "
         f"{config.discretisation} discretisation, distance l = {config.l} m ± {config.delta} m "
+        f"{_margin_words(config)}"
         f"({_band_words(config)}, stages 1..N).\n\n"
         f"- `u = [u_0 .. u_{n - 1}]`, 4 numbers per stage; "
         f"|v| <= {config.v_max} m/s, |omega| <= {config.w_max} rad/s.\n"
         f"- `p = [x0 (6) | xref_0 .. xref_{n} (6 each) | uref_0 .. uref_{n - 1} (4 each)]`, "
         f"{parameter_length(n)} numbers."
     )
+
+
+def _margin_words(config: FormationConfig) -> str:
+    # empty for the default (no margin), so the default crate's notes keep their bytes
+    return f"(kept to ± {config.controller_delta:g} m, margin {config.band_margin:g} m) " if config.band_margin else ""
 
 
 def _band_words(config: FormationConfig) -> str:

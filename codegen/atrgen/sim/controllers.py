@@ -155,8 +155,8 @@ class IpoptController:
         self._solver = ca.nlpsol("atr_ipopt", "ipopt", {"x": u, "p": p, "f": cost, "g": ca.vertcat(*g)}, options)
         bound = np.tile([cfg.v_max, cfg.w_max, cfg.v_max, cfg.w_max], n)
         self._lbx, self._ubx = -bound, bound
-        self._lbg = np.full(n, (cfg.l - cfg.delta) ** 2)
-        self._ubg = np.full(n, (cfg.l + cfg.delta) ** 2)
+        self._lbg = np.full(n, (cfg.l - cfg.controller_delta) ** 2)
+        self._ubg = np.full(n, (cfg.l + cfg.controller_delta) ** 2)
         self._previous: NDArray[np.float64] | None = None
 
     def reset(self) -> None:
