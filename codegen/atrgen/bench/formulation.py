@@ -93,7 +93,7 @@ def from_formation(config: FormationConfig | None = None) -> BenchProblem:
         umin,
         umax,
         float(cfg.l),
-        float(cfg.delta),
+        float(cfg.controller_delta),  # the band the problem encodes (delta unless a band_margin tightens it)
         int(cfg.N),
         "atrgen.formation.formation_problem",
     )
