@@ -179,6 +179,10 @@ class FormationConfig:
     obstacles: K circles given as parameters (cx, cy, r each), every robot at stages 1..N kept at a distance
     >= r + obstacle_margin from each centre. a_max [m/s^2], alpha_max [rad/s^2]: |v_k - v_{k-1}| <= a_max Ts and
     |omega_k - omega_{k-1}| <= alpha_max Ts, with u_{-1} the previously applied input (parameter u_prev).
+
+    band_margin tightens the controller's band to delta - band_margin (constraint tightening for the error of the
+    state estimate: a plan that keeps the estimated distance that far inside the band keeps the true one inside it
+    while the estimate is off by less); the object's band, the simulation's judge, stays delta. Default 0.
     """
 
     N: int = 10
@@ -203,6 +207,7 @@ class FormationConfig:
     obstacle_margin: float = 0.05
     a_max: float | None = None
     alpha_max: float | None = None
+    band_margin: float = 0.0
 
     def __post_init__(self) -> None:
         if isinstance(self.N, bool) or not isinstance(self.N, int) or not 1 <= self.N <= 1000:
@@ -236,6 +241,11 @@ class FormationConfig:
                 f"expected one of {list(DISTANCE_CONSTRAINTS)}"
             )
         object.__setattr__(self, "band_penalty_weight", _positive("band_penalty_weight", self.band_penalty_weight))
+        object.__setattr__(self, "band_margin", _positive("band_margin", self.band_margin, allow_zero=True))
+        if self.band_margin >= self.delta:
+            raise ConfigError(
+                f"FormationConfig.band_margin: got {self.band_margin!r}, expected a number < delta = {self.delta!r}"
+            )
         for name, n in (("Q", self.nx), ("Qf", self.nx), ("R", self.nu)):
             v = getattr(self, name)
             if v is not None:
@@ -332,6 +342,11 @@ class FormationConfig:
         """Diagonal of the input weight R."""
         return self.R if self.R is not None else (self.r,) * self.nu
 
+    @property
+    def controller_delta(self) -> float:
+        """Half-width of the band the controller keeps: delta - band_margin."""
+        return self.delta - self.band_margin
+
     # -- construction ---------------------------------------------------------------------------
 
     @classmethod
@@ -385,7 +400,7 @@ class FormationConfig:
         return d
 
 
-#: Fields from `robots` on are the fleet extensions (left out of to_dict at their defaults).
+#: Fields from `robots` on (the fleet extensions, then band_margin) are left out of to_dict at their defaults.
 _FIRST_FLEET_FIELD = [f.name for f in fields(FormationConfig)].index("robots")
 
 
@@ -600,16 +615,17 @@ def formation_ocp(config: FormationConfig | None = None, **overrides: Any) -> Op
     ocp = ocp.with_stage_cost(stage_cost).with_terminal_cost(terminal_cost).with_input_bounds(box.xmin, box.xmax)
     pairs, nominal = cfg.pairs, cfg.pair_distances
     stages = range(1, n + 1)
+    half = cfg.controller_delta  # the band the controller keeps (band_margin inside delta)
     if cfg.distance_constraint == "alm":
-        band = Rectangle(tuple((d - cfg.delta) ** 2 for d in nominal), tuple((d + cfg.delta) ** 2 for d in nominal))
+        band = Rectangle(tuple((d - half) ** 2 for d in nominal), tuple((d + half) ** 2 for d in nominal))
         ocp = ocp.with_alm_constraint(lambda x, u, params, i: pair_distances_squared(x, pairs), band, stages)
     elif len(pairs) == 1 and nominal == (cfg.l,):
-        ocp = ocp.with_penalty_constraint(lambda x, u, params, i: distance_penalty(x, cfg.l, cfg.delta), stages)
+        ocp = ocp.with_penalty_constraint(lambda x, u, params, i: distance_penalty(x, cfg.l, half), stages)
     else:
         ocp = ocp.with_penalty_constraint(
             lambda x, u, params, i: ca.vertcat(
                 *(
-                    _band_penalty(pair_distances_squared(x, (pair,)), d, cfg.delta)
+                    _band_penalty(pair_distances_squared(x, (pair,)), d, half)
                     for pair, d in zip(pairs, nominal, strict=True)
                 )
             ),
@@ -662,8 +678,9 @@ def formation_problem(config: FormationConfig | None = None, **overrides: Any) -
     rate, rate_bounds = _rate_rows(cfg, prob.u, prob.p) if cfg.input_rate else (None, [])
     if cfg.distance_constraint == "alm":
         n = cfg.N
-        lower = tuple((d - cfg.delta) ** 2 for d in cfg.pair_distances) * n
-        upper = tuple((d + cfg.delta) ** 2 for d in cfg.pair_distances) * n
+        half = cfg.controller_delta
+        lower = tuple((d - half) ** 2 for d in cfg.pair_distances) * n
+        upper = tuple((d + half) ** 2 for d in cfg.pair_distances) * n
         clear_rows = n * cfg.obstacles * cfg.robots
         lower += (0.0,) * clear_rows + tuple(-b for b in rate_bounds)
         upper += (math.inf,) * clear_rows + tuple(rate_bounds)
@@ -688,6 +705,7 @@ def formation_notes(config: FormationConfig) -> str:
     return (
         f"Two ATRs, state `[X1 Y1 phi1 X2 Y2 phi2]`, input `[v1 w1 v2 w2]`, horizon N = {n}, Ts = {config.Ts} s, "
         f"{config.discretisation} discretisation, distance l = {config.l} m ± {config.delta} m "
+        f"{_margin_words(config)}"
         f"({_band_words(config)}, stages 1..N).\n\n"
         f"- `u = [u_0 .. u_{n - 1}]`, 4 numbers per stage; "
         f"|v| <= {config.v_max} m/s, |omega| <= {config.w_max} rad/s.\n"
@@ -737,6 +755,11 @@ def _fleet_notes(config: FormationConfig) -> str:
         layout.append(f"u_prev ({nu}) @{lay.u_prev_offset}")
     lines.append(f"- `p = [{' | '.join(layout)}]`, {lay.length} numbers (`@` = offset).")
     return "\n".join(lines)
+
+
+def _margin_words(config: FormationConfig) -> str:
+    # empty for the default (no margin), so the default crate's notes keep their bytes
+    return f"(kept to ± {config.controller_delta:g} m, margin {config.band_margin:g} m) " if config.band_margin else ""
 
 
 def _band_words(config: FormationConfig) -> str:

@@ -156,8 +156,9 @@ class IpoptController:
         g: list[Any] = []
         lbg: list[float] = []
         ubg: list[float] = []
-        band_lo = [(d - cfg.delta) ** 2 for d in cfg.pair_distances]
-        band_hi = [(d + cfg.delta) ** 2 for d in cfg.pair_distances]
+        half = cfg.controller_delta  # the band the controller keeps, as the generated solver does
+        band_lo = [(d - half) ** 2 for d in cfg.pair_distances]
+        band_hi = [(d + half) ** 2 for d in cfg.pair_distances]
         clear_rows = cfg.obstacles * cfg.robots
         for i in range(n):
             ui = u[nu * i : nu * (i + 1)]

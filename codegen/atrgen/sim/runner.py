@@ -10,11 +10,16 @@ or after `max_steps` (by default the trajectory's length plus 1000 steps), which
 Run i of a batch draws its noise from ``numpy.random.default_rng(seed + i)``.
 
 Before the robots move, the filter takes `localisation_steps` camera frames of the standing robots
-(default 100, one second), as a real system localises its robots before a mission. The thesis starts
-the controller at once (``localisation_steps=0``): its P0 then makes the first update take ~98 % of one
+(default 100, one second), as a real system localises its robots before a mission; the filter then starts
+from the thesis's P0 (5.42), a start pose known only to ~3 cm, which the frames replace. The thesis starts
+the controller at once (``localisation_steps=0``). With (5.42) the first update then takes ~98 % of one
 camera frame, whose ~4.5 mm noise on each robot shows the controller a formation up to a centimetre off,
-which no input can correct within one sampling period. Those first problems are infeasible, so the
-solver reports them as not converged and the robots jerk to correct a distance error that is not there.
+which no input can correct within one sampling period: the solver answers that phantom violation with
+full-speed, full-turn steps (the least violation, issue 14) and the robots leave their trajectories by up to
+2 cm. A start without frames only makes sense from a start pose that is known, the one the robots were
+placed at; the filter is given exactly that pose, so by default (``initial_covariance=None``) it starts with
+`P0_PLACED` (1 mm, 1 mrad) when there are no frames and with (5.42) when there are. ``"thesis"`` or
+``"placed"`` choose one explicitly (``"thesis"`` with no frames is the thesis's own start).
 
 Disturbances (`atrgen.sim.disturbances`): a push displaces the true robot after the plant step into its
 `step` (the odometry of that step sees only the driven motion, the camera the new pose); a slip adds its
@@ -47,7 +52,7 @@ from atrgen.formation import FormationConfig, input_bounds
 from atrgen.sim import metrics as m
 from atrgen.sim.controllers import CONVERGED, Controller
 from atrgen.sim.disturbances import Disturbance, Push, Slip, as_disturbances
-from atrgen.sim.kalman import P0, KalmanFilter
+from atrgen.sim.kalman import P0, P0_PLACED, KalmanFilter
 from atrgen.sim.obstacles import ObstacleSchedule, WaitingPlanner, clearances
 from atrgen.sim.plant import unicycle_step
 from atrgen.sim.robust import InnovationTestFilter
@@ -64,6 +69,7 @@ __all__ = [
     "LOCALISATION_STEPS",
     "ESTIMATORS",
     "REFERENCES",
+    "INITIAL_COVARIANCES",
 ]
 
 #: Default stop rule: all robots this close [m] to the end of their trajectories.
@@ -76,6 +82,9 @@ EXTRA_STEPS = 1000
 ESTIMATORS = ("thesis", "robust")
 #: Where the reference windows come from: the trajectory by time, or a planner that waits for obstacles.
 REFERENCES = ("time", "planner")
+
+#: The filter's initial covariance: the thesis's (5.42) or that of a placed start pose (see the module docstring).
+INITIAL_COVARIANCES = {"thesis": P0, "placed": P0_PLACED}
 
 
 def _goal_gaps(x: NDArray[np.float64], end: NDArray[np.float64]) -> NDArray[np.float64]:
@@ -129,6 +138,8 @@ class RunResult:
     def fleet(self) -> bool:
         """More than two robots or obstacles: the figures of issue 13 (pairs, clearance) are reported."""
         return self.pairs is not None or self.obstacle_track is not None
+
+    initial_covariance: str = "thesis"  # a key of INITIAL_COVARIANCES
 
     @property
     def steps(self) -> int:
@@ -218,6 +229,7 @@ class RunResult:
             "exit_status": status["exit_status"],
             "not_converged": status["not_converged"],
             "estimator": self.estimator,
+            "initial_covariance": self.initial_covariance,
             "truth_to_controller": self.truth_to_controller,
             "max_input_change": _max_input_change(self.inputs, 0, self.steps),
             "detections": [{"step": k, "robot": j} for k, j in self.detections],
@@ -327,6 +339,7 @@ def simulate(
     truth_to_controller: bool = False,
     obstacles: ObstacleSchedule | None = None,
     reference: str = "time",
+    initial_covariance: str | None = None,
 ) -> RunResult:
     """Run the closed loop once along `trajectory` from its first point; see the module docstring.
 
@@ -373,6 +386,12 @@ def simulate(
         raise ConfigError(f"seed: got {seed!r}, expected an integer >= 0")
     if estimator not in ESTIMATORS:
         raise ConfigError(f"estimator: got {estimator!r}, expected one of {list(ESTIMATORS)}")
+    if initial_covariance is None:
+        initial_covariance = "placed" if localisation_steps == 0 else "thesis"
+    if initial_covariance not in INITIAL_COVARIANCES:
+        raise ConfigError(
+            f"initial_covariance: got {initial_covariance!r}, expected one of {list(INITIAL_COVARIANCES)} or None"
+        )
     events = as_disturbances(disturbances)
     for d in events:
         if d.step >= cap:
@@ -390,7 +409,9 @@ def simulate(
     odometry = Odometry(rng, Q_ODOM * variance_scale, noise=noise)
     camera = Photogrammetry(rng, R_PHOTO * variance_scale, noise=noise)
     x = trajectory.states()[0].copy()
-    kf = (InnovationTestFilter if estimator == "robust" else KalmanFilter)(x.reshape(n_robots, 3), P0)
+    kf = (InnovationTestFilter if estimator == "robust" else KalmanFilter)(
+        x.reshape(n_robots, 3), INITIAL_COVARIANCES[initial_covariance]
+    )
     if noise:
         # The robots stand still at the start while the cameras localise them: zero odometry increment
         # (no noise, as nothing moved), one photogrammetry update per period.
@@ -486,6 +507,7 @@ def simulate(
         reached_goal=reached,
         localisation_steps=localisation_steps if noise else 0,
         estimator=estimator,
+        initial_covariance=initial_covariance,
         truth_to_controller=bool(truth_to_controller or not noise),
         filtered=np.array(filtered) if noise else None,
         disturbances=events,
