@@ -258,12 +258,12 @@ class FormationConfig:
     @property
     def nx(self) -> int:
         """State size of one stage: 3 per robot."""
-        return 3 * self.robots
+        return self.layout.nx
 
     @property
     def nu(self) -> int:
         """Input size of one stage: 2 per robot."""
-        return 2 * self.robots
+        return self.layout.nu
 
     @property
     def input_rate(self) -> bool:
