@@ -252,6 +252,8 @@ impl<P: ProblemFunctions> Optimizer<P> {
                     observer(&PanocIterate {
                         outer_iteration: outer,
                         penalty: c,
+                        multipliers: &alm.y,
+                        constraint_penalties: &alm.c1,
                         ..*it
                     })
                 },

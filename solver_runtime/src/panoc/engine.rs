@@ -72,6 +72,15 @@ pub struct PanocIterate<'a> {
     pub fpr_norm: f64,
     /// ‖R_k − ∇ψ(u_k) + ∇ψ(ū_k)‖∞.
     pub akkt: f64,
+    /// ψ(u_k), the value the iteration uses (for tests that check ψ against its definition).
+    pub psi: f64,
+    /// ψ(ū_k).
+    pub psi_bar: f64,
+    /// The multipliers y of ψ in this outer iteration (len n_f1).
+    pub multipliers: &'a [f64],
+    /// Each F1 constraint's penalty c_k in ψ in this outer iteration (len n_f1): all equal to
+    /// `penalty` unless per-constraint penalties apply (`Settings::exact_penalty` with box C, Y).
+    pub constraint_penalties: &'a [f64],
 }
 
 /// Evaluates ψ and ∇ψ, turning NaN or infinity into an error.
@@ -151,7 +160,8 @@ fn estimate_lipschitz<O: Oracle>(
 /// been given the tighter tolerance.
 ///
 /// `observe` sees every iterate once its step is fixed (a no-op closure in `solve`, compiled
-/// away). Its `outer_iteration` and `penalty` are 0 and NaN here: the outer loop fills them in.
+/// away). Its `outer_iteration` and `penalty` are 0 and NaN here, `multipliers` and
+/// `constraint_penalties` empty: the outer loop fills them in.
 #[allow(clippy::too_many_arguments)] // the observer is the eighth; grouping them buys nothing
 pub(crate) fn minimise<O: Oracle, F: FnMut(&PanocIterate<'_>)>(
     cache: &mut PanocCache,
@@ -226,6 +236,10 @@ pub(crate) fn minimise<O: Oracle, F: FnMut(&PanocIterate<'_>)>(
             lipschitz: lip,
             fpr_norm: fpr_inf,
             akkt,
+            psi,
+            psi_bar,
+            multipliers: &[],
+            constraint_penalties: &[],
         });
         if criterion < best.0 {
             best = (criterion, fpr_inf, f_bar);
