@@ -372,3 +372,118 @@ fn exact_penalty_psi_and_the_per_constraint_penalty_rule_match_their_definitions
         assert!((y[k] - y_star[k]).abs() <= bound, "{y:?}");
     }
 }
+
+/// The fused evaluation (`augmented_cost_gradient`) with F1 and F2 together: min ½‖u − z‖² s.t.
+/// u ∈ C = [−1, 1]² (F1 = u) and u0 − u1 − 0.5 = 0 (F2, penalty), z = (3, −0.2). ψ(u) =
+/// f(u) + Σ_k H_k(s_k) + (c/2) F2(u)², H_k = (c_k/2)s_k² without the exact penalty, the Huber
+/// function with it, checked at every reported point; the solution is u* = (1, 0.5).
+#[test]
+fn fused_evaluation_psi_has_the_f1_and_the_f2_terms() {
+    const Z: [f64; 2] = [3.0, -0.2];
+    const RHO: f64 = 100.0;
+    struct FusedBand;
+    impl atrgen_runtime::ProblemFunctions for FusedBand {
+        fn dimensions(&self) -> atrgen_runtime::Dimensions {
+            atrgen_runtime::Dimensions {
+                n_u: 2,
+                n_p: 0,
+                n_f1: 2,
+                n_f2: 1,
+            }
+        }
+        fn constraints(
+            &mut self,
+            _: &[f64],
+            _: &[f64],
+            _: &mut [f64],
+            _: &mut [f64],
+        ) -> Result<(), atrgen_runtime::SolverError> {
+            panic!("the fused evaluation is provided")
+        }
+        fn cost_gradient(
+            &mut self,
+            _: &[f64],
+            _: &[f64],
+            _: &[f64],
+            _: &[f64],
+            _: &mut [f64],
+        ) -> Result<f64, atrgen_runtime::SolverError> {
+            panic!("the fused evaluation is provided")
+        }
+        fn augmented_cost_gradient(
+            &mut self,
+            u: &[f64],
+            _: &[f64],
+            weights: atrgen_runtime::AugmentedWeights<'_>,
+            f1: &mut [f64],
+            f2: &mut [f64],
+            g: &mut [f64],
+        ) -> Result<Option<f64>, atrgen_runtime::SolverError> {
+            f1.copy_from_slice(u);
+            f2[0] = u[0] - u[1] - 0.5;
+            let w2 = weights.c2 * f2[0];
+            for k in 0..2 {
+                let t = u[k] + weights.y[k] / weights.c1[k];
+                let mut w = weights.c1[k] * (t - t.clamp(-1.0, 1.0));
+                if weights.soft {
+                    w = w.clamp(-RHO, RHO);
+                }
+                let sign = if k == 0 { 1.0 } else { -1.0 };
+                g[k] = u[k] - Z[k] + w + sign * w2;
+            }
+            Ok(Some(projection_value(u, &Z)))
+        }
+    }
+    for exact_penalty in [false, true] {
+        let s = Settings {
+            max_duration: no_deadline(),
+            tolerance: 1e-9,
+            delta_tolerance: 1e-4,
+            max_outer_iterations: 40,
+            penalty_update_factor: 5.0,
+            exact_penalty,
+            ..Settings::default()
+        };
+        let sets = AlmSets {
+            c: Box::new(Rectangle::new(Some(vec![-1.0; 2]), Some(vec![1.0; 2])).unwrap()),
+            y: Box::new(BallInf::new(None, RHO).unwrap()),
+        };
+        let mut opt =
+            Optimizer::new(FusedBand, Box::new(NoConstraints::new()), Some(sets), s).unwrap();
+        let mut u = [0.0; 2];
+        let (st, seen) = observed(&mut opt, &[], &mut u, None);
+        assert_eq!(
+            st.exit_status,
+            ExitStatus::Converged,
+            "{exact_penalty}: {st:?}"
+        );
+        let mut f2_seen: f64 = 0.0;
+        for it in &seen {
+            for (pt, value) in [(&it.u, it.psi), (&it.u_bar, it.psi_bar)] {
+                let f2 = pt[0] - pt[1] - 0.5;
+                f2_seen = f2_seen.max(f2.abs());
+                let mut e = projection_value(pt, &Z) + 0.5 * it.c * f2 * f2;
+                for ((&x, &y), &ck) in pt.iter().zip(&it.y).zip(&it.ck) {
+                    let t = x + y / ck;
+                    let sk = t - t.clamp(-1.0, 1.0);
+                    e += if !exact_penalty || (ck * sk).abs() <= RHO {
+                        0.5 * ck * sk * sk
+                    } else {
+                        RHO * sk.abs() - RHO * RHO / (2.0 * ck)
+                    };
+                }
+                assert!(
+                    close(value, e),
+                    "{exact_penalty}, outer {}: ψ {value} ≠ {e}",
+                    it.outer
+                );
+            }
+        }
+        assert!(f2_seen > 0.1, "the F2 term must take part");
+        // |F2| ≤ 1e-4 and the F1 residual ≤ 1e-4 at the end bound the error on u.
+        assert!(
+            (u[0] - 1.0).abs() < 1e-3 && (u[1] - 0.5).abs() < 1e-3,
+            "{u:?}"
+        );
+    }
+}
