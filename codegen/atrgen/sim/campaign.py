@@ -32,7 +32,6 @@ from __future__ import annotations
 
 import itertools
 import json
-import math
 import os
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
@@ -44,6 +43,7 @@ import toml
 from atrgen.errors import ConfigError
 from atrgen.formation import FormationConfig
 from atrgen.sim.parallel import RunSpec, SolverSource, run_specs
+from atrgen.sim.report import without_nan
 
 __all__ = [
     "AXES",
@@ -327,7 +327,7 @@ class ResultLog:
         """Append `record` (once per key); False when its key was already recorded."""
         if record["key"] in self.records:
             return False
-        line = (json.dumps(_no_nan(record), separators=(",", ":"), sort_keys=True) + "\n").encode("utf-8")
+        line = (json.dumps(without_nan(record), separators=(",", ":"), sort_keys=True) + "\n").encode("utf-8")
         self.path.parent.mkdir(parents=True, exist_ok=True)
         fd = os.open(self.path, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
         try:
@@ -337,16 +337,6 @@ class ResultLog:
             os.close(fd)
         self.records[record["key"]] = record
         return True
-
-
-def _no_nan(v: Any) -> Any:
-    if isinstance(v, float) and not math.isfinite(v):
-        return None
-    if isinstance(v, dict):
-        return {k: _no_nan(x) for k, x in v.items()}
-    if isinstance(v, (list, tuple)):
-        return [_no_nan(x) for x in v]
-    return v
 
 
 def run_campaign(

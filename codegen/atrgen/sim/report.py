@@ -151,15 +151,16 @@ def metrics_document(results: list[RunResult], meta: dict[str, Any]) -> dict[str
 def write_metrics(path: Path, doc: dict[str, Any]) -> Path:
     """Write the document as JSON (NaN written as null, as JSON has no NaN)."""
     path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(_no_nan(doc), indent=2, sort_keys=False) + "\n", encoding="utf-8")
+    path.write_text(json.dumps(without_nan(doc), indent=2, sort_keys=False) + "\n", encoding="utf-8")
     return path
 
 
-def _no_nan(v: Any) -> Any:
+def without_nan(v: Any) -> Any:
+    """`v` with every non-finite float replaced by None, through dicts, lists and tuples (JSON has no NaN)."""
     if isinstance(v, float) and not math.isfinite(v):
         return None
     if isinstance(v, dict):
-        return {k: _no_nan(x) for k, x in v.items()}
+        return {k: without_nan(x) for k, x in v.items()}
     if isinstance(v, (list, tuple)):
-        return [_no_nan(x) for x in v]
+        return [without_nan(x) for x in v]
     return v
