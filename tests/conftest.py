@@ -38,7 +38,7 @@ def require_cargo() -> str:
 @pytest.fixture(scope="session")
 def atr_formation_crate(tmp_path_factory: pytest.TempPathFactory, require_cargo: str) -> Path:
     """The two-ATR solver crate, built (release) once per session; its server is `bin/atr_formation-server`."""
-    from atrgen.build import build_crate
+    from atrgen.build import build_spec
     from atrgen.formation import FormationConfig
     from atrgen.problems import formation_spec
     from atrgen.settings import BuildSettings
@@ -46,14 +46,7 @@ def atr_formation_crate(tmp_path_factory: pytest.TempPathFactory, require_cargo:
     # as `atrgen build` (and `atrgen sim`) make it: an `atrgen sim` on a link to it finds it up to date
     spec = formation_spec(FormationConfig())
     out = tmp_path_factory.mktemp("crates") / "atr_formation"
-    result = build_crate(
-        spec.problem,
-        BuildSettings(name="atr_formation", out_dir=out),
-        spec.solver,
-        description=spec.description,
-        extra_manifest=spec.extra_manifest,
-        notes=spec.notes,
-    )
+    result = build_spec(spec, BuildSettings(name="atr_formation", out_dir=out))
     assert result.binary is not None and result.binary.is_file()
     return out
 
@@ -61,20 +54,12 @@ def atr_formation_crate(tmp_path_factory: pytest.TempPathFactory, require_cargo:
 @pytest.fixture(scope="session")
 def atr_formation_python(atr_formation_crate: Path) -> Path:
     """`atr_formation_crate` with its Python extension built too (`atrgen build --python`), once per session."""
-    from atrgen.build import build_crate
+    from atrgen.build import build_spec
     from atrgen.formation import FormationConfig
     from atrgen.problems import formation_spec
     from atrgen.settings import BuildSettings
 
     spec = formation_spec(FormationConfig())
-    result = build_crate(
-        spec.problem,
-        BuildSettings(name="atr_formation", out_dir=atr_formation_crate),
-        spec.solver,
-        description=spec.description,
-        extra_manifest=spec.extra_manifest,
-        notes=spec.notes,
-        python=True,
-    )
+    result = build_spec(spec, BuildSettings(name="atr_formation", out_dir=atr_formation_crate), python=True)
     assert result.extension is not None and result.extension.is_file()
     return atr_formation_crate

@@ -30,19 +30,12 @@ COUNT = 24
 
 
 def _build(robots: int, out: Path) -> Path:
-    from atrgen.build import build_crate
+    from atrgen.build import build_spec
     from atrgen.problems import formation_spec
     from atrgen.settings import BuildSettings
 
     spec = formation_spec(fleet_config(robots))
-    result = build_crate(
-        spec.problem,
-        BuildSettings(name=f"atr_fleet{robots}", out_dir=out),
-        spec.solver,
-        description=spec.description,
-        extra_manifest=spec.extra_manifest,
-        notes=spec.notes,
-    )
+    result = build_spec(spec, BuildSettings(name=f"atr_fleet{robots}", out_dir=out))
     assert result.binary is not None and result.binary.is_file()
     return out
 

@@ -18,21 +18,13 @@ SEEDS = range(10)
 
 @pytest.fixture(scope="module")
 def case3_crate(tmp_path_factory: pytest.TempPathFactory, require_cargo: str):
-    from atrgen.build import build_crate
+    from atrgen.build import build_spec
     from atrgen.problems import formation_spec
     from atrgen.settings import BuildSettings
 
     spec = formation_spec(case3_config())
     out = tmp_path_factory.mktemp("crates") / "atr_fleet3"
-    result = build_crate(
-        spec.problem,
-        BuildSettings(name="atr_fleet3", out_dir=out),
-        spec.solver,
-        description=spec.description,
-        extra_manifest=spec.extra_manifest,
-        notes=spec.notes,
-        python=True,
-    )
+    result = build_spec(spec, BuildSettings(name="atr_fleet3", out_dir=out), python=True)
     assert result.extension is not None
     return out
 

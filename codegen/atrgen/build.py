@@ -16,7 +16,7 @@ import threading
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from atrgen.bundle import BundleSettings, write_bundle
 from atrgen.cross import (
@@ -32,6 +32,9 @@ from atrgen.ocp import OptimalControlProblem
 from atrgen.problem import Problem
 from atrgen.render import RenderedCrate, read_manifest, render_crate, write_crate
 from atrgen.settings import BuildSettings, SolverSettings
+
+if TYPE_CHECKING:
+    from atrgen.problems import ProblemSpec
 
 __all__ = [
     "BuildResult",
@@ -193,6 +196,33 @@ def build_crate(
     extension = _extension(rendered, crate_dir, build, say) if python else None
     archive = _bundle(crate_dir, binary, build, bundle, say)
     return BuildResult(crate_dir, binary, False, changed, rendered.input_hash, extension=extension, bundle=archive)
+
+
+def build_spec(
+    spec: ProblemSpec,
+    build: BuildSettings,
+    *,
+    no_build: bool = False,
+    echo: Echo | None = None,
+    progress: Echo | None = None,
+    bundle: BundleSettings | None = None,
+    python: bool = False,
+) -> BuildResult:
+    """`build_crate` for a problem from the registry: its problem, solver settings, description, manifest
+    extras and notes, as `atrgen build` passes them."""
+    return build_crate(
+        spec.problem,
+        build,
+        spec.solver,
+        no_build=no_build,
+        description=spec.description,
+        extra_manifest=spec.extra_manifest,
+        notes=spec.notes,
+        echo=echo,
+        progress=progress,
+        bundle=bundle,
+        python=python,
+    )
 
 
 def _extension(rendered: RenderedCrate, crate_dir: Path, build: BuildSettings, say: Echo) -> Path:

@@ -139,7 +139,7 @@ def build_command(
       atrgen build --python        # then atrgen.load_solver("generated/atr_formation") in Python
       atrgen build --target aarch64-unknown-linux-gnu --bundle      # -> generated/atr_formation/dist/
     """
-    from atrgen.build import build_crate
+    from atrgen.build import build_spec
     from atrgen.problems import problem_source, read_config
     from atrgen.settings import BuildSettings
 
@@ -157,14 +157,10 @@ def build_command(
     from atrgen.bundle import BundleSettings
 
     bundle_settings = BundleSettings(host=host or "127.0.0.1", port=port or 8333) if bundle else None
-    result = build_crate(
-        spec.problem,
+    result = build_spec(
+        spec,
         settings,
-        spec.solver,
         no_build=no_build,
-        description=spec.description,
-        extra_manifest=spec.extra_manifest,
-        notes=spec.notes,
         echo=console.echo,
         progress=console.progress,
         bundle=bundle_settings,

@@ -381,7 +381,7 @@ def _build_atrgen(cfg: Any, out: Path, log: Callable[[str], None]) -> Path:
     """The atrgen crate of `cfg` in `out`, built in the benchmark's target dir; its in-process bench binary."""
     from atrgen.bench.cargo_env import cargo_target_dir
     from atrgen.bench.harness import bench_target_dir
-    from atrgen.build import build_crate
+    from atrgen.build import build_spec
     from atrgen.problems import formation_spec
     from atrgen.settings import BuildSettings
 
@@ -389,13 +389,9 @@ def _build_atrgen(cfg: Any, out: Path, log: Callable[[str], None]) -> Path:
     name = out.name
     log(f"building the atrgen crate {name} (release) ...")
     with cargo_target_dir(bench_target_dir()):
-        build_crate(
-            spec.problem,
+        build_spec(
+            spec,
             BuildSettings(name=name, out_dir=out),
-            spec.solver,
-            description=spec.description,
-            extra_manifest=spec.extra_manifest,
-            notes=spec.notes,
             echo=lambda line: None,
         )
     binary = bench_target_dir() / "release" / f"{name}-bench"

@@ -103,19 +103,17 @@ def build_atrgen(
     Built in `target_dir` (default `bench_target_dir()`) from `config` (a `FormationConfig`, default the
     built-in one); `name` is the crate's (another name for another config keeps their artifacts apart).
     """
-    from atrgen.build import build_crate
-    from atrgen.formation import FormationConfig, formation_problem
+    from atrgen.build import build_spec
+    from atrgen.formation import FormationConfig
+    from atrgen.problems import formation_spec
     from atrgen.settings import BuildSettings
 
     cfg = config or FormationConfig()
     with cargo_target_dir(target_dir or bench_target_dir()):
         t0 = time.perf_counter()
-        result = build_crate(
-            formation_problem(cfg),
+        result = build_spec(
+            formation_spec(cfg),
             BuildSettings(name=name, out_dir=crate_dir),
-            cfg.solver,
-            description="Two-ATR constant-distance NMPC (thesis approach C)",
-            extra_manifest={"formation": {k: v for k, v in cfg.to_dict().items() if k != "solver"}},
             echo=lambda line: None,
             python=python,
         )

@@ -92,17 +92,13 @@ def build_default_solver(
 ) -> Path:
     """What `atrgen build [--config] [--python] [--name]` does for `cfg`: the crate in `out_dir`, rebuilt only
     when out of date."""
-    from atrgen.build import build_crate
+    from atrgen.build import build_spec
     from atrgen.settings import BuildSettings
 
     spec = formation_spec(cfg)
-    build_crate(
-        spec.problem,
+    build_spec(
+        spec,
         BuildSettings(name=name or spec.default_name, out_dir=out_dir),
-        spec.solver,
-        description=spec.description,
-        extra_manifest=spec.extra_manifest,
-        notes=spec.notes,
         echo=console.echo,
         progress=console.progress,
         python=python,
