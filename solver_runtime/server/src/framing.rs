@@ -88,13 +88,7 @@ impl Framer {
             return step;
         }
         if self.in_string {
-            if self.escaped {
-                self.escaped = false;
-            } else if b == b'\\' {
-                self.escaped = true;
-            } else if b == b'"' {
-                self.in_string = false;
-            }
+            self.string_byte(b);
             return if b == b'\n' {
                 Step::InsideNewline
             } else {
@@ -135,13 +129,7 @@ impl Framer {
                 return taken;
             }
             if self.in_string {
-                if self.escaped {
-                    self.escaped = false;
-                } else if b == b'\\' {
-                    self.escaped = true;
-                } else if b == b'"' {
-                    self.in_string = false;
-                }
+                self.string_byte(b);
                 continue;
             }
             match b {
@@ -154,6 +142,17 @@ impl Framer {
             }
         }
         bytes.len()
+    }
+
+    /// One byte inside a JSON string: a backslash escapes the next byte, an unescaped quote ends it.
+    fn string_byte(&mut self, b: u8) {
+        if self.escaped {
+            self.escaped = false;
+        } else if b == b'\\' {
+            self.escaped = true;
+        } else if b == b'"' {
+            self.in_string = false;
+        }
     }
 
     fn end(&mut self) -> Step {
