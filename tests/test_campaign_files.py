@@ -7,6 +7,7 @@ import json
 import numpy as np
 import pytest
 from click.testing import CliRunner
+from sim_helpers import ReferenceFollower
 
 from atrgen.cli import atrgen
 from atrgen.errors import ConfigError
@@ -20,34 +21,21 @@ from atrgen.sim.trajectories import thesis_case
 CRATE_SOURCE = SolverSource(server=("127.0.0.1", 1))  # never contacted: these tests only plan runs
 
 
-class FeedForward:
-    """Applies the reference input: the true robots follow the reference whatever the estimate says."""
-
-    name = "feedforward"
-    horizon = 10
-
-    def reset(self) -> None:
-        pass
-
-    def solve(self, x_hat, xref, uref):
-        return uref[0].copy(), {"exit_status": "Converged", "iterations": 0, "solve_time_ms": 0.0}
-
-
 def test_estimate_error_grows_linearly_with_the_noise_scale():
     # With feed-forward inputs the motion does not depend on the noise, and the filter (A = B = C = I) is linear
     # in it while its gains do not depend on the measurements: scaling every noise draw by s scales the estimate
     # error by s. Exactly so for the localisation of the standing robots (no odometry); once they move, the
     # covariance grows with the *measured* arc length, a second-order effect of the noise.
     traj = thesis_case(1)
-    runs = {s: simulate(traj, FeedForward(), seed=4, noise_scale=s, max_steps=300) for s in (1.0, 2.5)}
+    runs = {s: simulate(traj, ReferenceFollower(), seed=4, noise_scale=s, max_steps=300) for s in (1.0, 2.5)}
     e1, e25 = (runs[s].estimates - runs[s].states for s in (1.0, 2.5))
     assert np.max(np.abs(e1[:, [0, 1, 3, 4]])) > 1e-4  # there is noise to scale
     np.testing.assert_allclose(e25[0], 2.5 * e1[0], rtol=0, atol=1e-12)  # rounding only
     np.testing.assert_allclose(e25, 2.5 * e1, rtol=0, atol=1e-3 * np.max(np.abs(e25)))
-    np.testing.assert_array_equal(runs[1.0].states, simulate(traj, FeedForward(), seed=4, max_steps=300).states)
+    np.testing.assert_array_equal(runs[1.0].states, simulate(traj, ReferenceFollower(), seed=4, max_steps=300).states)
     assert runs[2.5].metrics()["noise_scale"] == 2.5
     with pytest.raises(ConfigError, match="noise_scale: got 0, expected a number > 0"):
-        simulate(traj, FeedForward(), noise_scale=0)
+        simulate(traj, ReferenceFollower(), noise_scale=0)
 
 
 def test_run_key_names_what_decides_the_outcome():

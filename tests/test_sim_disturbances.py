@@ -8,6 +8,7 @@ import math
 import numpy as np
 import pytest
 from click.testing import CliRunner
+from sim_helpers import ReferenceFollower
 
 from atrgen.cli import atrgen
 from atrgen.errors import ConfigError
@@ -17,20 +18,6 @@ from atrgen.sim.robust import InnovationTestFilter, chi2_3_quantile, chi2_3_surv
 from atrgen.sim.runner import simulate
 from atrgen.sim.sensors import Q_ODOM, R_PHOTO, Odometry, Photogrammetry
 from atrgen.sim.trajectories import straight_line
-
-
-class ReferenceFollower:
-    """Feeds the reference input through: the estimate does not change what the robots do."""
-
-    name = "feedforward"
-    horizon = 10
-
-    def reset(self) -> None:
-        pass
-
-    def solve(self, x_hat, xref, uref):
-        return uref[0].copy(), {"exit_status": "Converged", "iterations": 0, "solve_time_ms": 0.0}
-
 
 # -- spec parsing ----------------------------------------------------------------------------------
 

@@ -7,6 +7,7 @@ import json
 import numpy as np
 import pytest
 from click.testing import CliRunner
+from sim_helpers import ReferenceFollower
 
 from atrgen.cli import atrgen
 from atrgen.errors import ConfigError
@@ -32,23 +33,6 @@ METRIC_KEYS = {
 @pytest.fixture(scope="module")
 def ipopt() -> IpoptController:
     return IpoptController(FormationConfig())
-
-
-class ReferenceFollower:
-    """Feeds the reference input straight through (an exact-model feed-forward), for loop tests."""
-
-    name = "feedforward"
-    horizon = 10
-
-    def __init__(self) -> None:
-        self.calls = 0
-
-    def reset(self) -> None:
-        self.calls = 0
-
-    def solve(self, x_hat, xref, uref):
-        self.calls += 1
-        return uref[0].copy(), {"exit_status": "Converged", "iterations": 0, "solve_time_ms": 0.0}
 
 
 def test_controllers_satisfy_the_protocol(ipopt):
