@@ -29,6 +29,18 @@ __all__ = ["BindingInstance", "generate_instances", "IpoptReference", "band_viol
 
 #: The largest reference speed of a generated instance [m/s].
 MAX_REFERENCE_SPEED = 0.3
+#: IPOPT's options for the references of the binding and fleet instances: tolerances far below the judged ones.
+TIGHT_IPOPT: dict[str, Any] = {
+    "print_time": False,
+    "ipopt": {
+        "print_level": 0,
+        "tol": 1e-12,
+        "acceptable_tol": 1e-10,
+        "constr_viol_tol": 1e-10,
+        "max_iter": 3000,
+        "sb": "yes",
+    },
+}
 
 
 @dataclass(frozen=True)
@@ -138,17 +150,7 @@ class IpoptReference:
         self.problem = bp
         n = cfg.N
         u, p = bp.u, bp.p
-        opts = {
-            "print_time": False,
-            "ipopt": {
-                "print_level": 0,
-                "tol": 1e-12,
-                "acceptable_tol": 1e-10,
-                "constr_viol_tol": 1e-10,
-                "max_iter": 3000,
-                "sb": "yes",
-            },
-        }
+        opts = TIGHT_IPOPT
         self._hard = ca.nlpsol("band_hard", "ipopt", {"x": u, "p": p, "f": bp.cost, "g": bp.dist_sq}, opts)
         d = ca.sqrt(bp.dist_sq)
         s = ca.SX.sym("s", n)

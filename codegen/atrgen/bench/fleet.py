@@ -24,6 +24,7 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
+from atrgen.bench.binding import TIGHT_IPOPT
 from atrgen.constraints import Rectangle
 from atrgen.errors import BuildError, ConfigError
 
@@ -175,17 +176,7 @@ class FleetIpopt:
         self.ubg = np.asarray(c_set.xmax, dtype=float)
         self.umin = np.asarray(u_set.xmin, dtype=float)
         self.umax = np.asarray(u_set.xmax, dtype=float)
-        opts = {
-            "print_time": False,
-            "ipopt": {
-                "print_level": 0,
-                "tol": 1e-12,
-                "acceptable_tol": 1e-10,
-                "constr_viol_tol": 1e-10,
-                "max_iter": 3000,
-                "sb": "yes",
-            },
-        }
+        opts = TIGHT_IPOPT
         nlp = {"x": prob.u, "p": prob.p, "f": prob.cost, "g": prob.f1}
         self._solver = ca.nlpsol("fleet_hard", "ipopt", nlp, opts)
         self._metrics = ca.Function("fleet_metrics", [prob.u, prob.p], [prob.cost, prob.f1])
