@@ -12,7 +12,8 @@ from sim_helpers import ReferenceFollower
 
 from atrgen.cli import atrgen
 from atrgen.errors import ConfigError
-from atrgen.sim.disturbances import Push, Slip, parse_disturbance
+from atrgen.sim.disturbances import Push, Slip, as_disturbances, parse_disturbance
+from atrgen.sim.fleet import case3_config, case3_run_options, case3_trajectory
 from atrgen.sim.kalman import P0, KalmanFilter
 from atrgen.sim.robust import InnovationTestFilter, chi2_3_quantile, chi2_3_survival
 from atrgen.sim.runner import simulate
@@ -34,7 +35,8 @@ def test_parse_push_and_slip():
     "spec, message",
     [
         ("kick:robot=1", "kind 'kick', expected push or slip"),
-        ("push:robot=3,size=0.01,step=5", "robot='3', expected 1 or 2"),
+        ("push:robot=0,size=0.01,step=5", "robot='0', expected an integer >= 1"),
+        ("push:robot=two,size=0.01,step=5", "robot='two', expected an integer >= 1"),
         ("push:robot=1,size=-0.01,step=5", "size='-0.01', expected a number > 0"),
         ("push:robot=1,size=0.01,step=0", "step='0', expected an integer >= 1"),
         ("push:robot=1,size=0.01", "missing step"),
@@ -212,10 +214,47 @@ def test_simulate_rejects_a_disturbance_past_the_cap_and_a_bad_estimator():
         simulate(traj, ReferenceFollower(), estimator="ekf")
 
 
+def test_a_robot_outside_the_configuration_is_named_before_the_run():
+    traj = straight_line(n_steps=300)
+    follower = ReferenceFollower()
+    for bad in ("push:robot=3,size=0.01,step=5", Push(3, 0.01, 5)):
+        with pytest.raises(ConfigError) as err:
+            simulate(traj, follower, disturbances=[bad])
+        assert "push:robot=3,size=0.01,dir=90,step=5': robot=3, expected 1 or 2 (robots = 2 in the" in str(err.value)
+    with pytest.raises(ConfigError, match=r"robot=4, expected 1\.\.3 \(robots = 3 in the configuration simulated\)"):
+        as_disturbances(["slip:robot=4,wheel=left,size=0.01,duration=0.1,step=5"], robots=3)
+    assert follower.calls == 0  # refused before the first step
+
+
+def test_a_push_on_robot_3_of_case_3_moves_robot_3_alone():
+    # Case 3's config, person and waiting reference, feed-forward inputs and no noise: the push is the only
+    # difference, and a unicycle driven by the same inputs keeps a displacement of its position for ever.
+    cfg = case3_config()
+    traj = case3_trajectory(cfg)
+    options = {"noise": False, "max_steps": 120, "goal_tolerance": 1e-9, **case3_run_options(cfg)}
+    push = "push:robot=3,size=0.02,dir=-90,step=50"
+    clean = simulate(traj, ReferenceFollower(cfg.N), cfg, **options)
+    pushed = simulate(traj, ReferenceFollower(cfg.N), cfg, disturbances=[push], **options)
+    moved = pushed.states - clean.states
+    np.testing.assert_array_equal(moved[:50], 0.0)
+    np.testing.assert_array_equal(moved[:, :6], 0.0)  # robots 1 and 2 untouched
+    # 2 cm to robot 3's right, its heading at the push being the one before it (a push turns nothing).
+    right = clean.states[50, 8] - math.pi / 2
+    expected = np.array([0.02 * math.cos(right), 0.02 * math.sin(right), 0.0])
+    np.testing.assert_allclose(moved[50:, 6:9] - expected, 0.0, atol=1e-12)
+    figures = pushed.metrics()["disturbances"][0]
+    assert figures["robot"] == 3 and figures["step"] == 50
+    assert figures["max_distance_error_m"] > 0.005  # the pairs with robot 3 leave their band
+
+
 @pytest.mark.parametrize(
     "args, message",
     [
         (["--disturbance", "push:robot=2,size=0.01"], "--disturbance 'push:robot=2,size=0.01': missing step"),
+        (
+            ["--disturbance", "slip:robot=3,wheel=left,size=0.01,duration=0.1,step=5"],
+            "robot=3, expected 1 or 2 (robots = 2 in the configuration simulated)",
+        ),
         (["--disturbance", "push:robot=2,size=0.01,step=99999"], "expected a step < 1000"),
         (["--estimator", "ekf"], "'ekf' is not one of"),
     ],
@@ -224,6 +263,16 @@ def test_cli_rejects_bad_disturbances(tmp_path, args, message):
     res = CliRunner().invoke(atrgen, ["sim", "--case", "1", "--controller", "ipopt", *args, "--out", str(tmp_path)])
     assert res.exit_code == 2, res.output
     assert message in res.output
+
+
+def test_cli_case_3_names_a_robot_it_does_not_have_before_building(tmp_path):
+    out = tmp_path / "out"
+    res = CliRunner().invoke(
+        atrgen, ["sim", "--case", "3", "--disturbance", "push:robot=4,size=0.01,step=5", "--out", str(out)]
+    )
+    assert res.exit_code == 2 and isinstance(res.exception, SystemExit), res.output
+    assert "robot=4, expected 1..3 (robots = 3 in the configuration simulated)" in res.output
+    assert "Traceback" not in res.output and not out.exists()
 
 
 def test_cli_sim_with_disturbances_writes_their_metrics_rows_and_plots(tmp_path):

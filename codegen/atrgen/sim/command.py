@@ -300,9 +300,10 @@ def _check_out_dir(path: Path) -> None:
     "disturbance_specs",
     multiple=True,
     metavar="SPEC",
-    help="Repeatable. push:robot=1|2,size=M,dir=DEG,step=K moves the robot M metres (DEG in its frame: 0 ahead, "
-    "90 left, -90 right) before step K, unseen by the odometry; slip:robot=1|2,wheel=left|right|both,size=M,"
-    "duration=S,step=K[,b=0.3] makes the wheel's encoder count M metres the robot never drove, over S seconds.",
+    help="Repeatable. push:robot=R,size=M,dir=DEG,step=K moves robot R (1..n, n the robots of the configuration "
+    "simulated) M metres (DEG in its frame: 0 ahead, 90 left, -90 right) before step K, unseen by the odometry; "
+    "slip:robot=R,wheel=left|right|both,size=M,duration=S,step=K[,b=0.3] makes the wheel's encoder count M "
+    "metres the robot never drove, over S seconds.",
 )
 @click.option(
     "--estimator",
@@ -389,20 +390,17 @@ def sim_command(
     case_number = int(case) if case.strip() in ("1", "2", "3") else None
     if case_number is None and case.strip().isdigit() and not Path(case).exists():
         raise ConfigError(f"--case: got {case!r}, expected 1, 2, 3 or a .csv/.json trajectory file")
-    obstacles = None
+    case_options: dict[str, Any] = {}
     crate: tuple[Path, str | None] = (DEFAULT_CRATE, None)
     if case_number == 3:
         from atrgen.formation import FormationConfig
-        from atrgen.sim.fleet import CASE3_CRATE, CASE3_NAME, case3_config, case3_obstacles, case3_trajectory
+        from atrgen.sim.fleet import CASE3_CRATE, CASE3_NAME, case3_config, case3_run_options, case3_trajectory
 
         cfg = FormationConfig.from_dict(read_config(config_path)) if config_path is not None else case3_config()
         crate = (CASE3_CRATE, CASE3_NAME)
         traj = case3_trajectory(cfg)
-        obstacles = case3_obstacles(traj, cfg.Ts)
-        if cfg.obstacles != len(obstacles):
-            raise ConfigError(
-                f"--config: obstacles = {cfg.obstacles}, expected {len(obstacles)} for case 3 (the person)"
-            )
+        # The person, and the planner that stops the reference short of them (sim/obstacles.py, WaitingPlanner).
+        case_options = case3_run_options(cfg)
     else:
         cfg = _formation_config(config_path, uses_default_crate, console)
         if case_number:
@@ -412,7 +410,7 @@ def sim_command(
     two_robot_pair = cfg.robots == 2 and cfg.formation is None
     check_formation(traj, cfg.l, cfg.delta, cfg.v_max, cfg.w_max, None if two_robot_pair else cfg.formation_points)
     noise = not no_noise
-    disturbances = as_disturbances(disturbance_specs)
+    disturbances = as_disturbances(disturbance_specs, robots=cfg.robots)  # before any solver is built
     for d in disturbances:
         if d.step >= traj.n_steps:
             raise ConfigError(
@@ -427,11 +425,8 @@ def sim_command(
         "disturbances": tuple(disturbance_specs),
         "estimator": estimator,
         "truth_to_controller": truth_to_controller,
+        **case_options,
     }
-    if obstacles is not None:
-        # The fleet case's planner stops the reference short of the person (sim/obstacles.py, WaitingPlanner).
-        sim_options["obstacles"] = obstacles
-        sim_options["reference"] = "planner"
     jobs = min(jobs or default_jobs(), runs)
     # Before the runs, so a bad --out costs no simulation time.
     for name in controllers:

@@ -16,8 +16,10 @@ Spec syntax (`atrgen sim --disturbance SPEC`, repeatable; also `parse_disturbanc
   or ``ds = size`` and no turn (both wheels). `b` is the distance between the wheels (default 0.3 m, a
   simulation assumption: the thesis gives no number).
 
-`step` counts controller steps of the run (the first is step 0; a push needs ``step >= 1``). Bad specs raise a
-`ConfigError` naming the field, the value and what was expected.
+`robot` is any robot 1..n of the configuration simulated (`parse_disturbance` alone checks only ``>= 1``;
+`as_disturbances` with `robots` and `check_robots` check the upper end). `step` counts controller steps of the
+run (the first is step 0; a push needs ``step >= 1``). Bad specs raise a `ConfigError` naming the field, the
+value and what was expected.
 """
 
 from __future__ import annotations
@@ -31,21 +33,30 @@ from numpy.typing import NDArray
 
 from atrgen.errors import ConfigError
 
-__all__ = ["Push", "Slip", "Disturbance", "parse_disturbance", "DEFAULT_WHEELBASE", "SPEC_HELP"]
+__all__ = [
+    "Push",
+    "Slip",
+    "Disturbance",
+    "parse_disturbance",
+    "as_disturbances",
+    "check_robots",
+    "DEFAULT_WHEELBASE",
+    "SPEC_HELP",
+]
 
 #: Distance between the wheels [m] a slip's turn is computed with unless the spec gives `b`.
 DEFAULT_WHEELBASE = 0.3
 
 SPEC_HELP = (
-    "push:robot=1|2,size=M,dir=DEG,step=K  (robot moved M metres, DEG in its frame: 0 ahead, 90 left; "
-    "odometry sees nothing) or slip:robot=1|2,wheel=left|right|both,size=M,duration=S,step=K[,b=M] "
+    "push:robot=1..n,size=M,dir=DEG,step=K  (robot moved M metres, DEG in its frame: 0 ahead, 90 left; "
+    "odometry sees nothing) or slip:robot=1..n,wheel=left|right|both,size=M,duration=S,step=K[,b=M] "
     "(the wheel's encoder counts M metres the robot never drove, over S seconds)"
 )
 
 
 @dataclass(frozen=True)
 class Push:
-    """Robot `robot` (1 or 2) displaced by `size` m towards `direction_deg` (robot frame) before step `step`."""
+    """Robot `robot` (1..n) displaced by `size` m towards `direction_deg` (robot frame) before step `step`."""
 
     robot: int
     size: float
@@ -163,7 +174,7 @@ def parse_disturbance(spec: str) -> Disturbance:
     missing = sorted(_REQUIRED[kind] - set(values))
     if missing:
         raise ConfigError(f"--disturbance {spec!r}: missing {', '.join(missing)}, expected {SPEC_HELP}")
-    robot = _int(spec, "robot", values["robot"], "1 or 2", 1, 2)
+    robot = _int(spec, "robot", values["robot"], "an integer >= 1 (robots are numbered from 1)", 1)
     size = _float(spec, "size", values["size"], positive=True)
     if kind == "push":
         step = _int(spec, "step", values["step"], "an integer >= 1 (a push happens between two steps)", 1)
@@ -178,12 +189,31 @@ def parse_disturbance(spec: str) -> Disturbance:
     return Slip(robot=robot, wheel=wheel, size=size, duration=duration, step=step, wheelbase=b)
 
 
-def as_disturbances(items: Any) -> list[Disturbance]:
-    """Specs or objects -> a list of disturbances sorted by step (ConfigError on anything else)."""
+def _robot_range(robots: int) -> str:
+    """The robot numbers of a configuration of `robots` robots, as an error message says them."""
+    return "1 or 2" if robots == 2 else f"1..{robots}"
+
+
+def check_robots(disturbances: Any, robots: int, where: str = "the configuration simulated") -> None:
+    """Every disturbance's robot is one of the `robots` robots of the configuration (`where` says which one);
+    ConfigError naming the disturbance, its robot and the robots there are otherwise."""
+    for d in disturbances:
+        if not 1 <= d.robot <= robots:
+            raise ConfigError(
+                f"--disturbance {d.describe()!r}: robot={d.robot}, expected {_robot_range(robots)} "
+                f"(robots = {robots} in {where})"
+            )
+
+
+def as_disturbances(items: Any, robots: int | None = None) -> list[Disturbance]:
+    """Specs or objects -> a list of disturbances sorted by step (ConfigError on anything else); with `robots`,
+    each must name one of that many robots."""
     out: list[Disturbance] = []
     for item in items or ():
         if isinstance(item, (Push, Slip)):
             out.append(item)
         else:
             out.append(parse_disturbance(item))
+    if robots is not None:
+        check_robots(out, robots)
     return sorted(out, key=lambda d: d.step)

@@ -15,7 +15,9 @@ from __future__ import annotations
 
 import math
 from pathlib import Path
+from typing import Any
 
+from atrgen.errors import ConfigError
 from atrgen.formation import FormationConfig
 from atrgen.problems import read_config
 from atrgen.sim.obstacles import PERSON_RADIUS, ObstacleSchedule, WalkingPerson
@@ -28,6 +30,7 @@ __all__ = [
     "case3_config",
     "case3_trajectory",
     "case3_obstacles",
+    "case3_run_options",
     "PERSON_ON_PATH_S",
     "PERSON_ARRIVES_S",
     "PERSON_STANDS_S",
@@ -76,3 +79,13 @@ def case3_obstacles(trajectory: Trajectory, ts: float) -> ObstacleSchedule:
         radius=PERSON_RADIUS,
     )
     return ObstacleSchedule((person,))
+
+
+def case3_run_options(config: FormationConfig, field: str = "--config") -> dict[str, Any]:
+    """The `simulate` keywords case 3 adds for `config`, the same for `atrgen sim` and `atrgen campaign`: the
+    person, and the planner's reference that stops short of them (`WaitingPlanner`). ConfigError naming `field`
+    when the config's solver does not take exactly the one obstacle."""
+    obstacles = case3_obstacles(case3_trajectory(config), config.Ts)
+    if config.obstacles != len(obstacles):
+        raise ConfigError(f"{field}: obstacles = {config.obstacles}, expected {len(obstacles)} for case 3 (the person)")
+    return {"obstacles": obstacles, "reference": "planner"}

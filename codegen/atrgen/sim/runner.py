@@ -119,7 +119,7 @@ class RunResult:
     truth_to_controller: bool = False
     filtered: NDArray[np.float64] | None = None  # (steps + 1, 3n) the filter's estimate (None without sensors)
     disturbances: list[Disturbance] = field(default_factory=list)
-    detections: list[tuple[int, int]] = field(default_factory=list)  # (state index, robot 1|2)
+    detections: list[tuple[int, int]] = field(default_factory=list)  # (state index, robot 1..n)
     # n robots: the pairs (i < j, 0-based) and their nominal distances; None for the thesis's pair (l apart).
     pairs: tuple[tuple[int, int], ...] | None = None
     pair_distances: tuple[float, ...] | None = None
@@ -392,7 +392,7 @@ def simulate(
         raise ConfigError(
             f"initial_covariance: got {initial_covariance!r}, expected one of {list(INITIAL_COVARIANCES)} or None"
         )
-    events = as_disturbances(disturbances)
+    events = as_disturbances(disturbances, robots=n_robots)
     for d in events:
         if d.step >= cap:
             raise ConfigError(f"--disturbance {d.describe()!r}: step={d.step}, expected a step < {cap} (the run's cap)")
