@@ -63,3 +63,20 @@ def atr_formation_python(atr_formation_crate: Path) -> Path:
     result = build_spec(spec, BuildSettings(name="atr_formation", out_dir=atr_formation_crate), python=True)
     assert result.extension is not None and result.extension.is_file()
     return atr_formation_crate
+
+
+@pytest.fixture(scope="session")
+def case3_workdir(tmp_path_factory: pytest.TempPathFactory, require_cargo: str) -> Path:
+    """A working directory holding case 3's crate where `atrgen sim --case 3` and `atrgen campaign` look for it
+    (generated/atr_fleet3, `atrgen.sim.fleet.CASE3_CRATE`), built with its server and Python extension once per
+    session; the CLI finds it up to date there."""
+    from atrgen.build import build_spec
+    from atrgen.problems import formation_spec
+    from atrgen.settings import BuildSettings
+    from atrgen.sim.fleet import CASE3_CRATE, CASE3_NAME, case3_config
+
+    workdir = tmp_path_factory.mktemp("case3")
+    spec = formation_spec(case3_config())
+    result = build_spec(spec, BuildSettings(name=CASE3_NAME, out_dir=workdir / CASE3_CRATE), python=True)
+    assert result.binary is not None and result.extension is not None
+    return workdir

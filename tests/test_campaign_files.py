@@ -121,7 +121,7 @@ config = "strong.toml"
         ("[grid]\nnoise_scale = 2.0\n", "grid.noise_scale: got 2.0, expected a non-empty list"),
         ("[grid]\nnoise_scale = [1.0, -1.0]\n", "grid.noise_scale: got -1.0, expected a number > 0"),
         ("[grid]\nspeed = [1]\n", "grid.speed: unknown setting"),
-        ('[defaults]\ncase = "3"\n', "defaults.case: got '3', expected 1, 2 or an existing"),
+        ('[defaults]\ncase = "4"\n', "defaults.case: got '4', expected 1, 2, 3 or an existing"),
         ('[[settings]]\ncontroller = "acados"\n', "settings[0].controller: got 'acados', expected tcp or ipopt"),
         ('[[settings]]\nconfig = "none.toml"\n', "settings[0].config: got 'none.toml', expected an existing"),
         ("seeds = [1, 1]\n", "seeds: got [1, 1], expected each seed once"),
@@ -212,3 +212,59 @@ disturbance = [[], ["{push}"]]
     without = [p for p in planned if "disturbances" not in dict(p.spec.sim_options)]
     assert len(with_push) == 2 and len(without) == 2
     assert {dict(p.label)["disturbance"] for p in with_push} == {push}
+
+
+def test_case_3_runs_with_its_own_config_person_and_waiting_reference(tmp_path):
+    from atrgen.sim.campaign import campaign_configs, config_key
+    from atrgen.sim.fleet import case3_config, case3_run_options
+
+    path = _write(tmp_path, 'seeds = [0, 1]\n[grid]\ncase = ["1", "3"]\n')
+    campaign = load_campaign(path)
+    configs = campaign_configs(campaign)
+    cfg = case3_config()
+    assert set(configs) == {config_key(FormationConfig()), config_key(cfg)}  # a solver for each
+    planned = plan_runs(campaign, {key: CRATE_SOURCE for key in configs})
+    fleet = [p for p in planned if p.spec.case == "3"]
+    assert len(fleet) == 2 and [p.spec.seed for p in fleet] == [0, 1]
+    assert all(p.spec.config == cfg and dict(p.label)["case"] == "3" for p in fleet)
+    # What `atrgen sim --case 3` passes to every run: the person and the planner's reference.
+    expected = case3_run_options(cfg)
+    for p in fleet:
+        options = dict(p.spec.sim_options)
+        assert options["obstacles"] == expected["obstacles"] and options["reference"] == "planner"
+    assert all("obstacles" not in dict(p.spec.sim_options) for p in planned if p.spec.case == "1")
+    assert planned[0].setting_name == "case=1" and fleet[0].setting_name == "case=3"
+
+
+@pytest.mark.parametrize(
+    "text, message",
+    [
+        (
+            '[defaults]\ncase = "3"\ndisturbance = ["push:robot=4,size=0.01,step=5"]\n',
+            "defaults.disturbance: --disturbance 'push:robot=4,size=0.01,dir=90,step=5': robot=4, expected 1..3 "
+            "(robots = 3 in case 3's config 'case3.toml')",
+        ),
+        (
+            '[grid]\ndisturbance = [[], ["slip:robot=3,wheel=left,size=0.01,duration=0.1,step=5"]]\n',
+            "grid.disturbance: --disturbance 'slip:robot=3,wheel=left,size=0.01,duration=0.1,step=5,b=0.3': "
+            "robot=3, expected 1 or 2 (robots = 2 in the built-in config)",
+        ),
+        (
+            '[[settings]]\ncase = "3"\n[[settings]]\ncase = "1"\nconfig = "fleet.toml"\n'
+            'disturbance = ["push:robot=5,size=0.01,step=5"]\n',
+            "settings[1].disturbance: --disturbance 'push:robot=5,size=0.01,dir=90,step=5': robot=5, expected 1..4 "
+            "(robots = 4 in config 'fleet.toml')",
+        ),
+        ('[[settings]]\ncase = "3"\nconfig = "two.toml"\n', "settings[0].config: obstacles = 0, expected 1 for case 3"),
+    ],
+)
+def test_a_setting_is_checked_against_its_config(tmp_path, text, message):
+    (tmp_path / "two.toml").write_text("N = 10\n")
+    (tmp_path / "fleet.toml").write_text("robots = 4\nformation = [[0.0, 0.0], [0.5, 0.0], [0.5, 0.5], [0.0, 0.5]]\n")
+    path = _write(tmp_path, text)
+    with pytest.raises(ConfigError) as err:
+        load_campaign(path)
+    assert message in str(err.value)
+    res = CliRunner().invoke(atrgen, ["campaign", str(path), "--out", str(tmp_path / "out")])
+    assert res.exit_code == 2 and isinstance(res.exception, SystemExit) and message in res.output
+    assert not (tmp_path / "out").exists()  # refused before any solver is built

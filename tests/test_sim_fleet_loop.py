@@ -1,5 +1,5 @@
 """Case 3 in closed loop (issue 13): three robots carry a triangle along the S-curve past a person, with the
-generated solver in this process (the case's own crate, built once per module), over 10 seeds."""
+generated solver in this process (the case's own crate, built once per session), over 10 seeds."""
 
 from __future__ import annotations
 
@@ -17,16 +17,10 @@ SEEDS = range(10)
 
 
 @pytest.fixture(scope="module")
-def case3_crate(tmp_path_factory: pytest.TempPathFactory, require_cargo: str):
-    from atrgen.build import build_spec
-    from atrgen.problems import formation_spec
-    from atrgen.settings import BuildSettings
+def case3_crate(case3_workdir):
+    from atrgen.sim.fleet import CASE3_CRATE
 
-    spec = formation_spec(case3_config())
-    out = tmp_path_factory.mktemp("crates") / "atr_fleet3"
-    result = build_spec(spec, BuildSettings(name="atr_fleet3", out_dir=out), python=True)
-    assert result.extension is not None
-    return out
+    return case3_workdir / CASE3_CRATE  # built once per session (conftest.py), shared with the campaign tests
 
 
 @pytest.fixture(scope="module")

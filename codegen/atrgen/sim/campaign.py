@@ -6,12 +6,12 @@ A campaign file (paths in it are relative to the file)::
     seeds = [0, 1, 2, 3]            # or: runs = 4 (and seed = 0): seeds seed .. seed + runs - 1
 
     [defaults]                      # what every setting starts from (these are the built-in defaults)
-    case = "1"                      # "1", "2" or a trajectory file (.csv/.json)
+    case = "1"                      # "1", "2", "3" (the fleet) or a trajectory file (.csv/.json)
     controller = "tcp"              # tcp (the generated solver) or ipopt
     noise = true
     noise_scale = 1.0               # multiplies the sensors' noise standard deviations
     localisation_steps = 100
-    config = ""                     # formation TOML (N, Ts, weights, ...); "" = the built-in one
+    config = ""                     # formation TOML (N, Ts, weights, ...); "" = the built-in one (case 3: its own)
     disturbance = []                # texts of `atrgen sim --disturbance`, e.g. ["push:robot=2,size=0.01,step=400"]
 
     [grid]                          # every combination of these lists ...
@@ -21,6 +21,10 @@ A campaign file (paths in it are relative to the file)::
     case = "1"
     [[settings]]
     case = "short.csv"
+
+Case 3 runs as `atrgen sim --case 3` does: with `atrgen.sim.fleet.CASE3_TOML` unless the setting names a config,
+the person and the planner's waiting reference (`case3_run_options`). A disturbance must name one of the robots
+of its setting's config.
 
 Each (setting, seed) is one run with a `RunSpec`; its key (a hash of everything that decides its outcome) is
 written with its metrics as one line of ``OUT/runs.jsonl`` when it finishes, by this process only, in one append.
@@ -52,6 +56,7 @@ __all__ = [
     "load_campaign",
     "config_key",
     "disturbance_options",
+    "setting_config",
     "plan_runs",
     "ResultLog",
     "run_campaign",
@@ -106,10 +111,10 @@ def _check_value(name: str, value: Any, where: str, base: Path) -> Any:
     field = f"{where}.{name}"
     if name == "case":
         text = str(value).strip() if isinstance(value, (str, int)) and not isinstance(value, bool) else None
-        if text in ("1", "2"):
+        if text in ("1", "2", "3"):
             return text
         if not text or not (base / text).is_file():
-            raise ConfigError(f"{field}: got {value!r}, expected 1, 2 or an existing .csv/.json trajectory file")
+            raise ConfigError(f"{field}: got {value!r}, expected 1, 2, 3 or an existing .csv/.json trajectory file")
         return str((base / text).resolve())
     if name == "controller":
         if value not in ("tcp", "ipopt"):
@@ -139,6 +144,38 @@ def _check_value(name: str, value: Any, where: str, base: Path) -> Any:
         disturbance_options(value)  # refused here, before any solver is built, if it cannot be run
         return tuple(value)
     raise ConfigError(f"{field}: unknown setting, expected one of {sorted(AXES)}")
+
+
+def setting_config(setting: Mapping[str, Any]) -> tuple[FormationConfig, str]:
+    """The formation config a setting runs with, and where it comes from (for messages): its `config` file, else
+    case 3's own (`CASE3_TOML`, as `atrgen sim --case 3` takes it) or the built-in one."""
+    if setting["config"]:
+        return FormationConfig.from_toml(setting["config"]), f"config {Path(setting['config']).name!r}"
+    if setting["case"] == "3":
+        from atrgen.sim.fleet import CASE3_TOML, case3_config
+
+        return case3_config(), f"case 3's config {CASE3_TOML.name!r}"
+    return FormationConfig(), "the built-in config"
+
+
+def _check_setting(setting: Mapping[str, Any], origins: Mapping[str, str]) -> None:
+    """What a setting's values can only be checked against together, before any solver is built: its
+    disturbances name robots of its config, and case 3's config takes the person. `origins` names the field each
+    value was set in."""
+    if not setting["disturbance"] and setting["case"] != "3":
+        return
+    cfg, where = setting_config(setting)
+    if setting["disturbance"]:
+        from atrgen.sim.disturbances import as_disturbances, check_robots
+
+        try:
+            check_robots(as_disturbances(setting["disturbance"]), cfg.robots, where)
+        except ConfigError as err:
+            raise ConfigError(f"{origins['disturbance']}: {err}") from None
+    if setting["case"] == "3":
+        from atrgen.sim.fleet import case3_run_options
+
+        case3_run_options(cfg, origins["config"] if setting["config"] else origins["case"])
 
 
 def _table(data: Mapping[str, Any], key: str) -> dict[str, Any]:
@@ -202,11 +239,15 @@ def load_campaign(path: Path) -> Campaign:
     settings: list[tuple[tuple[str, Any], ...]] = []
     for i, entry in enumerate(entries):
         base_setting = dict(defaults)
+        origins = {name: f"defaults.{name}" for name in AXES}
         for name, value in entry.items():
             base_setting[name] = _check_value(name, value, f"settings[{i}]", base)
+            origins[name] = f"settings[{i}].{name}"
+        origins.update({name: f"grid.{name}" for name, _ in axes})
         for combo in itertools.product(*(values for _, values in axes)):
             setting = dict(base_setting)
             setting.update({name: value for (name, _), value in zip(axes, combo, strict=True)})
+            _check_setting(setting, origins)
             frozen = tuple(sorted(setting.items()))
             if frozen not in settings:
                 settings.append(frozen)
@@ -227,7 +268,7 @@ def _label(setting: Mapping[str, Any], base: Path) -> dict[str, Any]:
 
     case = setting["case"]
     return {
-        "case": case if case in ("1", "2") else short(case),
+        "case": case if case in ("1", "2", "3") else short(case),
         "config": short(setting["config"]) if setting["config"] else "default",
         "controller": setting["controller"],
         "noise": setting["noise"],
@@ -253,7 +294,7 @@ def campaign_configs(campaign: Campaign) -> dict[str, tuple[FormationConfig, str
         s = dict(setting)
         if s["controller"] != "tcp":
             continue
-        cfg = FormationConfig.from_toml(s["config"]) if s["config"] else FormationConfig()
+        cfg = setting_config(s)[0]
         out.setdefault(config_key(cfg), (cfg, s["config"]))
     return out
 
@@ -261,7 +302,8 @@ def campaign_configs(campaign: Campaign) -> dict[str, tuple[FormationConfig, str
 def plan_runs(campaign: Campaign, solvers: Mapping[str, SolverSource]) -> list[PlannedRun]:
     """Every run of the campaign, setting by setting, seed by seed; `solvers` maps config_key -> solver."""
     runs = []
-    configs: dict[str, FormationConfig] = {}
+    configs: dict[tuple[str, bool], FormationConfig] = {}
+    case3_options: dict[str, dict[str, Any]] = {}
     labels = [_label(dict(setting), campaign.path.parent) for setting in campaign.settings]
     # A setting is named by what varies across the campaign (box-plot labels, summary rows); no commas, which
     # numpy's genfromtxt cannot read inside quotes.
@@ -269,9 +311,10 @@ def plan_runs(campaign: Campaign, solvers: Mapping[str, SolverSource]) -> list[P
     for setting, label_dict in zip(campaign.settings, labels, strict=True):
         s = dict(setting)
         name = " ".join(f"{k}={label_dict[k]}" for k in varying) or "all runs"
-        if s["config"] not in configs:
-            configs[s["config"]] = FormationConfig.from_toml(s["config"]) if s["config"] else FormationConfig()
-        cfg = configs[s["config"]]
+        which = (s["config"], s["case"] == "3")  # "" is case 3's own config there, the built-in one elsewhere
+        if which not in configs:
+            configs[which] = setting_config(s)[0]
+        cfg = configs[which]
         source = None
         if s["controller"] == "tcp":
             source = solvers.get(config_key(cfg))
@@ -279,6 +322,13 @@ def plan_runs(campaign: Campaign, solvers: Mapping[str, SolverSource]) -> list[P
                 raise ConfigError(f"config: no solver built for {s['config'] or 'the built-in config'}")
         options = {"localisation_steps": s["localisation_steps"], "noise_scale": s["noise_scale"]}
         options.update(disturbance_options(s["disturbance"]))
+        if s["case"] == "3":  # the person and the waiting reference, as `atrgen sim --case 3` runs it
+            from atrgen.sim.fleet import case3_run_options
+
+            key = config_key(cfg)
+            if key not in case3_options:
+                case3_options[key] = case3_run_options(cfg, "config")
+            options.update(case3_options[key])
         label = tuple(label_dict.items())
         for seed in campaign.seeds:
             spec = RunSpec(

@@ -1,11 +1,12 @@
 """`atrgen campaign SWEEP.toml`: a Monte Carlo campaign from the command line (registered on the `atrgen` group).
 
 Solvers: every formation config the campaign's TCP settings use is built here, once, before any run
-(`generated/atr_formation` for the built-in config, as `atrgen build` makes it; `generated/atr_formation_<hash>`
-for the others), and the workers receive the crate's absolute path and its binary's SHA-256. On a Dask cluster
-the path must be on a filesystem the workers share (as on most clusters); a worker that sees a different binary
-there refuses to run rather than give figures of another solver. Building on each worker instead would need a
-Rust toolchain on every node and minutes of CPU per node and config before the first run.
+(`generated/atr_formation` for the built-in config, as `atrgen build` makes it; `generated/atr_fleet3` for case
+3's own config, as `atrgen sim --case 3` makes it; `generated/atr_formation_<hash>` for the others), and the
+workers receive the crate's absolute path and its binary's SHA-256. On a Dask cluster the path must be on a
+filesystem the workers share (as on most clusters); a worker that sees a different binary there refuses to run
+rather than give figures of another solver. Building on each worker instead would need a Rust toolchain on every
+node and minutes of CPU per node and config before the first run.
 """
 
 from __future__ import annotations
@@ -57,17 +58,25 @@ def _solvers(campaign: Any, crate: Path | None, console: Console) -> dict[str, A
     from atrgen.formation import FormationConfig
     from atrgen.sim.campaign import campaign_configs, config_key
     from atrgen.sim.command import DEFAULT_CRATE, build_default_solver
+    from atrgen.sim.fleet import CASE3_CRATE, CASE3_NAME, case3_config
     from atrgen.sim.parallel import SolverSource
 
     default_key = config_key(FormationConfig())
+    case3_key = config_key(case3_config())
     solvers = {}
     for key, (cfg, _toml_path) in campaign_configs(campaign).items():
         if key == default_key and crate is not None:
             _check_crate_matches(crate, cfg)
             solvers[key] = SolverSource.for_crate(crate)
             continue
-        out_dir = DEFAULT_CRATE if key == default_key else Path("generated") / f"atr_formation_{_short_hash(key)}"
-        solvers[key] = SolverSource.for_crate(build_default_solver(cfg, console, out_dir))
+        name = None
+        if key == default_key:
+            out_dir = DEFAULT_CRATE
+        elif key == case3_key:  # the crate `atrgen sim --case 3` builds and uses
+            out_dir, name = CASE3_CRATE, CASE3_NAME
+        else:
+            out_dir = Path("generated") / f"atr_formation_{_short_hash(key)}"
+        solvers[key] = SolverSource.for_crate(build_default_solver(cfg, console, out_dir, name=name))
     return solvers
 
 
@@ -109,7 +118,7 @@ def campaign_command(
 ) -> None:
     """Run a Monte Carlo campaign: every setting of CAMPAIGN (a TOML file) with every seed.
 
-    CAMPAIGN lists what varies (case or trajectory file, seeds, noise scale, formation config, controller) as a
+    CAMPAIGN lists what varies (case 1, 2, 3 or trajectory file, seeds, noise scale, formation config, controller) as a
     [grid] of lists and/or [[settings]] (the format: README.md, "Many runs"). Each finished run is appended to
     OUT/runs.jsonl at once, so an interrupted campaign continues where it stopped when the same command is run
     again. Writes OUT/results.csv (one row per run, every metric), OUT/summary.csv (one row per setting, also

@@ -3,13 +3,14 @@
 * ``results.csv``: one row per run of the campaign, in setting and seed order: the run key, the setting's
   columns, every metric of the run flattened (`atrgen.sim.table`), and the worker that ran it.
 * ``summary.csv`` (also printed): per setting, the number of runs, how many reached the goal, the worst and the
-  median of the largest distance error, the worst trajectory and path errors, the steps not converged and the
-  solver's worst p99 time.
+  median of the largest distance error (for n robots: over all pairs), the worst trajectory and path errors
+  (over all robots), the steps not converged and the solver's worst p99 time; where a setting's runs have
+  obstacles (case 3), also the smallest obstacle clearance of any run (robot centre to the obstacle's edge).
 * ``distance_error_vs_noise_scale.png``: the largest distance error of each run against the noise scale, one
   series per setting that differs in something else, with the worst run per point joined; drawn when the
   campaign has more than one noise scale.
-* ``distance_error_boxplot.png``: box plots of each run's largest distance error and trajectory error, one box
-  per setting.
+* ``distance_error_boxplot.png``: box plots of each run's largest distance error and trajectory error (worst
+  robot), one box per setting.
 
 CSV only: Parquet would need pyarrow, which atrgen does not depend on.
 """
@@ -84,6 +85,9 @@ def summary_rows(planned: Sequence[PlannedRun], records: Mapping[str, Mapping[st
                 "solve_time_ms_p99_worst": max((_number(m["solve_time_ms"]["p99"]) for m in runs), default=None),
             }
         )
+        clearances = [m["min_obstacle_clearance_m"] for m in runs if "min_obstacle_clearance_m" in m]
+        if clearances:
+            row["min_obstacle_clearance_m_worst"] = min(clearances)
         rows.append(row)
     return rows
 
@@ -99,6 +103,8 @@ def format_summary(rows: Sequence[Mapping[str, Any]]) -> str:
         ("traj err worst [mm]", "max_traj_error_m_worst"),
         ("not conv.", "not_converged"),
     ]
+    if any("min_obstacle_clearance_m_worst" in r for r in rows):
+        columns.insert(-1, ("clearance min [mm]", "min_obstacle_clearance_m_worst"))
 
     def cell(key: str, v: Any) -> str:
         if v is None:
@@ -108,7 +114,8 @@ def format_summary(rows: Sequence[Mapping[str, Any]]) -> str:
         return str(v)
 
     body = [
-        [cell(key, r[key]) if key != "runs" else f"{r['runs']}/{r['runs_planned']}" for _, key in columns] for r in rows
+        [cell(key, r.get(key)) if key != "runs" else f"{r['runs']}/{r['runs_planned']}" for _, key in columns]
+        for r in rows
     ]
     widths = [max(len(h), *(len(b[i]) for b in body)) for i, (h, _) in enumerate(columns)]
     lines = [
@@ -155,14 +162,7 @@ def _plot_vs_noise(rows: Sequence[Mapping[str, Any]], path: Path, title: str) ->
 def _boxplot(rows: Sequence[Mapping[str, Any]], path: Path, title: str) -> Path:
     names = list(dict.fromkeys(r["setting"] for r in rows))
     dist = [[_number(r["max_distance_error_m"]) * 1e3 for r in rows if r["setting"] == n] for n in names]
-    traj = [
-        [
-            max(_number(r["max_traj_error_m_1"]), _number(r["max_traj_error_m_2"])) * 1e3
-            for r in rows
-            if r["setting"] == n
-        ]
-        for n in names
-    ]
+    traj = [[max(map(_number, r["max_traj_error_m"])) * 1e3 for r in rows if r["setting"] == n] for n in names]
     fig, axes = plt.subplots(1, 2, figsize=(max(8, 1.2 * len(names) + 4), 5))
     panels = ((axes[0], dist, "largest distance error [mm]"), (axes[1], traj, "largest trajectory error [mm]"))
     for ax, data, what in panels:
@@ -188,14 +188,8 @@ def write_campaign_report(
         write_csv(out_dir / "summary.csv", summary, first=("setting",)),
     ]
     if rows:
-        flat = []
-        for r in rows:
-            f = dict(r)
-            for j, v in enumerate(r["max_traj_error_m"], 1):
-                f[f"max_traj_error_m_{j}"] = v
-            flat.append(f)
-        noise_plot = _plot_vs_noise(flat, out_dir / "distance_error_vs_noise_scale.png", title)
+        noise_plot = _plot_vs_noise(rows, out_dir / "distance_error_vs_noise_scale.png", title)
         if noise_plot is not None:
             files.append(noise_plot)
-        files.append(_boxplot(flat, out_dir / "distance_error_boxplot.png", title))
+        files.append(_boxplot(rows, out_dir / "distance_error_boxplot.png", title))
     return summary, files
