@@ -8,6 +8,7 @@ import math
 
 import numpy as np
 import pytest
+from sim_helpers import ReferenceFollower
 
 from atrgen.errors import ConfigError
 from atrgen.sim.kalman import KalmanFilter
@@ -272,23 +273,6 @@ def test_planner_stops_short_of_the_circle_within_its_deceleration_and_goes_on()
     np.testing.assert_allclose(uref, 0.0, atol=1e-12)
 
 
-class FeedForward:
-    """The reference input straight through, taking the fleet's keywords."""
-
-    name = "feedforward"
-
-    def __init__(self, horizon):
-        self.horizon = horizon
-        self.seen = []
-
-    def reset(self):
-        self.seen = []
-
-    def solve(self, x_hat, xref, uref, obstacles=None, u_prev=None):
-        self.seen.append((obstacles, u_prev))
-        return uref[0].copy(), {"exit_status": "Converged", "iterations": 0, "solve_time_ms": 0.0}
-
-
 def fleet_config(**overrides):
     from atrgen.formation import FormationConfig
 
@@ -302,7 +286,7 @@ def test_n_robot_loop_without_noise_reproduces_the_reference_and_passes_obstacle
     cfg = fleet_config()
     traj = s_curve(n_steps=600, s_length=0.8, straight_before=0.2, formation=TRIANGLE)
     person = ObstacleSchedule((WalkingPerson((5.0, 5.0), (4.0, 5.0), (5.0, 5.0), arrive_s=2.0),))
-    ctrl = FeedForward(cfg.N)
+    ctrl = ReferenceFollower(cfg.N)
     r = simulate(traj, ctrl, cfg, noise=False, obstacles=person)
     assert r.reached_goal
     np.testing.assert_allclose(r.states[: traj.n_steps], traj.states()[: r.states.shape[0]], atol=1e-12)
@@ -316,6 +300,34 @@ def test_n_robot_loop_without_noise_reproduces_the_reference_and_passes_obstacle
     np.testing.assert_array_equal(ctrl.seen[250][0], person.at(250 * cfg.Ts))
     np.testing.assert_array_equal(ctrl.seen[0][1], np.zeros(6))
     np.testing.assert_array_equal(ctrl.seen[10][1], r.inputs[9])
+
+
+def test_clearance_plot_draws_the_required_clearance():
+    import matplotlib.pyplot as plt
+
+    from atrgen.sim.plots import error_figures
+    from atrgen.sim.runner import simulate
+
+    cfg = fleet_config(obstacle_margin=0.12)
+    traj = s_curve(n_steps=300, s_length=0.5, formation=TRIANGLE)
+    person = ObstacleSchedule((WalkingPerson((3.0, 3.0), (2.0, 3.0), (3.0, 3.0), arrive_s=1.0),))
+    r = simulate(traj, ReferenceFollower(cfg.N), cfg, noise=False, obstacles=person, max_steps=100)
+    figures = error_figures(r)
+    try:
+        (ax,) = figures["clearance.png"].axes
+        clearance, required = ax.get_lines()
+        np.testing.assert_array_equal(clearance.get_ydata(), r.errors["clearance"])
+        # A horizontal line across the plot at the solver's margin (the clearance is from the edge), in the legend.
+        assert required.get_label() == "required: obstacle_margin = 0.12 m"
+        assert list(required.get_ydata()) == [0.12, 0.12] and list(required.get_xdata()) == [0, 1]
+        low, high = ax.get_ylim()
+        assert low < 0.12 < high  # within the axes, so it is seen
+        assert "required: obstacle_margin = 0.12 m" in [t.get_text() for t in ax.get_legend().get_texts()]
+        assert "clearance.png" not in error_figures(
+            simulate(traj, ReferenceFollower(cfg.N), fleet_config(obstacles=0), noise=False, max_steps=5)
+        )
+    finally:
+        plt.close("all")
 
 
 @pytest.mark.parametrize(
@@ -332,18 +344,18 @@ def test_n_robot_loop_rejects_a_run_that_does_not_fit_the_config(kwargs, message
     person = ObstacleSchedule((WalkingPerson((5.0, 5.0), (4.0, 5.0), (5.0, 5.0), arrive_s=2.0),))
     options = {"obstacles": person, **kwargs}
     with pytest.raises(ConfigError, match=message):
-        simulate(traj, FeedForward(10), fleet_config(), noise=False, **options)
+        simulate(traj, ReferenceFollower(10), fleet_config(), noise=False, **options)
 
 
 def test_n_robot_loop_rejects_a_trajectory_of_other_robots():
     from atrgen.sim.runner import simulate
 
     with pytest.raises(ConfigError, match=r"got 2 robots, expected robots = 3 of the formation config"):
-        simulate(s_curve(n_steps=400, s_length=0.5), FeedForward(10), fleet_config(), noise=False)
+        simulate(s_curve(n_steps=400, s_length=0.5), ReferenceFollower(10), fleet_config(), noise=False)
     with pytest.raises(ConfigError, match=r"reference: got 'planner', which waits for obstacles, but the run has none"):
         simulate(
             s_curve(n_steps=400, s_length=0.5, formation=TRIANGLE),
-            FeedForward(10),
+            ReferenceFollower(10),
             fleet_config(obstacles=0),
             noise=False,
             reference="planner",

@@ -14,7 +14,15 @@ from matplotlib.figure import Figure  # noqa: E402
 
 from atrgen.sim.runner import RunResult  # noqa: E402
 
-__all__ = ["plot_paths", "plot_fleet", "plot_errors", "plot_solve_times", "plot_disturbance", "write_plots"]
+__all__ = [
+    "plot_paths",
+    "plot_fleet",
+    "error_figures",
+    "plot_errors",
+    "plot_solve_times",
+    "plot_disturbance",
+    "write_plots",
+]
 
 _ROBOT_COLOURS = ("tab:blue", "tab:orange", "tab:purple", "tab:brown", "tab:pink", "tab:olive", "tab:cyan", "tab:grey")
 _REF_COLOURS = ("navy", "goldenrod", "indigo", "saddlebrown", "mediumvioletred", "darkolivegreen", "teal", "black")
@@ -154,33 +162,45 @@ def _triangle(pose: np.ndarray, size: float) -> tuple[np.ndarray, np.ndarray]:
     return X + c * pts[:, 0] - s * pts[:, 1], Y + s * pts[:, 0] + c * pts[:, 1]
 
 
-def plot_errors(result: RunResult, out_dir: Path) -> list[Path]:
-    """The four error-versus-time plots: trajectory point, distance, path angle, path (lengths in mm)."""
+def error_figures(result: RunResult) -> dict[str, Figure]:
+    """The error-versus-time figures by file name: trajectory point, distance (with the band δ), path angle, path
+    (lengths in mm) and, with obstacles, the clearance (with the required clearance, `obstacle_margin`). The
+    caller saves and closes them (`plot_errors`)."""
     e = result.errors
     t = np.arange(result.states.shape[0]) * result.ts
-    written = []
     distance = e["pairs"] if "pairs" in e else e["distance"][:, None]
+    band = (1e3 * result.delta, f"δ = {1e3 * result.delta:g} mm")
     specs = [
         ("error_trajectory.png", "error from the trajectory point", "[mm]", 1e3 * e["traj"], None),
-        ("error_distance.png", "distance error |d - l|", "[mm]", 1e3 * distance, 1e3 * result.delta),
+        ("error_distance.png", "distance error |d - l|", "[mm]", 1e3 * distance, band),
         ("error_angle.png", "angle error from the reference path", "[rad]", e["angle"], None),
         ("error_path.png", "error from the reference path", "[mm]", 1e3 * e["path"], None),
     ]
     if "clearance" in e:
-        specs.append(("clearance.png", "clearance from the obstacle's edge", "[m]", e["clearance"][:, None], None))
+        # The clearance is measured from the obstacle's edge, so the solver's r + margin from the centre is the
+        # margin here: the curve stays above this line while the clearance is held.
+        margin = result.obstacle_margin
+        required = None if margin is None else (margin, f"required: obstacle_margin = {margin:g} m")
+        specs.append(("clearance.png", "clearance from the obstacle's edge", "[m]", e["clearance"][:, None], required))
+    figures = {}
     for name, what, unit, data, limit in specs:
         fig, ax = plt.subplots(figsize=(8, 3.5))
         for j in range(data.shape[1]):
             ax.plot(t, data[:, j], lw=0.8, color=_ROBOT_COLOURS[j], label=_series_label(result, name, j, data.shape[1]))
         if limit is not None:
-            ax.axhline(limit, color="red", ls="--", lw=0.8, label=f"δ = {limit:g} mm")
+            ax.axhline(limit[0], color="red", ls="--", lw=0.8, label=limit[1])
         ax.set_title(f"{what}; {_run_title(result)}", fontsize=10)
         ax.set_xlabel("time [s]")
         ax.set_ylabel(f"{what} {unit}", fontsize=8)
         ax.grid(True, lw=0.3)
         ax.legend(fontsize=8)
-        written.append(_save(fig, out_dir / name))
-    return written
+        figures[name] = fig
+    return figures
+
+
+def plot_errors(result: RunResult, out_dir: Path) -> list[Path]:
+    """`error_figures` written into `out_dir`."""
+    return [_save(fig, out_dir / name) for name, fig in error_figures(result).items()]
 
 
 def _series_label(result: RunResult, name: str, j: int, columns: int) -> str:
@@ -230,12 +250,13 @@ def plot_disturbance(result: RunResult, index: int, path: Path, before_s: float 
     hi = min(n_states, d.step + int(round(after_s / result.ts)) + 1)
     t = (np.arange(lo, hi) - d.step) * result.ts
     fig, axes = plt.subplots(3, 1, figsize=(8, 7), sharex=True)
-    axes[0].plot(t, 1e3 * result.errors["distance"][lo:hi], lw=0.9, color="k", label="|d - l|")
+    worst = "|d - l|" if result.pairs is None else "|d - l| (worst pair)"
+    axes[0].plot(t, 1e3 * result.errors["distance"][lo:hi], lw=0.9, color="k", label=worst)
     axes[0].axhline(1e3 * result.delta, color="red", ls="--", lw=0.8, label=f"δ = {result.delta} m")
     axes[0].set_ylabel("distance error [mm]")
     k_hi = min(hi, result.steps)
     tu = (np.arange(lo, k_hi) - d.step) * result.ts
-    for j in (0, 1):
+    for j in range(result.n_robots):
         axes[1].step(
             tu, result.inputs[lo:k_hi, 2 * j], where="post", lw=0.9, color=_ROBOT_COLOURS[j], label=f"v{j + 1}"
         )

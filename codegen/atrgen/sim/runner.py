@@ -126,6 +126,7 @@ class RunResult:
     formation: tuple[tuple[float, float], ...] | None = None  # positions in the object's frame (for the plots)
     obstacle_track: NDArray[np.float64] | None = None  # (steps + 1, K, 3) obstacle cx, cy, r at each state
     obstacle_schedule: ObstacleSchedule | None = None
+    obstacle_margin: float | None = None  # the clearance the solver keeps from each obstacle's edge [m]
     planned: NDArray[np.float64] | None = None  # (steps + 1, 3n) the planner's reference at each state
     reference_held_s: float = 0.0  # time the planner's reference stood still before the end
 
@@ -517,6 +518,7 @@ def simulate(
         formation=None if two_robot_pair else tuple(cfg.formation_points),
         obstacle_track=np.array(track) if obstacles is not None else None,
         obstacle_schedule=obstacles,
+        obstacle_margin=cfg.obstacle_margin if obstacles is not None else None,
         planned=np.array(planned[: len(states)]) if planner is not None else None,
         reference_held_s=held_steps * cfg.Ts,
     )
