@@ -256,10 +256,15 @@ def test_case_3_runs_with_its_own_config_person_and_waiting_reference(tmp_path):
             "(robots = 4 in config 'fleet.toml')",
         ),
         ('[[settings]]\ncase = "3"\nconfig = "two.toml"\n', "settings[0].config: obstacles = 0, expected 1 for case 3"),
+        (
+            '[defaults]\ncase = "3"\nconfig = "bad.toml"\n',
+            "defaults.config: FormationConfig.N: got 0, expected an integer in [1, 1000]",
+        ),
     ],
 )
 def test_a_setting_is_checked_against_its_config(tmp_path, text, message):
     (tmp_path / "two.toml").write_text("N = 10\n")
+    (tmp_path / "bad.toml").write_text("N = 0\n")
     (tmp_path / "fleet.toml").write_text("robots = 4\nformation = [[0.0, 0.0], [0.5, 0.0], [0.5, 0.5], [0.0, 0.5]]\n")
     path = _write(tmp_path, text)
     with pytest.raises(ConfigError) as err:

@@ -164,7 +164,10 @@ def _check_setting(setting: Mapping[str, Any], origins: Mapping[str, str]) -> No
     value was set in."""
     if not setting["disturbance"] and setting["case"] != "3":
         return
-    cfg, where = setting_config(setting)
+    try:
+        cfg, where = setting_config(setting)
+    except ConfigError as err:
+        raise ConfigError(f"{origins['config']}: {err}") from None
     if setting["disturbance"]:
         from atrgen.sim.disturbances import as_disturbances, check_robots
 
