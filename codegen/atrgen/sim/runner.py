@@ -119,13 +119,14 @@ class RunResult:
     truth_to_controller: bool = False
     filtered: NDArray[np.float64] | None = None  # (steps + 1, 3n) the filter's estimate (None without sensors)
     disturbances: list[Disturbance] = field(default_factory=list)
-    detections: list[tuple[int, int]] = field(default_factory=list)  # (state index, robot 1|2)
+    detections: list[tuple[int, int]] = field(default_factory=list)  # (state index, robot 1..n)
     # n robots: the pairs (i < j, 0-based) and their nominal distances; None for the thesis's pair (l apart).
     pairs: tuple[tuple[int, int], ...] | None = None
     pair_distances: tuple[float, ...] | None = None
     formation: tuple[tuple[float, float], ...] | None = None  # positions in the object's frame (for the plots)
     obstacle_track: NDArray[np.float64] | None = None  # (steps + 1, K, 3) obstacle cx, cy, r at each state
     obstacle_schedule: ObstacleSchedule | None = None
+    obstacle_margin: float | None = None  # the clearance the solver keeps from each obstacle's edge [m]
     planned: NDArray[np.float64] | None = None  # (steps + 1, 3n) the planner's reference at each state
     reference_held_s: float = 0.0  # time the planner's reference stood still before the end
 
@@ -392,7 +393,7 @@ def simulate(
         raise ConfigError(
             f"initial_covariance: got {initial_covariance!r}, expected one of {list(INITIAL_COVARIANCES)} or None"
         )
-    events = as_disturbances(disturbances)
+    events = as_disturbances(disturbances, robots=n_robots)
     for d in events:
         if d.step >= cap:
             raise ConfigError(f"--disturbance {d.describe()!r}: step={d.step}, expected a step < {cap} (the run's cap)")
@@ -517,6 +518,7 @@ def simulate(
         formation=None if two_robot_pair else tuple(cfg.formation_points),
         obstacle_track=np.array(track) if obstacles is not None else None,
         obstacle_schedule=obstacles,
+        obstacle_margin=cfg.obstacle_margin if obstacles is not None else None,
         planned=np.array(planned[: len(states)]) if planner is not None else None,
         reference_held_s=held_steps * cfg.Ts,
     )
