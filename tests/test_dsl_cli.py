@@ -124,7 +124,7 @@ def test_bad_options_exit_2(tmp_path: Path) -> None:
     code, out = _run("build", "--no-build", "--name", "", "--out", str(tmp_path / "o"))
     assert code == 2 and "BuildSettings.name: got ''" in out
     # a crate named like one of its dependencies: rustc finds two `serde` crates in the bins
-    for name in ("serde", "serde_json", "cc"):
+    for name in ("serde", "serde_json", "cc", "libc"):
         code, out = _run("build", "--no-build", "--name", name, "--out", str(tmp_path / "o"))
         assert code == 2 and f"BuildSettings.name: got '{name}', expected a name that does not clash" in out
 

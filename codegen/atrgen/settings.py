@@ -176,6 +176,7 @@ class BuildSettings:
             "serde_derive",
             "serde_core",
             "cc",
+            "libc",
         }:
             raise ConfigError(f"BuildSettings.name: got {name!r}, expected a name that does not clash with a crate")
         if not isinstance(self.out_dir, (str, Path)):

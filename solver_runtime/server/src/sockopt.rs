@@ -20,19 +20,10 @@ pub(crate) struct ConnectionOptions {
     pub(crate) read_timeout: Duration,
 }
 
-/// Whether accepted connections inherit the listener's options on this platform (and the raw
-/// option numbers below are the platform's): what the test expects of `set_on_listener`.
+/// Whether accepted connections inherit the listener's options on this platform: what the test
+/// expects of `set_on_listener`.
 #[cfg(test)]
-const INHERITED: bool = cfg!(all(
-    target_os = "linux",
-    any(
-        target_arch = "x86_64",
-        target_arch = "x86",
-        target_arch = "aarch64",
-        target_arch = "arm",
-        target_arch = "riscv64"
-    )
-));
+const INHERITED: bool = cfg!(target_os = "linux");
 
 /// Sets `options` and TCP_NODELAY on the listener when connections inherit them; a failure is
 /// returned (the caller then sets them per connection).
@@ -58,97 +49,69 @@ pub(crate) fn set_on_connection(stream: &TcpStream, options: ConnectionOptions) 
     let _ = stream.set_read_timeout(Some(options.read_timeout));
 }
 
-#[cfg(all(
-    target_os = "linux",
-    any(
-        target_arch = "x86_64",
-        target_arch = "x86",
-        target_arch = "aarch64",
-        target_arch = "arm",
-        target_arch = "riscv64"
-    )
-))]
+#[cfg(target_os = "linux")]
 mod imp {
     use super::ConnectionOptions;
-    use std::io;
+    use std::io::{self, Write};
     use std::net::{TcpListener, TcpStream};
     use std::os::fd::AsRawFd;
-    use std::os::raw::{c_int, c_long, c_void};
     use std::time::Duration;
 
-    // The generic Linux values (asm-generic/socket.h, netinet/tcp.h) of the architectures above.
-    const SOL_SOCKET: c_int = 1;
-    const SO_RCVTIMEO: c_int = 20;
-    const SO_SNDTIMEO: c_int = 21;
-    const IPPROTO_TCP: c_int = 6;
-    const TCP_NODELAY: c_int = 1;
-    const MSG_NOSIGNAL: c_int = 0x4000;
-    const MSG_MORE: c_int = 0x8000;
-
-    /// `struct timeval` of the SO_*TIMEO options above (the `long` pair of every architecture listed).
-    #[repr(C)]
-    struct Timeval {
-        tv_sec: c_long,
-        tv_usec: c_long,
+    /// The result of a libc call that returns -1 and sets `errno` when it fails.
+    fn os_result(rc: isize) -> io::Result<usize> {
+        usize::try_from(rc).map_err(|_| io::Error::last_os_error())
     }
 
-    unsafe extern "C" {
-        fn setsockopt(
-            fd: c_int,
-            level: c_int,
-            name: c_int,
-            value: *const c_void,
-            len: u32,
-        ) -> c_int;
-        fn send(fd: c_int, buf: *const c_void, len: usize, flags: c_int) -> isize;
-    }
+    /// A connection whose writes are sent with `MSG_MORE`; std's `write_all` on it retries the
+    /// short and the interrupted sends.
+    struct SendMore<'a>(&'a TcpStream);
 
-    pub(super) fn send_before_close(stream: &mut TcpStream, mut bytes: &[u8]) -> io::Result<()> {
-        while !bytes.is_empty() {
+    impl Write for SendMore<'_> {
+        fn write(&mut self, bytes: &[u8]) -> io::Result<usize> {
             // SAFETY: `bytes` is a live slice of `bytes.len()` bytes for the duration of the call.
-            let sent = unsafe {
-                send(
-                    stream.as_raw_fd(),
-                    bytes.as_ptr().cast::<c_void>(),
+            os_result(unsafe {
+                libc::send(
+                    self.0.as_raw_fd(),
+                    bytes.as_ptr().cast(),
                     bytes.len(),
-                    MSG_MORE | MSG_NOSIGNAL,
+                    libc::MSG_MORE | libc::MSG_NOSIGNAL,
                 )
-            };
-            if sent < 0 {
-                let error = io::Error::last_os_error();
-                if error.kind() == io::ErrorKind::Interrupted {
-                    continue;
-                }
-                return Err(error);
-            }
-            bytes = &bytes[(sent as usize).min(bytes.len())..];
+            })
         }
-        Ok(())
+
+        fn flush(&mut self) -> io::Result<()> {
+            Ok(())
+        }
     }
 
-    fn set<T>(listener: &TcpListener, level: c_int, name: c_int, value: &T) -> io::Result<()> {
+    pub(super) fn send_before_close(stream: &mut TcpStream, bytes: &[u8]) -> io::Result<()> {
+        SendMore(stream).write_all(bytes)
+    }
+
+    fn set<T>(
+        listener: &TcpListener,
+        level: libc::c_int,
+        name: libc::c_int,
+        value: &T,
+    ) -> io::Result<()> {
         // SAFETY: `value` points to a live T of the size given, for the duration of the call.
         let rc = unsafe {
-            setsockopt(
+            libc::setsockopt(
                 listener.as_raw_fd(),
                 level,
                 name,
-                (value as *const T).cast::<c_void>(),
-                std::mem::size_of::<T>() as u32,
+                (value as *const T).cast(),
+                size_of::<T>() as libc::socklen_t,
             )
         };
-        if rc == 0 {
-            Ok(())
-        } else {
-            Err(io::Error::last_os_error())
-        }
+        os_result(rc as isize).map(drop)
     }
 
-    fn timeval(duration: Duration) -> Timeval {
-        // Durations are bounded by the command line (hours at most), far inside a 32-bit `long`.
-        Timeval {
-            tv_sec: duration.as_secs().min(i32::MAX as u64) as c_long,
-            tv_usec: duration.subsec_micros() as c_long,
+    fn timeval(duration: Duration) -> libc::timeval {
+        // Durations are bounded by the command line (hours at most), far inside a 32-bit `time_t`.
+        libc::timeval {
+            tv_sec: duration.as_secs().min(i32::MAX as u64) as libc::time_t,
+            tv_usec: duration.subsec_micros() as libc::suseconds_t,
         }
     }
 
@@ -156,32 +119,28 @@ mod imp {
         listener: &TcpListener,
         options: ConnectionOptions,
     ) -> io::Result<()> {
-        set(listener, IPPROTO_TCP, TCP_NODELAY, &(1 as c_int))?;
         set(
             listener,
-            SOL_SOCKET,
-            SO_SNDTIMEO,
+            libc::IPPROTO_TCP,
+            libc::TCP_NODELAY,
+            &(1 as libc::c_int),
+        )?;
+        set(
+            listener,
+            libc::SOL_SOCKET,
+            libc::SO_SNDTIMEO,
             &timeval(options.write_timeout),
         )?;
         set(
             listener,
-            SOL_SOCKET,
-            SO_RCVTIMEO,
+            libc::SOL_SOCKET,
+            libc::SO_RCVTIMEO,
             &timeval(options.read_timeout),
         )
     }
 }
 
-#[cfg(not(all(
-    target_os = "linux",
-    any(
-        target_arch = "x86_64",
-        target_arch = "x86",
-        target_arch = "aarch64",
-        target_arch = "arm",
-        target_arch = "riscv64"
-    )
-)))]
+#[cfg(not(target_os = "linux"))]
 mod imp {
     use super::ConnectionOptions;
     use std::io::{self, Write};
@@ -231,5 +190,24 @@ mod tests {
         client.write_all(b"x").expect("send");
         let mut byte = [0u8; 1];
         assert_eq!(accepted.read(&mut byte).expect("receive"), 1);
+    }
+
+    #[test]
+    fn the_last_reply_arrives_whole_before_the_end_of_the_stream() {
+        let listener = TcpListener::bind("127.0.0.1:0").expect("bind");
+        let mut client = TcpStream::connect(listener.local_addr().expect("addr")).expect("connect");
+        let (mut accepted, _) = listener.accept().expect("accept");
+        // Larger than the socket buffers: the sender waits for the client to read, in several sends.
+        let reply: Vec<u8> = (0..4_000_000u32).map(|i| (i % 251) as u8).collect();
+        let expected = reply.clone();
+        let sender = std::thread::spawn(move || {
+            send_before_close(&mut accepted, &reply).expect("send");
+            // `accepted` is dropped here: the close sends what MSG_MORE held back.
+        });
+        let mut received = Vec::new();
+        client.read_to_end(&mut received).expect("receive");
+        sender.join().expect("sender thread");
+        assert_eq!(received.len(), expected.len());
+        assert!(received == expected);
     }
 }
