@@ -10,7 +10,7 @@
 use std::cell::RefCell;
 use std::fmt;
 
-use serde::de::{self, Deserialize, DeserializeSeed, Deserializer, MapAccess, SeqAccess, Visitor};
+use serde::de::{Deserialize, DeserializeSeed, Deserializer, MapAccess, SeqAccess, Visitor};
 
 use crate::protocol::{shown, MAX_NAMES_SHOWN};
 
@@ -91,6 +91,54 @@ impl<'de> Visitor<'de> for Kind {
     }
 }
 
+/// Inside an `impl<'de> Visitor<'de>`, the visits of the JSON kinds the visitor does not accept,
+/// named `boolean`, `number`, `string`, `null`, `array` and `object`: each hands the visitor's own
+/// `wrong` what it found, in words (an array or object is read to its end first, so the rest of the
+/// document is still checked).
+macro_rules! refuse {
+    ($($kind:ident),+) => {
+        $(refuse!(@$kind);)+
+    };
+    (@boolean) => {
+        fn visit_bool<E>(self, _: bool) -> Result<Self::Value, E> {
+            self.wrong("a boolean")
+        }
+    };
+    (@number) => {
+        fn visit_i64<E>(self, _: i64) -> Result<Self::Value, E> {
+            self.wrong("a number")
+        }
+        fn visit_u64<E>(self, _: u64) -> Result<Self::Value, E> {
+            self.wrong("a number")
+        }
+        fn visit_f64<E>(self, _: f64) -> Result<Self::Value, E> {
+            self.wrong("a number")
+        }
+    };
+    (@string) => {
+        fn visit_str<E>(self, _: &str) -> Result<Self::Value, E> {
+            self.wrong("a string")
+        }
+    };
+    (@null) => {
+        fn visit_unit<E>(self) -> Result<Self::Value, E> {
+            self.wrong("null")
+        }
+    };
+    (@array) => {
+        fn visit_seq<A: SeqAccess<'de>>(self, seq: A) -> Result<Self::Value, A::Error> {
+            let Found(what) = Kind.visit_seq(seq)?;
+            self.wrong(what)
+        }
+    };
+    (@object) => {
+        fn visit_map<A: MapAccess<'de>>(self, map: A) -> Result<Self::Value, A::Error> {
+            let Found(what) = Kind.visit_map(map)?;
+            self.wrong(what)
+        }
+    };
+}
+
 /// One number of a vector: `Some(x)`, or `None` with the fault recorded.
 struct Number<'a> {
     faults: &'a Faults,
@@ -119,23 +167,7 @@ impl<'de> Visitor<'de> for Number<'_> {
     fn visit_f64<E>(self, x: f64) -> Result<Option<f64>, E> {
         Ok(Some(x))
     }
-    fn visit_bool<E>(self, _: bool) -> Result<Option<f64>, E> {
-        self.wrong("a boolean")
-    }
-    fn visit_str<E>(self, _: &str) -> Result<Option<f64>, E> {
-        self.wrong("a string")
-    }
-    fn visit_unit<E>(self) -> Result<Option<f64>, E> {
-        self.wrong("null")
-    }
-    fn visit_seq<A: SeqAccess<'de>>(self, seq: A) -> Result<Option<f64>, A::Error> {
-        let Found(what) = Kind.visit_seq(seq)?;
-        self.wrong(what)
-    }
-    fn visit_map<A: MapAccess<'de>>(self, map: A) -> Result<Option<f64>, A::Error> {
-        let Found(what) = Kind.visit_map(map)?;
-        self.wrong(what)
-    }
+    refuse!(boolean, string, null, array, object);
 }
 
 impl Number<'_> {
@@ -183,25 +215,7 @@ impl<'de> Visitor<'de> for Vector<'_> {
         }
         Ok(Some(()))
     }
-    fn visit_bool<E>(self, _: bool) -> Result<Self::Value, E> {
-        self.wrong("a boolean")
-    }
-    fn visit_i64<E>(self, _: i64) -> Result<Self::Value, E> {
-        self.wrong("a number")
-    }
-    fn visit_u64<E>(self, _: u64) -> Result<Self::Value, E> {
-        self.wrong("a number")
-    }
-    fn visit_f64<E>(self, _: f64) -> Result<Self::Value, E> {
-        self.wrong("a number")
-    }
-    fn visit_str<E>(self, _: &str) -> Result<Self::Value, E> {
-        self.wrong("a string")
-    }
-    fn visit_map<A: MapAccess<'de>>(self, map: A) -> Result<Self::Value, A::Error> {
-        let Found(what) = Kind.visit_map(map)?;
-        self.wrong(what)
-    }
+    refuse!(boolean, number, string, object);
 }
 
 impl Vector<'_> {
@@ -270,28 +284,7 @@ impl<'de> Visitor<'de> for RunBody<'_> {
         }
         Ok(())
     }
-    fn visit_seq<A: SeqAccess<'de>>(self, seq: A) -> Result<(), A::Error> {
-        let Found(what) = Kind.visit_seq(seq)?;
-        self.wrong(what)
-    }
-    fn visit_bool<E>(self, _: bool) -> Result<(), E> {
-        self.wrong("a boolean")
-    }
-    fn visit_i64<E>(self, _: i64) -> Result<(), E> {
-        self.wrong("a number")
-    }
-    fn visit_u64<E>(self, _: u64) -> Result<(), E> {
-        self.wrong("a number")
-    }
-    fn visit_f64<E>(self, _: f64) -> Result<(), E> {
-        self.wrong("a number")
-    }
-    fn visit_str<E>(self, _: &str) -> Result<(), E> {
-        self.wrong("a string")
-    }
-    fn visit_unit<E>(self) -> Result<(), E> {
-        self.wrong("null")
-    }
+    refuse!(boolean, number, string, null, array);
 }
 
 impl RunBody<'_> {
@@ -330,20 +323,7 @@ impl<'de> Visitor<'de> for PenaltyOrType<'_> {
     fn visit_f64<E>(self, x: f64) -> Result<Option<f64>, E> {
         self.value(x)
     }
-    fn visit_bool<E>(self, _: bool) -> Result<Option<f64>, E> {
-        self.wrong("a boolean")
-    }
-    fn visit_str<E>(self, _: &str) -> Result<Option<f64>, E> {
-        self.wrong("a string")
-    }
-    fn visit_seq<A: SeqAccess<'de>>(self, seq: A) -> Result<Option<f64>, A::Error> {
-        let Found(what) = Kind.visit_seq(seq)?;
-        self.wrong(what)
-    }
-    fn visit_map<A: MapAccess<'de>>(self, map: A) -> Result<Option<f64>, A::Error> {
-        let Found(what) = Kind.visit_map(map)?;
-        self.wrong(what)
-    }
+    refuse!(boolean, string, array, object);
 }
 
 impl PenaltyOrType<'_> {
@@ -427,35 +407,79 @@ impl<'de> Visitor<'de> for RequestSeed<'_> {
         }
         Ok(request)
     }
-    fn visit_seq<A: SeqAccess<'de>>(self, seq: A) -> Result<Option<Asks>, A::Error> {
-        let Found(what) = Kind.visit_seq(seq)?;
-        Ok(self.wrong(what))
-    }
-    fn visit_bool<E: de::Error>(self, _: bool) -> Result<Option<Asks>, E> {
-        Ok(self.wrong("a boolean"))
-    }
-    fn visit_i64<E: de::Error>(self, _: i64) -> Result<Option<Asks>, E> {
-        Ok(self.wrong("a number"))
-    }
-    fn visit_u64<E: de::Error>(self, _: u64) -> Result<Option<Asks>, E> {
-        Ok(self.wrong("a number"))
-    }
-    fn visit_f64<E: de::Error>(self, _: f64) -> Result<Option<Asks>, E> {
-        Ok(self.wrong("a number"))
-    }
-    fn visit_str<E: de::Error>(self, _: &str) -> Result<Option<Asks>, E> {
-        Ok(self.wrong("a string"))
-    }
-    fn visit_unit<E: de::Error>(self) -> Result<Option<Asks>, E> {
-        Ok(self.wrong("null"))
-    }
+    refuse!(boolean, number, string, null, array);
 }
 
 impl RequestSeed<'_> {
-    fn wrong(&self, found: &str) -> Option<Asks> {
+    fn wrong<E>(&self, found: &str) -> Result<Option<Asks>, E> {
         self.0.record(format!(
             "wrong type of request: expected an object with one key (Run, Ping or Kill), found {found}"
         ));
-        None
+        Ok(None)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use crate::protocol::parse_request;
+
+    /// A value of each JSON kind, with the words a fault names it by.
+    const KINDS: [(&str, &str); 8] = [
+        ("true", "a boolean"),
+        ("-1", "a number"),
+        ("1", "a number"),
+        ("1.5", "a number"),
+        ("\"s\"", "a string"),
+        ("null", "null"),
+        ("[1]", "an array"),
+        ("{\"a\":1}", "an object"),
+    ];
+
+    #[test]
+    fn every_refused_kind_is_named_where_it_stands() {
+        // (the request with V where the value goes, the kinds refused there, the message before "found").
+        let places = [
+            (
+                "V",
+                &["a boolean", "a number", "a string", "null", "an array"][..],
+                "wrong type of request: expected an object with one key (Run, Ping or Kill)",
+            ),
+            (
+                "{\"Run\":V}",
+                &["a boolean", "a number", "a string", "null", "an array"][..],
+                "wrong type of 'Run': expected an object with a 'parameter' array",
+            ),
+            (
+                "{\"Run\":{\"parameter\":V}}",
+                &["a boolean", "a number", "a string", "an object"][..],
+                "wrong type of 'parameter': expected an array of numbers",
+            ),
+            (
+                "{\"Run\":{\"parameter\":[V]}}",
+                &["a boolean", "a string", "null", "an array", "an object"][..],
+                "wrong type of 'parameter[0]': expected a number",
+            ),
+            (
+                "{\"Run\":{\"parameter\":[1],\"initial_penalty\":V}}",
+                &["a boolean", "a string", "an array", "an object"][..],
+                "wrong type of 'initial_penalty': expected a number",
+            ),
+        ];
+        for (template, refused, fault) in places {
+            for (value, kind) in KINDS {
+                let request = template.replace('V', value);
+                let outcome = parse_request(request.as_bytes());
+                if refused.contains(&kind) {
+                    let error = outcome.expect_err(&request);
+                    assert_eq!(error.message, format!("{fault}, found {kind}"), "{request}");
+                } else if let Err(error) = outcome {
+                    assert!(
+                        !error.message.contains("wrong type"),
+                        "{request}: {}",
+                        error.message
+                    );
+                }
+            }
+        }
     }
 }
