@@ -41,21 +41,89 @@ use pyo3::{intern, IntoPyObjectExt};
 pub use numpy;
 pub use pyo3;
 
-/// The fields of `atrgen.client.SolveResult`, which every result sets.
-const RESULT_FIELDS: [&str; 12] = [
-    "solution",
-    "exit_status",
-    "num_outer_iterations",
-    "num_inner_iterations",
-    "last_problem_norm_fpr",
-    "delta_y_norm_over_c",
-    "f2_norm",
-    "solve_time_ms",
-    "penalty",
-    "lagrange_multipliers",
-    "cost",
-    "round_trip_ms",
-];
+/// One list for the fields of `atrgen.client.SolveResult`, in its order: it makes the [`Outcome`] a
+/// solve hands back, the names `SolveResult` is checked against ([`RESULT_FIELDS`]) and the
+/// `(name, value)` pairs of a result ([`Outcome::into_fields`]).
+macro_rules! solve_result_fields {
+    ($($(#[$doc:meta])* $field:ident: $type:ty,)+) => {
+        /// What one solve hands back across the GIL: owned, so the session's lock is released
+        /// before any Python object is made.
+        struct Outcome {
+            $($(#[$doc])* $field: $type,)+
+        }
+
+        /// The fields of `atrgen.client.SolveResult`, which every result sets.
+        const RESULT_FIELDS: &[&str] = &[$(stringify!($field)),+];
+
+        impl Outcome {
+            /// The `(name, value)` pairs of the result (names interned once per process).
+            fn into_fields(
+                self,
+                py: Python<'_>,
+            ) -> PyResult<[(&Bound<'_, PyString>, Bound<'_, PyAny>); RESULT_FIELDS.len()]> {
+                Ok([$((intern!(py, stringify!($field)), self.$field.into_field(py)?),)+])
+            }
+        }
+    };
+}
+
+solve_result_fields! {
+    solution: Vec<f64>,
+    exit_status: ExitStatus,
+    num_outer_iterations: usize,
+    num_inner_iterations: usize,
+    last_problem_norm_fpr: f64,
+    delta_y_norm_over_c: f64,
+    f2_norm: f64,
+    solve_time_ms: f64,
+    penalty: f64,
+    lagrange_multipliers: Vec<f64>,
+    cost: f64,
+    /// Set by `solve` once the outcome is back (the solve's own time is `solve_time_ms`).
+    round_trip_ms: f64,
+}
+
+/// A field's value as the Python object a `SolveResult` holds.
+trait ResultField {
+    fn into_field(self, py: Python<'_>) -> PyResult<Bound<'_, PyAny>>;
+}
+
+impl ResultField for f64 {
+    fn into_field(self, py: Python<'_>) -> PyResult<Bound<'_, PyAny>> {
+        self.into_bound_py_any(py)
+    }
+}
+
+impl ResultField for usize {
+    fn into_field(self, py: Python<'_>) -> PyResult<Bound<'_, PyAny>> {
+        self.into_bound_py_any(py)
+    }
+}
+
+/// A read-only float64 array owning the values (no copy), as the TCP client's results are read-only.
+impl ResultField for Vec<f64> {
+    fn into_field(self, py: Python<'_>) -> PyResult<Bound<'_, PyAny>> {
+        let array = PyArray1::from_vec(py, self);
+        // SAFETY: the array was just created here and nobody else holds it; clearing
+        // NPY_ARRAY_WRITEABLE is what numpy's PyArray_CLEARFLAGS does.
+        unsafe {
+            (*array.as_array_ptr()).fields.flags &= !numpy::npyffi::NPY_ARRAY_WRITEABLE;
+        }
+        Ok(array.into_any())
+    }
+}
+
+/// The variant's name, interned once per process.
+impl ResultField for ExitStatus {
+    fn into_field(self, py: Python<'_>) -> PyResult<Bound<'_, PyAny>> {
+        let name = match self {
+            ExitStatus::Converged => intern!(py, "Converged"),
+            ExitStatus::NotConvergedIterations => intern!(py, "NotConvergedIterations"),
+            ExitStatus::NotConvergedOutOfTime => intern!(py, "NotConvergedOutOfTime"),
+        };
+        Ok(name.clone().into_any())
+    }
+}
 
 /// What the binding hands results and errors to, looked up once per extension module.
 struct PythonSide {
@@ -204,22 +272,6 @@ fn penalty(py: Python<'_>, value: Option<&Bound<'_, PyAny>>) -> PyResult<Option<
     }
 }
 
-/// What one solve hands back across the GIL: owned, so the session's lock is released before any
-/// Python object is made.
-struct Outcome {
-    exit_status: ExitStatus,
-    num_outer_iterations: usize,
-    num_inner_iterations: usize,
-    last_problem_norm_fpr: f64,
-    delta_y_norm_over_c: f64,
-    f2_norm: f64,
-    solve_time_ms: f64,
-    penalty: f64,
-    cost: f64,
-    solution: Vec<f64>,
-    multipliers: Vec<f64>,
-}
-
 /// The generic part of a generated `Solver` class: a server session behind a mutex.
 pub struct Binding<P: ProblemFunctions + Send + 'static> {
     session: Mutex<Session<P>>,
@@ -299,9 +351,9 @@ impl<P: ProblemFunctions + Send + 'static> Binding<P> {
             initial_penalty: c0,
         };
         let outcome = py.detach(|| self.solve_detached(inputs));
-        let outcome = outcome.map_err(|e| solver_error(py, e))?;
-        let round_trip_ms = started.elapsed().as_secs_f64() * 1000.0;
-        result(py, outcome, round_trip_ms)
+        let mut outcome = outcome.map_err(|e| solver_error(py, e))?;
+        outcome.round_trip_ms = started.elapsed().as_secs_f64() * 1000.0;
+        result(py, outcome)
     }
 
     /// The solve itself, without the GIL: the session's lock is taken and given back here.
@@ -319,7 +371,8 @@ impl<P: ProblemFunctions + Send + 'static> Binding<P> {
                 penalty: s.status.penalty,
                 cost: s.status.cost,
                 solution: s.solution.to_vec(),
-                multipliers: s.multipliers.to_vec(),
+                lagrange_multipliers: s.multipliers.to_vec(),
+                round_trip_ms: 0.0,
             })
         }));
         match solved {
@@ -352,66 +405,10 @@ impl<P: ProblemFunctions + Send + 'static> Binding<P> {
     }
 }
 
-/// A read-only float64 array owning `values` (no copy), as the TCP client's results are read-only.
-fn frozen_array(py: Python<'_>, values: Vec<f64>) -> Bound<'_, PyAny> {
-    let array = PyArray1::from_vec(py, values);
-    // SAFETY: the array was just created here and nobody else holds it; clearing NPY_ARRAY_WRITEABLE
-    // is what numpy's PyArray_CLEARFLAGS does.
-    unsafe {
-        (*array.as_array_ptr()).fields.flags &= !numpy::npyffi::NPY_ARRAY_WRITEABLE;
-    }
-    array.into_any()
-}
-
 /// The `atrgen.client.SolveResult` of `outcome`.
-fn result(py: Python<'_>, outcome: Outcome, round_trip_ms: f64) -> PyResult<Bound<'_, PyAny>> {
+fn result(py: Python<'_>, outcome: Outcome) -> PyResult<Bound<'_, PyAny>> {
     let side = python_side(py)?;
-    let exit_status: &Bound<'_, PyString> = match outcome.exit_status {
-        ExitStatus::Converged => intern!(py, "Converged"),
-        ExitStatus::NotConvergedIterations => intern!(py, "NotConvergedIterations"),
-        ExitStatus::NotConvergedOutOfTime => intern!(py, "NotConvergedOutOfTime"),
-    };
-    let values: [(&Bound<'_, PyString>, Bound<'_, PyAny>); 12] = [
-        (intern!(py, "solution"), frozen_array(py, outcome.solution)),
-        (intern!(py, "exit_status"), exit_status.clone().into_any()),
-        (
-            intern!(py, "num_outer_iterations"),
-            outcome.num_outer_iterations.into_bound_py_any(py)?,
-        ),
-        (
-            intern!(py, "num_inner_iterations"),
-            outcome.num_inner_iterations.into_bound_py_any(py)?,
-        ),
-        (
-            intern!(py, "last_problem_norm_fpr"),
-            outcome.last_problem_norm_fpr.into_bound_py_any(py)?,
-        ),
-        (
-            intern!(py, "delta_y_norm_over_c"),
-            outcome.delta_y_norm_over_c.into_bound_py_any(py)?,
-        ),
-        (
-            intern!(py, "f2_norm"),
-            outcome.f2_norm.into_bound_py_any(py)?,
-        ),
-        (
-            intern!(py, "solve_time_ms"),
-            outcome.solve_time_ms.into_bound_py_any(py)?,
-        ),
-        (
-            intern!(py, "penalty"),
-            outcome.penalty.into_bound_py_any(py)?,
-        ),
-        (
-            intern!(py, "lagrange_multipliers"),
-            frozen_array(py, outcome.multipliers),
-        ),
-        (intern!(py, "cost"), outcome.cost.into_bound_py_any(py)?),
-        (
-            intern!(py, "round_trip_ms"),
-            round_trip_ms.into_bound_py_any(py)?,
-        ),
-    ];
+    let values = outcome.into_fields(py)?;
     let class = side.solve_result.bind(py);
     if side.fill_dict {
         let instance = side.object_new.bind(py).call1((class,))?;
