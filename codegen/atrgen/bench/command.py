@@ -6,20 +6,14 @@ from pathlib import Path
 
 import click
 
+from atrgen.cli_options import out_dir_option
 from atrgen.errors import ConfigError
 
 __all__ = ["bench_group"]
 
 
 @click.group("bench", invoke_without_command=True)
-@click.option(
-    "--out",
-    "out_dir",
-    type=click.Path(file_okay=False, path_type=Path),
-    default=Path("out/bench"),
-    show_default=True,
-    help="Directory for bench.json, bench.md, bench_times.png and the workload.",
-)
+@out_dir_option(Path("out/bench"), "Directory for bench.json, bench.md, bench_times.png and the workload.")
 @click.option(
     "--crates",
     "crates_dir",

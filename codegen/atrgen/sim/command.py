@@ -11,6 +11,7 @@ from typing import TYPE_CHECKING, Any
 
 import click
 
+from atrgen.cli_options import out_dir_option
 from atrgen.console import Console, quiet_option
 from atrgen.errors import ConfigError
 from atrgen.problems import DEFAULT_PROBLEM, formation_spec, read_config
@@ -326,14 +327,7 @@ def _check_out_dir(path: Path) -> None:
     help="tcp, inprocess: start every solve's penalty at C (a `initial_penalty` request field) instead of the previous "
     "solve's final penalty, which the server carries over and which ratchets up while the band cannot be met.",
 )
-@click.option(
-    "--out",
-    "out_dir",
-    default=Path("out") / "sim",
-    show_default=True,
-    type=click.Path(file_okay=False, path_type=Path),
-    help="Directory for metrics.json and the PNGs.",
-)
+@out_dir_option(Path("out") / "sim", "Directory for metrics.json and the PNGs.")
 @quiet_option
 def sim_command(
     case: str,
