@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from typing import Any
 
 import casadi as ca
 import numpy as np
@@ -13,6 +14,7 @@ from atrgen.casadi_codegen import build_functions, generate_c
 from atrgen.errors import ConfigError
 from atrgen.formation import (
     FormationConfig,
+    ParameterLayout,
     distance_penalty,
     euler_step,
     exact_unicycle_step,
@@ -487,6 +489,26 @@ def test_distance_penalty_is_zero_inside_the_band() -> None:
 def test_formation_config_rejects(data: dict, match: str) -> None:
     with pytest.raises(ConfigError, match=match):
         FormationConfig.from_dict(data)
+
+
+@pytest.mark.parametrize(
+    "make, message",
+    [
+        (lambda: FormationConfig(N=1001), "FormationConfig.N: got 1001, expected an integer in [1, 1000]"),
+        (lambda: FormationConfig(N=2.0), "FormationConfig.N: got 2.0, expected an integer in [1, 1000]"),
+        (lambda: FormationConfig(robots=False), "FormationConfig.robots: got False, expected an integer in [2, 8]"),
+        (lambda: FormationConfig(obstacles=-1), "FormationConfig.obstacles: got -1, expected an integer in [0, 32]"),
+        (lambda: ParameterLayout(0), "N: got 0, expected an integer >= 1"),
+        (lambda: ParameterLayout(10, robots=9), "robots: got 9, expected an integer in [2, 8]"),
+        (lambda: ParameterLayout(10, obstacles=True), "obstacles: got True, expected an integer >= 0"),
+        (lambda: ParameterLayout(10, obstacles=-1), "obstacles: got -1, expected an integer >= 0"),
+    ],
+)
+def test_formation_and_layout_integers_are_named(make: Any, message: str) -> None:
+    """FormationConfig's counts carry its prefix; a ParameterLayout's (built from function arguments) none."""
+    with pytest.raises(ConfigError) as error:
+        make()
+    assert str(error.value) == message
 
 
 def test_formation_config_toml_and_overrides(tmp_path) -> None:

@@ -119,9 +119,11 @@ def _optional_positive(name: str, value: Any) -> float | None:
     return None if value is None else _positive(name, value)
 
 
-def _int_in(name: str, value: Any, lo: int, hi: int) -> int:
-    if isinstance(value, bool) or not isinstance(value, int) or not lo <= value <= hi:
-        raise ConfigError(f"FormationConfig.{name}: got {value!r}, expected an integer in [{lo}, {hi}]")
+def _integer(field: str, value: Any, lo: int, hi: int | None = None) -> int:
+    """`value` as the integer `field` in [lo, hi] (no upper bound without `hi`); ConfigError naming both otherwise."""
+    if isinstance(value, bool) or not isinstance(value, int) or value < lo or (hi is not None and value > hi):
+        expected = f"an integer >= {lo}" if hi is None else f"an integer in [{lo}, {hi}]"
+        raise ConfigError(f"{field}: got {value!r}, expected {expected}")
     return value
 
 
@@ -210,15 +212,14 @@ class FormationConfig:
     band_margin: float = 0.0
 
     def __post_init__(self) -> None:
-        if isinstance(self.N, bool) or not isinstance(self.N, int) or not 1 <= self.N <= 1000:
-            raise ConfigError(f"FormationConfig.N: got {self.N!r}, expected an integer in [1, 1000]")
+        _integer("FormationConfig.N", self.N, 1, 1000)
         for name in ("Ts", "l", "v_max", "w_max"):
             object.__setattr__(self, name, _positive(name, getattr(self, name)))
         for name in ("q", "qf", "r", "delta"):
             object.__setattr__(self, name, _positive(name, getattr(self, name), allow_zero=True))
         if self.delta >= self.l:
             raise ConfigError(f"FormationConfig.delta: got {self.delta!r}, expected a number < l = {self.l!r}")
-        _int_in("robots", self.robots, 2, MAX_ROBOTS)
+        _integer("FormationConfig.robots", self.robots, 2, MAX_ROBOTS)
         if self.formation is not None:
             object.__setattr__(self, "formation", _points(self.formation, self.robots))
             for (i, j), d in zip(self.pairs, self.pair_distances, strict=True):
@@ -227,7 +228,7 @@ class FormationConfig:
                         f"FormationConfig.formation: robots {i + 1} and {j + 1} are {d!r} m apart, expected more "
                         f"than delta = {self.delta!r} m (every pair's distance is held to its nominal value ± delta)"
                     )
-        _int_in("obstacles", self.obstacles, 0, MAX_OBSTACLES)
+        _integer("FormationConfig.obstacles", self.obstacles, 0, MAX_OBSTACLES)
         object.__setattr__(self, "obstacle_margin", _positive("obstacle_margin", self.obstacle_margin, allow_zero=True))
         for name in ("a_max", "alpha_max"):
             object.__setattr__(self, name, _optional_positive(name, getattr(self, name)))
@@ -424,12 +425,10 @@ class ParameterLayout:
     input_rate: bool = False
 
     def __post_init__(self) -> None:
-        if isinstance(self.N, bool) or not isinstance(self.N, int) or self.N < 1:
-            raise ConfigError(f"N: got {self.N!r}, expected an integer >= 1")
-        if isinstance(self.robots, bool) or not isinstance(self.robots, int) or not 2 <= self.robots <= MAX_ROBOTS:
-            raise ConfigError(f"robots: got {self.robots!r}, expected an integer in [2, {MAX_ROBOTS}]")
-        if isinstance(self.obstacles, bool) or not isinstance(self.obstacles, int) or self.obstacles < 0:
-            raise ConfigError(f"obstacles: got {self.obstacles!r}, expected an integer >= 0")
+        # No class prefix: unpack_parameters and parameter_length build a layout from their arguments.
+        _integer("N", self.N, 1)
+        _integer("robots", self.robots, 2, MAX_ROBOTS)
+        _integer("obstacles", self.obstacles, 0)
         if not isinstance(self.input_rate, bool):
             raise ConfigError(f"input_rate: got {self.input_rate!r}, expected True or False")
 
