@@ -139,18 +139,32 @@ macro_rules! refuse {
     };
 }
 
+/// Each visitor below as its own seed: the value is read with `deserialize_any`, so the visitor sees
+/// whichever kind it is and can name a wrong one.
+macro_rules! seeds_by_visiting {
+    ($($visitor:ty),+) => {
+        $(impl<'de> DeserializeSeed<'de> for $visitor {
+            type Value = <Self as Visitor<'de>>::Value;
+            fn deserialize<D: Deserializer<'de>>(self, de: D) -> Result<Self::Value, D::Error> {
+                de.deserialize_any(self)
+            }
+        })+
+    };
+}
+
+seeds_by_visiting!(
+    Number<'_>,
+    Vector<'_>,
+    RunBody<'_>,
+    PenaltyOrType<'_>,
+    RequestSeed<'_>
+);
+
 /// One number of a vector: `Some(x)`, or `None` with the fault recorded.
 struct Number<'a> {
     faults: &'a Faults,
     name: &'a str,
     index: usize,
-}
-
-impl<'de> DeserializeSeed<'de> for Number<'_> {
-    type Value = Option<f64>;
-    fn deserialize<D: Deserializer<'de>>(self, de: D) -> Result<Option<f64>, D::Error> {
-        de.deserialize_any(self)
-    }
 }
 
 impl<'de> Visitor<'de> for Number<'_> {
@@ -184,13 +198,6 @@ impl Number<'_> {
 struct Vector<'a> {
     faults: &'a Faults,
     name: &'a str,
-}
-
-impl<'de> DeserializeSeed<'de> for Vector<'_> {
-    type Value = Option<()>;
-    fn deserialize<D: Deserializer<'de>>(self, de: D) -> Result<Self::Value, D::Error> {
-        de.deserialize_any(self)
-    }
 }
 
 impl<'de> Visitor<'de> for Vector<'_> {
@@ -230,13 +237,6 @@ impl Vector<'_> {
 
 /// The body of `Run`.
 struct RunBody<'a>(&'a Faults);
-
-impl<'de> DeserializeSeed<'de> for RunBody<'_> {
-    type Value = ();
-    fn deserialize<D: Deserializer<'de>>(self, de: D) -> Result<(), D::Error> {
-        de.deserialize_any(self)
-    }
-}
 
 const RUN_FIELDS: [&str; 4] = [
     "parameter",
@@ -299,13 +299,6 @@ impl RunBody<'_> {
 /// `initial_penalty`: names a wrong type, then checks the number's value.
 struct PenaltyOrType<'a>(&'a Faults);
 
-impl<'de> DeserializeSeed<'de> for PenaltyOrType<'_> {
-    type Value = Option<f64>;
-    fn deserialize<D: Deserializer<'de>>(self, de: D) -> Result<Option<f64>, D::Error> {
-        de.deserialize_any(self)
-    }
-}
-
 impl<'de> Visitor<'de> for PenaltyOrType<'_> {
     type Value = Option<f64>;
     fn expecting(&self, f: &mut fmt::Formatter) -> fmt::Result {
@@ -346,13 +339,6 @@ impl PenaltyOrType<'_> {
 
 /// The whole request: an object with exactly one key, Run, Ping or Kill.
 pub(crate) struct RequestSeed<'a>(pub(crate) &'a Faults);
-
-impl<'de> DeserializeSeed<'de> for RequestSeed<'_> {
-    type Value = Option<Asks>;
-    fn deserialize<D: Deserializer<'de>>(self, de: D) -> Result<Option<Asks>, D::Error> {
-        de.deserialize_any(self)
-    }
-}
 
 impl<'de> Visitor<'de> for RequestSeed<'_> {
     type Value = Option<Asks>;
