@@ -3,7 +3,7 @@
 use super::augmented::{AlmCache, AugmentedCost};
 use crate::constraints::Constraint;
 use crate::panoc::cache::PanocCache;
-use crate::panoc::engine::{minimise, InnerStatus, PanocIterate, Start};
+use crate::panoc::engine::{minimise, InnerStatus, PanocIterate};
 use crate::{
     check_len, Dimensions, ExitStatus, ProblemFunctions, Settings, SolverError, SolverStatus,
 };
@@ -220,21 +220,9 @@ impl<P: ProblemFunctions> Optimizer<P> {
         };
         // The penalty of the previous inner solve if it converged (its state is then in the
         // cache); without F1 the next ψ is the same function when c is, so PANOC resumes.
-        // With per-constraint penalties and c unchanged, ψ differs only in y and in the c_k of
-        // the constraints still violated, and PANOC continues with that solve's L, γ and
-        // curvature pairs rather than a new finite-difference estimate and an empty memory:
-        // with the exact penalty such a constraint's weight is mostly clipped to Y, where it
-        // adds no curvature, and the estimate at the start point sees little of what the
-        // raised c_k add, so the backtracking that finds it would drop the pairs at every
-        // doubling. A shared c changes the curvature of every active constraint at once, and
-        // there the kept pairs misled the line search (BENCHMARKS.md, 2026-12-15, evaluations).
         let mut converged_at: Option<f64> = None;
         for outer in 0..s.max_outer_iterations {
-            let start = match converged_at {
-                Some(at) if at == c && dims.n_f1 == 0 => Start::Resume,
-                Some(at) if at == c && per_constraint => Start::Continue,
-                _ => Start::Fresh,
-            };
+            let resume = dims.n_f1 == 0 && converged_at == Some(c);
             if !per_constraint {
                 alm.c1.fill(c);
             }
@@ -259,7 +247,7 @@ impl<P: ProblemFunctions> Optimizer<P> {
                 tolerance,
                 s.max_inner_iterations,
                 deadline,
-                start,
+                resume,
                 &mut |it: &PanocIterate<'_>| {
                     observer(&PanocIterate {
                         outer_iteration: outer,

@@ -48,22 +48,6 @@ pub(crate) struct InnerOutcome {
     pub(crate) last_evaluated: bool,
 }
 
-/// What an inner solve takes over from the previous call of [`minimise`] on this cache.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub(crate) enum Start {
-    /// Nothing: ψ at `cache.u` is evaluated, L estimated by finite differences, no pairs.
-    Fresh,
-    /// The previous call converged (`last_evaluated`) on a ψ that differs from this one only in
-    /// the outer loop's multipliers and penalties: ψ is evaluated at `cache.u`, its L, γ and
-    /// L-BFGS pairs are kept (the backtracking enlarges L and drops the pairs where the new
-    /// penalties need it).
-    Continue,
-    /// The previous call converged on this same ψ: `cache.psi` and `cache.grad` already hold ψ
-    /// and ∇ψ at `cache.u`, and L, γ and the pairs are kept, as if one run had simply been
-    /// given the tighter tolerance.
-    Resume,
-}
-
 /// One PANOC iterate, as [`crate::Optimizer::solve_observed`] shows it to its observer: u_k,
 /// the forward-backward point ū_k and the step γ_k = 0.95/L_k after the backtracking on L,
 /// with the two halves of the stopping criterion the iteration computed there. It lets tests
@@ -170,7 +154,10 @@ fn estimate_lipschitz<O: Oracle>(
 /// ‖R − ∇ψ(u) + ∇ψ(ū)‖∞, the residual of the optimality condition at ū. On reaching
 /// `max_iterations` or `deadline`, it returns the best forward-backward point seen.
 ///
-/// `start` says what this call may take over from the previous one (see [`Start`]).
+/// `resume`: the previous call converged (`last_evaluated`) on this same ψ, so this one carries
+/// on from where it stopped: `cache.psi` and `cache.grad` already hold ψ and ∇ψ at `cache.u`,
+/// and its L, γ and L-BFGS pairs (all valid for this ψ) are kept, as if one run had simply
+/// been given the tighter tolerance.
 ///
 /// `observe` sees every iterate once its step is fixed (a no-op closure in `solve`, compiled
 /// away). Its `outer_iteration` and `penalty` are 0 and NaN here, `multipliers` and
@@ -183,23 +170,22 @@ pub(crate) fn minimise<O: Oracle, F: FnMut(&PanocIterate<'_>)>(
     tolerance: f64,
     max_iterations: usize,
     deadline: Option<Instant>,
-    start: Start,
+    resume: bool,
     observe: &mut F,
 ) -> Result<InnerOutcome, SolverError> {
     let c = cache;
-    let mut psi = if start == Start::Resume {
+    let mut psi = if resume {
         c.psi
     } else {
         eval_checked(oracle, &c.u, &mut c.grad)?.0
     };
-    let (mut lip, mut gamma) = match start {
-        // The previous call's step, with its curvature pairs (kept unless ψ is new).
-        Start::Resume | Start::Continue => (c.lip, c.gamma),
-        Start::Fresh => {
-            c.lbfgs.reset();
-            let lip = estimate_lipschitz(oracle, &c.u, &c.grad, &mut c.u_trial, &mut c.grad_trial)?;
-            (lip, GAMMA_L_COEFF / lip)
-        }
+    let (mut lip, mut gamma) = if resume {
+        // The same ψ: carry on with the step and the curvature pairs of the previous solve.
+        (c.lip, c.gamma)
+    } else {
+        c.lbfgs.reset();
+        let lip = estimate_lipschitz(oracle, &c.u, &c.grad, &mut c.u_trial, &mut c.grad_trial)?;
+        (lip, GAMMA_L_COEFF / lip)
     };
     let mut r_sq = forward_backward(&c.u, &c.grad, gamma, u_set, &mut c.u_bar, &mut c.r)?;
 
