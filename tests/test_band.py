@@ -116,6 +116,30 @@ def test_an_unreachable_start_converges_back_into_the_band(references, atr_forma
     assert r.penalty < 1e12
 
 
+@pytest.mark.cargo
+def test_a_raised_penalty_does_not_carry_over_to_the_next_run(atr_formation_crate) -> None:
+    """After the probe, whose unreachable stage raises the penalty far above the initial one, the next `Run`
+    on the connection starts from the solver's initial penalty (the multipliers carry the band's state):
+    the same answer, bit for bit, as that `Run` with `initial_penalty` given explicitly."""
+    from atrgen.client import SolverServer
+    from atrgen.formation import formation_solver_settings, pack_parameters
+
+    initial = formation_solver_settings().initial_penalty
+    xref = np.array([[0.3 * 0.01 * i, 0.0, 0.0, 0.3 * 0.01 * i, -0.5, 0.0] for i in range(11)])
+    uref = np.tile([0.3, 0.0, 0.3, 0.0], (10, 1))
+    pushed = xref[0].copy()
+    pushed[4] += 0.01
+    probe, benign = pack_parameters(pushed, xref, uref), pack_parameters(xref[0], xref, uref)
+    with SolverServer(atr_formation_crate) as server:
+        with server.client() as implicit, server.client() as explicit:
+            raised = implicit.solve(probe)
+            assert np.array_equal(explicit.solve(probe).solution, raised.solution)
+            assert raised.penalty > 100 * initial
+            a, b = implicit.solve(benign), explicit.solve(benign, initial_penalty=initial)
+    assert np.array_equal(a.solution, b.solution) and a.num_inner_iterations == b.num_inner_iterations
+    assert a.penalty == b.penalty and a.exit_status == "Converged"
+
+
 def test_binding_workload_is_instances_then_the_thesis_start() -> None:
     from atrgen.bench.binding import BINDING_INSTANCES, THESIS_START_STEPS, binding_workload
 

@@ -31,8 +31,9 @@ pytestmark = pytest.mark.cargo
 REFERENCE_MAIN = textwrap.dedent(
     """\
     //! Reads `cold|warm HEX..` lines (parameter as f64 bit patterns) and solves each in process,
-    //! cold = a fresh Solver from zeros, warm = the previous solution, multipliers and penalty, exactly as
-    //! the server does per connection; prints `ITERS EXIT HEX..` (solution bit patterns).
+    //! cold = a fresh Solver from zeros, warm = the previous solution and multipliers (and the previous
+    //! penalty for a problem without F1), exactly as the server does per connection; prints
+    //! `ITERS EXIT HEX..` (solution bit patterns).
     use std::io::{self, BufRead, Write};
 
     fn main() {
@@ -59,7 +60,8 @@ REFERENCE_MAIN = textwrap.dedent(
                 u.iter_mut().for_each(|x| *x = 0.0);
             }
             let y0 = if warm { Some(&y[..]) } else { None };
-            let status = solver.solve(&p, &mut u, y0, if warm { c } else { None }).expect("solve");
+            let c0 = if warm && {crate}::NUM_F1 == 0 { c } else { None };
+            let status = solver.solve(&p, &mut u, y0, c0).expect("solve");
             y = solver.multipliers().to_vec();
             c = Some(status.penalty);
             write!(out, "{} {}", status.num_inner_iterations, status.exit_status).expect("out");

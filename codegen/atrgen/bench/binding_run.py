@@ -6,8 +6,8 @@ case-2 replay of `atrgen bench` (warm, every solver at tolerance 1e-5) for the s
 * the generated instances (starts a few mm off the formation, about a third infeasible at the first stages),
   each solved cold: u = 0, y = 0, the initial penalty, for every solver alike;
 * the first steps of the thesis-start closed loop (case 2, no localisation frames), warm-started as each
-  solver's server does within a connection: atrgen from the previous solution, multipliers and penalty,
-  Optimization Engine from the previous solution.
+  solver's server does within a connection: atrgen from the previous solution and multipliers (and the
+  previous penalty for the penalty form), Optimization Engine from the previous solution.
 
 Peers, each with its best settings for this workload (docs/BENCHMARKS.md, "Binding band"): atrgen's default
 (ALM on d² with the exact penalty), atrgen's penalty form with the ALM default's tolerances and schedule, and

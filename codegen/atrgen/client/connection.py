@@ -115,8 +115,9 @@ def solve_one_shot(
 class SolverClient:
     """One persistent line-mode connection to a solver server.
 
-    The server keeps the previous solution, multipliers and penalty of this connection as the warm start
-    of the next `solve`; `reconnect()` starts afresh. Use as a context manager, or call `close()`.
+    The server keeps the previous solution and multipliers of this connection (and the penalty, for a
+    problem without ALM constraints) as the warm start of the next `solve`; `reconnect()` starts
+    afresh. Use as a context manager, or call `close()`.
     """
 
     def __init__(

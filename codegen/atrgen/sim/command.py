@@ -325,8 +325,9 @@ def _check_out_dir(path: Path) -> None:
     type=click.FloatRange(min=0.0, min_open=True),
     default=None,
     metavar="C",
-    help="tcp, inprocess: start every solve's penalty at C (a `initial_penalty` request field) instead of the previous "
-    "solve's final penalty, which the server carries over and which ratchets up while the band cannot be met.",
+    help="tcp, inprocess: start every solve's penalty at C (a `initial_penalty` request field) instead of the "
+    "server's warm start: the solver's initial penalty with ALM constraints, the previous solve's final penalty "
+    "for a penalty-only problem.",
 )
 @out_dir_option(Path("out") / "sim", "Directory for metrics.json and the PNGs.")
 @quiet_option

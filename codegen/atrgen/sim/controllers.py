@@ -69,9 +69,9 @@ class TcpController:
     def __init__(
         self, client: Any, config: FormationConfig | None = None, initial_penalty: float | None = None
     ) -> None:
-        """`initial_penalty`, when given, starts every solve's penalty there instead of at the previous
-        solve's final penalty (the server's warm start), so a penalty raised by one infeasible step does not
-        carry over to the next ones."""
+        """`initial_penalty`, when given, starts every solve's penalty there instead of the server's warm
+        start (the solver's initial penalty with ALM constraints, the previous final one for a penalty-only
+        problem)."""
         self.client = client
         self.config = config or FormationConfig()
         self.horizon = self.config.N

@@ -118,7 +118,9 @@ class RunSpec:
     sim_options: tuple[tuple[str, Any], ...] = ()
     solver: SolverSource | None = None
     labels: tuple[tuple[str, Any], ...] = ()
-    initial_penalty: float | None = None  # tcp, inprocess: every solve's starting penalty (None: the previous one's)
+    initial_penalty: float | None = (
+        None  # tcp, inprocess: every solve's starting penalty (None: the server's warm start)
+    )
 
     def __post_init__(self) -> None:
         if self.controller not in ("tcp", "inprocess", "ipopt"):

@@ -13,8 +13,8 @@
 //! `solve` answers like `atrgen.client.SolverClient.solve` over TCP: an `atrgen.client.SolveResult`,
 //! or `atrgen.errors.SolverError(code, message)` with the server's codes and messages, because a
 //! `Solver` *is* a server session ([`atrgen_server::Session`]): the same length checks (3003, 1600,
-//! 1700), the same failure reports (2000) and the same warm start (previous solution, multipliers and
-//! penalty unless given). Inputs the TCP client refuses before sending (not numbers, not finite, a
+//! 1700), the same failure reports (2000) and the same warm start (previous solution and multipliers,
+//! and the previous penalty for a problem without F1, unless given). Inputs the TCP client refuses before sending (not numbers, not finite, a
 //! bad penalty) raise `atrgen.errors.ConfigError` naming the argument, as the client does.
 //!
 //! Contiguous float64 arrays are read in place; anything else (lists, other dtypes) goes through

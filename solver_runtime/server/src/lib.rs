@@ -7,8 +7,8 @@
 //!
 //! The server is generic over the runtime's own problem type: a connection owns an
 //! [`atrgen_runtime::Optimizer<P>`], created on its first `Run`, so no state crosses connections; within a
-//! connection the previous solution, multipliers and penalty warm-start the next `Run` unless the
-//! request gives `initial_*` fields.
+//! connection the previous solution and multipliers (and, without F1, the penalty) warm-start the
+//! next `Run` unless the request gives `initial_*` fields ([`session::warm_penalty`]).
 //!
 //! Modules: [`protocol`] (parsing and encoding, error codes), [`session`] (a connection's solver and warm
 //! start, also the in-process Python bindings'), `connection` (framing, timeouts, closing), `server` (accept loop, connection limits, stop),

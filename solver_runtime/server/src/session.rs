@@ -81,7 +81,7 @@ pub struct SolveInputs<'a> {
     pub initial_guess: Option<&'a [f64]>,
     /// Initial Lagrange multipliers; the previous ones (if any) when `None`.
     pub initial_lagrange_multipliers: Option<&'a [f64]>,
-    /// Initial penalty parameter; the previous final one (if any) when `None`.
+    /// Initial penalty parameter; when `None`, see [`warm_penalty`].
     pub initial_penalty: Option<f64>,
 }
 
@@ -116,10 +116,20 @@ pub struct Session<P: ProblemFunctions> {
     /// Previous multipliers, valid when `have_warm_y`.
     warm_y: Vec<f64>,
     have_warm_y: bool,
-    /// Previous final penalty.
+    /// Previous final penalty (the next solve starts there only without F1, see [`warm_penalty`]).
     warm_penalty: Option<f64>,
     /// Work vector handed to the solver, committed to `warm_u` only on success.
     work_u: Vec<f64>,
+}
+
+/// The penalty a warm-started solve starts from when the request gives none: the previous solve's
+/// final penalty for a penalty-only problem (n_f1 = 0), where c is what holds the constraints; with
+/// F1 (ALM) the carried multipliers hold that information, so the solver's own initial penalty is
+/// used. Carrying an ALM penalty would start every row at the largest per-constraint penalty of the
+/// previous solve: after one step where the band or a clearance was out of reach that is 1e8–1e11,
+/// and the following solves stay ill-conditioned (docs/BENCHMARKS.md, "Fleets").
+pub fn warm_penalty(n_f1: usize, previous: Option<f64>) -> Option<f64> {
+    previous.filter(|_| n_f1 == 0)
 }
 
 impl<P: ProblemFunctions> Default for Session<P> {
@@ -219,7 +229,9 @@ impl<P: ProblemFunctions> Session<P> {
             None if self.have_warm_y => Some(&self.warm_y),
             None => None,
         };
-        let c0 = inputs.initial_penalty.or(self.warm_penalty);
+        let c0 = inputs
+            .initial_penalty
+            .or(warm_penalty(dims.n_f1, self.warm_penalty));
         let status = solver
             .solve(inputs.parameter, &mut self.work_u, y0, c0)
             .map_err(|e| solver_failed(format!("solver failed: {e}")))?;
