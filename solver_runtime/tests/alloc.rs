@@ -2,7 +2,7 @@
 
 mod common;
 
-use atrgen_runtime::constraints::{Ball2, BallInf, CartesianProduct, Rectangle};
+use atrgen_runtime::constraints::{Ball2, BallInf, CartesianProduct, RateLimitedBox, Rectangle};
 use atrgen_runtime::{AlmSets, Optimizer, Settings};
 use common::Fns;
 use std::alloc::{GlobalAlloc, Layout, System};
@@ -153,6 +153,25 @@ fn solve_allocates_nothing() {
     assert!(warm.num_outer_iterations > 1, "{warm:?}");
     assert_eq!(warm.penalty, 1e6, "{warm:?}");
     assert_eq!(count, 0, "penalty-only warm solve allocated {count} times");
+
+    // Nor a U that reads the parameter (the previous input of a rate-limited box), bound and
+    // projected with the memory it allocated at construction, the first solve included.
+    let rate_box =
+        RateLimitedBox::new(3, vec![-1.0; 2], vec![1.0; 2], vec![0.3, 0.2], Some(1)).unwrap();
+    let mut rate_limited = Optimizer::new(
+        Fns::unconstrained(N, 3, |u, p, _, _, g| cost(u, p, &[0.0; N], &[0.0], g)),
+        Box::new(CartesianProduct::new().add(N, Box::new(rate_box)).unwrap()),
+        None,
+        Settings::default(),
+    )
+    .unwrap();
+    for p in [[1.0, 0.5, -0.5], [1.0, -0.9, 0.9]] {
+        let mut u = [0.0; N];
+        let (count, status) = allocations(|| rate_limited.solve(&p, &mut u, None, None));
+        status.unwrap();
+        assert!((u[0] - p[1]).abs() <= 0.3 + 1e-12, "{u:?}");
+        assert_eq!(count, 0, "rate-limited solve allocated {count} times");
+    }
 
     // Neither do early exits.
     let mut fast = Optimizer::new(

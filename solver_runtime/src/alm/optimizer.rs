@@ -61,6 +61,13 @@ impl<P: ProblemFunctions> Optimizer<P> {
             });
         }
         check_set_dim("U", u_set.as_ref(), dims.n_u)?;
+        if u_set.parameter_len() > dims.n_p {
+            return Err(SolverError::DimensionMismatch {
+                what: "parameter (too short for what U reads from it)",
+                expected: u_set.parameter_len(),
+                got: dims.n_p,
+            });
+        }
         match (&alm_sets, dims.n_f1) {
             (None, 0) => {}
             (Some(_), 0) => {
@@ -165,6 +172,10 @@ impl<P: ProblemFunctions> Optimizer<P> {
             Some(c0) => c0,
             None => self.settings.initial_penalty,
         };
+
+        // A set whose shape depends on p (the previous input of a rate-limited box) reads it
+        // before anything is projected onto U.
+        self.u_set.bind_parameter(p)?;
 
         let s = self.settings;
         let deadline = start.checked_add(s.max_duration);

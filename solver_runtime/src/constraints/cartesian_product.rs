@@ -75,6 +75,18 @@ impl Constraint for CartesianProduct {
     fn is_separable(&self) -> bool {
         self.parts.iter().all(|p| p.is_separable())
     }
+    fn bind_parameter(&mut self, p: &[f64]) -> Result<(), SolverError> {
+        self.parts
+            .iter_mut()
+            .try_for_each(|part| part.bind_parameter(p))
+    }
+    fn parameter_len(&self) -> usize {
+        self.parts
+            .iter()
+            .map(|p| p.parameter_len())
+            .max()
+            .unwrap_or(0)
+    }
 }
 
 #[cfg(test)]

@@ -13,6 +13,7 @@ mod cartesian_product;
 mod finite_set;
 mod halfspace;
 mod no_constraints;
+mod rate_limited_box;
 mod rectangle;
 mod second_order_cone;
 mod simplex;
@@ -27,6 +28,7 @@ pub use cartesian_product::CartesianProduct;
 pub use finite_set::FiniteSet;
 pub use halfspace::Halfspace;
 pub use no_constraints::NoConstraints;
+pub use rate_limited_box::RateLimitedBox;
 pub use rectangle::Rectangle;
 pub use second_order_cone::SecondOrderCone;
 pub use simplex::Simplex;
@@ -51,6 +53,18 @@ pub trait Constraint: Send {
     /// alone (then each constraint of `F1 ∈ C` can have its own penalty).
     fn is_separable(&self) -> bool {
         false
+    }
+    /// Lets a set whose shape depends on the parameter p read it (e.g. [`RateLimitedBox`]'s
+    /// previous input). [`Optimizer::solve`](crate::Optimizer::solve) calls it on U with the
+    /// solve's p before the first projection; by default it does nothing. Must not allocate
+    /// after the first call.
+    fn bind_parameter(&mut self, _p: &[f64]) -> Result<(), SolverError> {
+        Ok(())
+    }
+    /// How many leading entries of p [`bind_parameter`](Self::bind_parameter) reads (0: none);
+    /// [`Optimizer::new`](crate::Optimizer::new) checks it against the problem's n_p.
+    fn parameter_len(&self) -> usize {
+        0
     }
 }
 
