@@ -57,6 +57,9 @@ CASES: list[tuple[str, Callable[[], C.Constraint]]] = [
     ("affine dependent in GS", lambda: C.AffineSpace([[1.0, 1.0, 0.0], [1.0, 0.0, 1.0], [0.0, 1.0, -1.0]], [0.0] * 3)),
     ("product", lambda: C.CartesianProduct([2, 3, 6], [C.Ball2(1.0), C.Zero(), C.Simplex(2.0)])),
     ("product of any-length", lambda: C.CartesianProduct([1, 2], [C.NoConstraints(), C.BallInf(1.0)])),
+    ("rate box", lambda: C.RateLimitedBox(3, [-1.0, 0.0], [1.0, 0.0], [0.1, INF], 4)),
+    ("rate box no prev, zero rate", lambda: C.RateLimitedBox(1, [-1e300], [1e300], [0.0])),
+    ("rate box lo > hi", lambda: C.RateLimitedBox(2, [1.0], [0.0], [0.1])),
     ("no constraints", lambda: C.NoConstraints()),
     ("zero", lambda: C.Zero()),
 ]

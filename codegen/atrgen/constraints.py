@@ -20,6 +20,7 @@ __all__ = [
     "NoConstraints",
     "Zero",
     "Rectangle",
+    "RateLimitedBox",
     "Ball2",
     "BallInf",
     "Ball1",
@@ -122,6 +123,10 @@ class Constraint(ABC):
         """Whether the set is bounded (the ALM's multiplier set Y must be compact); False unless known."""
         return False
 
+    def parameter_length(self) -> int:
+        """How many leading entries of the parameter p the set reads (0: none; see RateLimitedBox)."""
+        return 0
+
     def check_dimension(self, n: int, what: str) -> None:
         """Raise ConfigError unless the set can hold vectors of length `n`."""
         d = self.dimension()
@@ -201,6 +206,59 @@ class Rectangle(Constraint):
         lo = "None" if self.xmin is None else f"Some({_vec(self.xmin)})"
         hi = "None" if self.xmax is None else f"Some({_vec(self.xmax)})"
         return f"Box::new({_RT}::Rectangle::new({lo}, {hi})?)"
+
+
+@dataclass(frozen=True)
+class RateLimitedBox(Constraint):
+    """Inputs of `stages` stages, stage-major (u[k * m + j], m = len(lo) channels), in the box lo <= u_k <= hi and
+    changing by at most rate[j] per stage: |u_k,j - u_k-1,j| <= rate[j], u_-1 the previous input, read from
+    p[prev_offset : prev_offset + m] before each solve (clamped into the box first; None: stage 0 only boxed).
+
+    lo and hi finite, rate >= 0 (inf: no limit on that channel). The runtime projects onto it exactly."""
+
+    stages: int
+    lo: tuple[float, ...]
+    hi: tuple[float, ...]
+    rate: tuple[float, ...]
+    prev_offset: int | None = None
+
+    def __post_init__(self) -> None:
+        if isinstance(self.stages, bool) or not isinstance(self.stages, int) or self.stages < 1:
+            raise ConfigError(f"RateLimitedBox.stages: got {self.stages!r}, expected an integer >= 1")
+        lo = _floats("RateLimitedBox.lo", self.lo)
+        hi = _floats("RateLimitedBox.hi", self.hi, length=len(lo))
+        rate = _floats("RateLimitedBox.rate", self.rate, allow_inf=True, length=len(lo))
+        for j, (l, h, r) in enumerate(zip(lo, hi, rate, strict=True)):  # noqa: E741
+            if l > h:
+                raise ConfigError(f"RateLimitedBox.lo[{j}]: got {l}, expected <= hi[{j}] = {h}")
+            if r < 0:
+                raise ConfigError(f"RateLimitedBox.rate[{j}]: got {r}, expected a number >= 0 (inf: no limit)")
+        off = self.prev_offset
+        if off is not None and (isinstance(off, bool) or not isinstance(off, int) or off < 0):
+            raise ConfigError(f"RateLimitedBox.prev_offset: got {off!r}, expected an integer >= 0 or None")
+        object.__setattr__(self, "lo", lo)
+        object.__setattr__(self, "hi", hi)
+        object.__setattr__(self, "rate", rate)
+
+    def dimension(self) -> int | None:
+        return self.stages * len(self.lo)
+
+    def is_convex(self) -> bool:
+        return True
+
+    def is_bounded(self) -> bool:
+        return True
+
+    def parameter_length(self) -> int:
+        """How many leading entries of p the set reads (the problem's n_p must be at least this)."""
+        return 0 if self.prev_offset is None else self.prev_offset + len(self.lo)
+
+    def render_rust(self) -> str:
+        off = "None" if self.prev_offset is None else f"Some({self.prev_offset})"
+        return (
+            f"Box::new({_RT}::RateLimitedBox::new({self.stages}, {_vec(self.lo)}, {_vec(self.hi)}, "
+            f"{_vec(self.rate)}, {off})?)"
+        )
 
 
 @dataclass(frozen=True)
@@ -453,6 +511,9 @@ class CartesianProduct(Constraint):
 
     def is_bounded(self) -> bool:
         return all(s.is_bounded() for s in self.sets)
+
+    def parameter_length(self) -> int:
+        return max(s.parameter_length() for s in self.sets)
 
     def render_rust(self) -> str:
         parts = "".join(f".add({end}, {s.render_rust()})?" for end, s in zip(self.segments, self.sets, strict=True))

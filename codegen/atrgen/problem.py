@@ -67,6 +67,16 @@ def _as_expr(name: str, e: object, like: ca.SX | ca.MX) -> ca.SX | ca.MX:
     return expr
 
 
+def _check_parameter_reach(u_set: Constraint, n_p: int) -> None:
+    """A U that reads p (a rate-limited box's previous input) must find what it reads in p."""
+    need = u_set.parameter_length()
+    if need > n_p:
+        raise ConfigError(
+            f"U: {type(u_set).__name__} reads p[..{need}] (its prev_offset + channels), expected at most "
+            f"n_p = {n_p} entries"
+        )
+
+
 def _check_depends_only(name: str, expr: ca.SX | ca.MX, u: ca.SX | ca.MX, p: ca.SX | ca.MX) -> None:
     """CasADi refuses functions with free symbols; turn that into a ConfigError naming `name`."""
     try:
@@ -116,6 +126,7 @@ class Problem:
         if not isinstance(self.u_set, Constraint):
             raise ConfigError(f"U: got {self.u_set!r}, expected a set from atrgen.constraints")
         self.u_set.check_dimension(u.numel(), "U")
+        _check_parameter_reach(self.u_set, p.numel())
 
     # -- builders ---------------------------------------------------------------------------
 
@@ -124,6 +135,7 @@ class Problem:
         if not isinstance(u_set, Constraint):
             raise ConfigError(f"U: got {u_set!r}, expected a set from atrgen.constraints")
         u_set.check_dimension(self.n_u, "U")
+        _check_parameter_reach(u_set, self.n_p)
         return replace(self, u_set=u_set)
 
     def with_penalty_constraints(self, f2: object) -> Problem:
