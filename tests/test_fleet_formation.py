@@ -18,13 +18,15 @@ import casadi as ca
 import numpy as np
 import pytest
 
-from atrgen.constraints import BallInf, Rectangle
+from atrgen.constraints import BallInf, RateLimitedBox, Rectangle
 from atrgen.errors import ConfigError
 from atrgen.formation import (
     FormationConfig,
     ParameterLayout,
     default_formation,
     formation_problem,
+    formation_problem_with_rate_rows,
+    input_bounds,
     obstacle_clearance_squared,
     pack_parameters,
     pair_distances_squared,
@@ -283,7 +285,7 @@ def test_constraint_rows_match_their_formulas(kind: str) -> None:
     u_prev = rng.normal(scale=0.3, size=6)
     p = cfg.pack_parameters(x0, xref, np.zeros((cfg.N, 6)), obs, u_prev)
     u = rng.normal(scale=0.3, size=(cfg.N, 6))
-    prob = formation_problem(cfg)
+    prob = formation_problem_with_rate_rows(cfg)
     xs = _rollout(cfg, x0, u)
     d2 = np.concatenate([pair_distances_squared(x, cfg.pairs) for x in xs])
     clear = np.concatenate([obstacle_clearance_squared(x, obs, 3, cfg.obstacle_margin) for x in xs])
@@ -316,3 +318,25 @@ def test_constraint_rows_match_their_formulas(kind: str) -> None:
         )
         np.testing.assert_allclose(got, want, atol=1e-12)
     assert clear.min() < 0 and np.abs(rate).max() > bounds.max()  # some rows are violated: the test sees them
+    # atrgen's own form: the same rows without the rate limits, which are in U
+    own = formation_problem(cfg)
+    rows = {"alm": (own.f1, prob.f1), "penalty": (own.f2, prob.f2)}[kind]
+    n_rate = rate.size * (1 if kind == "alm" else 2)
+    mine = ca.Function("own_rows", [own.u, own.p], [rows[0]])
+    theirs = ca.Function("peer_rows", [prob.u, prob.p], [rows[1][: rows[1].numel() - n_rate]])
+    np.testing.assert_array_equal(np.asarray(mine(u.ravel(), p)), np.asarray(theirs(u.ravel(), p)))
+    box = input_bounds(cfg)
+    assert own.u_set == RateLimitedBox(
+        cfg.N, box.xmin, box.xmax, (1.5 * cfg.Ts, 4.0 * cfg.Ts) * 3, cfg.layout.u_prev_offset
+    )
+    assert prob.u_set == Rectangle(box.xmin * cfg.N, box.xmax * cfg.N)  # type: ignore[operator]
+    if kind == "alm":
+        assert own.c_set == Rectangle(prob.c_set.xmin[: -rate.size], prob.c_set.xmax[: -rate.size])  # type: ignore[index, union-attr]
+
+
+def test_a_rate_limit_left_out_is_an_unlimited_channel() -> None:
+    cfg = FormationConfig(N=3, robots=3, formation=TRIANGLE, alpha_max=5.0)
+    u_set = formation_problem(cfg).u_set
+    assert isinstance(u_set, RateLimitedBox)
+    assert u_set.rate == (math.inf, 5.0 * cfg.Ts) * 3 and u_set.parameter_length() == cfg.n_parameters
+    assert formation_problem(FormationConfig(N=3)).u_set == Rectangle((-1.0, -10.0) * 6, (1.0, 10.0) * 6)

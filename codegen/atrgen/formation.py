@@ -3,7 +3,8 @@
 Two robots by default (the thesis's problem); `robots = n` (2..8) with their positions in the object's frame
 (`formation`) holds every pair's distance to its nominal value ± delta. Optional: circular obstacles whose
 centres and radii are parameters (`obstacles = K`), and limits on the change of the inputs per step
-(`a_max`, `alpha_max`), the first step measured from the previously applied input (a parameter).
+(`a_max`, `alpha_max`), the first step measured from the previously applied input (a parameter); these are part
+of the decision set U, a `RateLimitedBox` the solver projects on exactly.
 
 State `x = [X1 Y1 phi1 .. Xn Yn phin]` (3n), input `u = [v1 w1 .. vn wn]` (2n) per stage, horizon N,
 single shooting. Parameter vector (DESIGN.md §3, `ParameterLayout`):
@@ -26,7 +27,7 @@ from typing import Any, Literal, NamedTuple, overload
 import casadi as ca
 import numpy as np
 
-from atrgen.constraints import BallInf, Rectangle
+from atrgen.constraints import BallInf, RateLimitedBox, Rectangle
 from atrgen.errors import ConfigError
 from atrgen.ocp import OptimalControlProblem, euler_step, exact_unicycle_step, is_symbolic, rk4_step, unicycle_rhs
 from atrgen.problem import Problem
@@ -50,6 +51,7 @@ __all__ = [
     "exact_unicycle_step",
     "formation_ocp",
     "formation_problem",
+    "formation_problem_with_rate_rows",
     "parameter_length",
     "pack_parameters",
     "unpack_parameters",
@@ -172,7 +174,8 @@ class FormationConfig:
     distance_constraint: "alm" (default) keeps d_i^2 in [(l - delta)^2, (l + delta)^2] as augmented-Lagrangian
     constraints, soft with an exact penalty of weight band_penalty_weight (per m^2 of d^2 outside the band) where
     the band is out of reach; "penalty" is the thesis's form, max(0, ...) = 0 by the quadratic penalty method.
-    The obstacle clearances and the input-rate limits are handled the same way (ALM or penalty).
+    The obstacle clearances are handled the same way (ALM or penalty); the input-rate limits are part of the
+    decision set U (a `RateLimitedBox`, projected on exactly) in either form.
 
     robots: n in [2, 8]; formation: their positions in the object's frame (metres), every pair (i < j) held at
     its nominal distance ± delta; None is `default_formation(robots, l)` (two robots: l apart).
@@ -592,7 +595,7 @@ def _band_penalty(d2: Any, nominal: float, delta: float) -> Any:
 
 def formation_ocp(config: FormationConfig | None = None, **overrides: Any) -> OptimalControlProblem:
     """The formation problem as an optimal-control problem (before lowering; the input-rate limits, which couple
-    consecutive stages, are added by `formation_problem`)."""
+    consecutive stages, are added by `formation_problem` to U, by `formation_problem_with_rate_rows` as rows)."""
     cfg = (config or FormationConfig()).with_overrides(**overrides) if overrides else (config or FormationConfig())
     n, nx, nu = cfg.N, cfg.nx, cfg.nu
     q = ca.diag(ca.DM(cfg.q_diag))
@@ -670,12 +673,43 @@ def formation_problem(config: FormationConfig | None = None, **overrides: Any) -
     solver's `exact_penalty` that bound is the weight of an exact (L1) penalty, so a band the robots cannot
     reach at the first stages is violated by the least (weighted) amount instead of driving the penalty up.
     For n robots F1 holds every pair's d^2 per stage (pair order), then the obstacle clearances (stages 1..N,
-    obstacle-major, in [0, inf)), then the input changes (stage-major, robot, v then omega, in [-a Ts, a Ts]);
-    with "penalty" F2 holds max(0, .) of the same rows.
+    obstacle-major, in [0, inf)); with "penalty" F2 holds max(0, .) of the same rows.
+
+    The input-rate limits (a_max, alpha_max) are part of U, whichever the distance_constraint: U is a
+    `RateLimitedBox` (the input box and |u_k - u_k-1| <= limit * Ts per channel, u_-1 = u_prev read from p),
+    onto which the runtime projects exactly. As constraint rows they made the augmented Lagrangian
+    ill-conditioned (docs/BENCHMARKS.md, "Fleets"); `formation_problem_with_rate_rows` is the row form, for
+    peers that have no such set.
     """
+    cfg = (config or FormationConfig()).with_overrides(**overrides) if overrides else (config or FormationConfig())
+    prob = _with_distance_rows(cfg, formation_ocp(cfg).to_problem(), None, [])
+    return prob.with_constraints(_rate_limited_inputs(cfg)) if cfg.input_rate else prob
+
+
+def formation_problem_with_rate_rows(config: FormationConfig | None = None, **overrides: Any) -> Problem:
+    """`formation_problem` with the input-rate limits as constraint rows instead of in U: after the band and the
+    clearance rows, the input changes (stage-major, robot, v then omega) in [-a Ts, a Ts] as F1 rows ("alm") or
+    max(0, |du| - a Ts) as F2 rows ("penalty"), and U the plain input box. The form of IPOPT's hard-constrained
+    reference and of Optimization Engine, which has no rate-limited set (`atrgen.bench.fleet`). Without rate
+    limits it is `formation_problem`."""
     cfg = (config or FormationConfig()).with_overrides(**overrides) if overrides else (config or FormationConfig())
     prob = formation_ocp(cfg).to_problem()
     rate, rate_bounds = _rate_rows(cfg, prob.u, prob.p) if cfg.input_rate else (None, [])
+    return _with_distance_rows(cfg, prob, rate, rate_bounds)
+
+
+def _rate_limited_inputs(cfg: FormationConfig) -> RateLimitedBox:
+    """U with rate limits: every stage's input box, each channel's change per step at most its limit * Ts (v:
+    a_max, omega: alpha_max; a limit not given is inf), u_-1 = u_prev from p."""
+    box = input_bounds(cfg)
+    assert box.xmin is not None and box.xmax is not None
+    limits = tuple(math.inf if a is None else a * cfg.Ts for a in (cfg.a_max, cfg.alpha_max)) * cfg.robots
+    return RateLimitedBox(cfg.N, box.xmin, box.xmax, limits, cfg.layout.u_prev_offset)
+
+
+def _with_distance_rows(cfg: FormationConfig, prob: Problem, rate: Any, rate_bounds: list[float]) -> Problem:
+    """The band and clearance rows of `prob` (from `formation_ocp`) as the ALM's F1 in its box (penalty form: they
+    are already F2), with the rate rows `rate` (bounds +-rate_bounds) after them, or none (rate None)."""
     if cfg.distance_constraint == "alm":
         n = cfg.N
         half = cfg.controller_delta
@@ -743,7 +777,10 @@ def _fleet_notes(config: FormationConfig) -> str:
             parts.append(f"|v_k - v_(k-1)| <= {config.a_max} m/s^2 * Ts")
         if config.alpha_max is not None:
             parts.append(f"|omega_k - omega_(k-1)| <= {config.alpha_max} rad/s^2 * Ts")
-        lines.append(f"- Input rate: {' and '.join(parts)}, u_(-1) = u_prev (the input applied last).")
+        lines.append(
+            f"- Input rate: {' and '.join(parts)}, u_(-1) = u_prev (the input applied last). Part of U "
+            "(`RateLimitedBox`, projected on exactly); a u_prev outside the input box is clamped into it first."
+        )
     layout = [
         f"x0 ({nx}) @0",
         f"xref_0 .. xref_{n} ({nx} each) @{lay.xref_offset}",

@@ -9,7 +9,8 @@ braking within the rate limits keeps it clear (so the clearance binds). The seco
 another robot in the same way or parked far away (the documented way to leave an obstacle slot unused).
 
 `FleetIpopt` is the reference: IPOPT through CasADi on the same cost and rollout with every constraint HARD
-(`formation_problem(cfg)`'s F1 rows with their box as `g`, the input box as bounds). The instances kept by
+(`formation_problem_with_rate_rows(cfg)`'s F1 rows, the rate limits among them, with their box as `g`, the
+input box as bounds; atrgen's own crate has the rate limits in U instead, a `RateLimitedBox`). The instances kept by
 `feasible_instances` are those on which IPOPT succeeds and on which the obstacle clearance binds at its solution.
 """
 
@@ -164,10 +165,10 @@ class FleetIpopt:
     """IPOPT with every constraint of the fleet problem hard, and the metrics every solution is judged by."""
 
     def __init__(self, config: Any) -> None:
-        from atrgen.formation import formation_problem
+        from atrgen.formation import formation_problem_with_rate_rows
 
         self.config = cfg = config.with_overrides(distance_constraint="alm")
-        prob = formation_problem(cfg)
+        prob = formation_problem_with_rate_rows(cfg)
         c_set, u_set = prob.c_set, prob.u_set
         if not isinstance(c_set, Rectangle) or not isinstance(u_set, Rectangle):
             raise ConfigError(f"the fleet problem's sets: got {c_set!r}, {u_set!r}, expected Rectangles")
@@ -345,7 +346,9 @@ OPEN_INFINITY = 1e12
 
 
 def _open_problem(reference: FleetIpopt) -> tuple[Any, str]:
-    """The fleet problem for opengen in its ALM form: the same cost, F1, C and input box; and a digest of it.
+    """The fleet problem for opengen in its ALM form: the same cost, the band and clearance rows, and the input
+    box; and a digest of it. OpEn has no set for the input-rate limits, so they stay ALM rows of its F1 (atrgen's
+    crate has them in U, projected on exactly).
 
     The multipliers' set Y is OpEn's default (a box of 1e12): OpEn has no exact-penalty mode, and atrgen's
     BallInf(band_penalty_weight) there only clips the multipliers, after which OpEn's stopping rule reports
