@@ -4,8 +4,8 @@
 bind; IPOPT through CasADi with every constraint hard is the reference. Targets, per instance IPOPT solves:
 the band and the rate limits held to 1e-5 (m, m/s, rad/s), the clearance to 3e-5 m (the solver's own
 tolerance on the squared-distance row, `bench.fleet.CLEARANCE_TOLERANCE`), the cost within 1e-3 (relative) of
-IPOPT's or lower. Up to a quarter of the solves may stop at the iteration limit (they must still meet both;
-measured: 2 of 8 for n = 4 on one seed; README "Known limits").
+IPOPT's or lower, and every solve converges (the rate limits are U, a `RateLimitedBox`, projected on exactly;
+as ALM rows, before, up to a quarter stopped at the iteration limit).
 """
 
 from __future__ import annotations
@@ -73,21 +73,27 @@ def test_instances_need_obstacles_and_rate_limits() -> None:
 @pytest.mark.cargo
 def test_fleet_solver_meets_ipopt(fleet, tmp_path_factory: pytest.TempPathFactory, require_cargo: str) -> None:
     from atrgen.client import SolverServer
+    from atrgen.formation import formation_problem
 
     robots, ref, kept = fleet
     crate = _build(robots, tmp_path_factory.mktemp("fleet") / f"atr_fleet{robots}")
+    n_f1 = formation_problem(ref.config).f1.numel()  # the band and clearance rows (the rate limits are in U)
     failures, not_converged = [], 0
     with SolverServer(crate) as server, server.client() as client:
         for inst, reference in kept:
             r = client.solve(
                 inst.p,
                 initial_guess=ref.initial_guess(inst.p),
-                initial_y=np.zeros(ref.lbg.size),
+                initial_y=np.zeros(n_f1),
                 initial_penalty=ref.config.solver.initial_penalty,
             )
-            verdict = judge(reference, r.exit_status, ref.evaluate(np.asarray(r.solution), inst.p))
+            solution = ref.evaluate(np.asarray(r.solution), inst.p)
+            verdict = judge(reference, r.exit_status, solution)
+            assert solution.rate_violation <= 1e-12, solution  # U is exact: the rate limits hold to rounding
             not_converged += not verdict.converged
             if not verdict.constraints_within or verdict.cost_gap > COST_TOLERANCE:
                 failures.append((r.exit_status, verdict))
     assert not failures, failures
-    assert not_converged <= 0.25 * len(kept), (not_converged, len(kept))
+    # every solve converges (measured: 22 of 22 for n = 3 in 64-512 inner iterations, 12 of 12 for n = 4 in
+    # 71-1454; with the rate limits as ALM rows 2 of 8 stopped at 30 x 500)
+    assert not_converged == 0, (not_converged, len(kept))
