@@ -606,3 +606,23 @@ fn optimizer_binds_the_previous_input_from_each_solves_parameter() {
         })
     ));
 }
+
+#[test]
+fn a_shorter_slice_is_projected_over_the_stages_it_holds() {
+    // (a product hands a part the entries it has) the first two of three stages of two channels:
+    // the same as the two-stage set; less than one stage is left alone
+    let lo = vec![-1.0, -1.0];
+    let hi = vec![1.0, 1.0];
+    let rate = vec![0.1, 0.3];
+    let three = RateLimitedBox::new(3, lo.clone(), hi.clone(), rate.clone(), None).unwrap();
+    let two = RateLimitedBox::new(2, lo, hi, rate, None).unwrap();
+    let y = [0.9, -0.9, -0.9, 0.9];
+    let (mut a, mut b) = (y, y);
+    three.project(&mut a);
+    two.project(&mut b);
+    assert_eq!(a, b);
+    assert!((a[2] - a[0]).abs() <= 0.1 + 1e-12 && (a[3] - a[1]).abs() <= 0.3 + 1e-12);
+    let mut one = [5.0];
+    three.project(&mut one);
+    assert_eq!(one, [5.0]);
+}
