@@ -238,41 +238,42 @@ fn project_channel(
         a = (a_prev - rate).max(lo);
         b = (b_prev + rate).min(hi);
         next.clear();
+        let y = x[k * stride + j];
+        // g_k adds x − y_k to each piece of the windowed minimum's derivative
+        let push = |next: &mut Vec<Piece>, start: f64, value: f64, slope: f64| {
+            push_piece(
+                next,
+                Piece {
+                    start,
+                    value: value + start - y,
+                    slope: slope + 1.0,
+                },
+            )
+        };
+        // pieces [0, split) start before m; those before `first` end at or left of a once
+        // moved left by rate, so they are skipped
+        let split = current.partition_point(|p| p.start < m);
+        let first = current[..split]
+            .partition_point(|p| p.start - rate <= a)
+            .saturating_sub(1);
         // left of m − rate: the pieces of g_{k−1} on [a_prev, m), moved left by rate, from a on
-        for (i, p) in current.iter().enumerate() {
-            if p.start >= m {
-                break;
-            }
+        for (i, p) in current.iter().enumerate().take(split).skip(first) {
             let piece_end = current.get(i + 1).map_or(b_prev, |q| q.start).min(m);
             if piece_end - rate <= a {
                 continue;
             }
             let shifted = p.start - rate;
-            let piece = if shifted >= a {
-                Piece {
-                    start: shifted,
-                    ..*p
-                }
+            if shifted >= a {
+                push(next, shifted, p.value, p.slope);
             } else {
-                Piece {
-                    start: a,
-                    value: p.value + p.slope * (a + rate - p.start),
-                    slope: p.slope,
-                }
-            };
-            push_piece(next, piece);
+                push(next, a, p.value + p.slope * (a + rate - p.start), p.slope);
+            }
         }
         // the window holds m: the windowed minimum is flat
-        push_piece(
-            next,
-            Piece {
-                start: (m - rate).max(a),
-                value: 0.0,
-                slope: 0.0,
-            },
-        );
+        push(next, (m - rate).max(a), 0.0, 0.0);
         // right of m + rate: the pieces of g_{k−1} on (m, b_prev], moved right by rate, up to b
-        for (i, p) in current.iter().enumerate() {
+        // (from the piece that holds m, the last to start before it)
+        for (i, p) in current.iter().enumerate().skip(split.saturating_sub(1)) {
             let piece_end = current.get(i + 1).map_or(b_prev, |q| q.start);
             if piece_end <= m {
                 continue;
@@ -285,20 +286,7 @@ fn project_channel(
             if start + rate >= b {
                 break;
             }
-            push_piece(
-                next,
-                Piece {
-                    start: start + rate,
-                    value,
-                    slope: p.slope,
-                },
-            );
-        }
-        // g_k = that + (x − y_k)
-        let y = x[k * stride + j];
-        for p in next.iter_mut() {
-            p.value += p.start - y;
-            p.slope += 1.0;
+            push(next, start + rate, value, p.slope);
         }
         minimisers[k] = minimiser(next, b);
         std::mem::swap(current, next);
@@ -309,6 +297,27 @@ fn project_channel(
         later = minimisers[k].max(later - rate).min(later + rate);
         x[k * stride + j] = later.max(lo).min(hi);
     }
+}
+
+/// Whether the channel's entries clamped into [lo, hi] keep every rate limit (then their clamp is
+/// the projection: the set lies in the box, and the box's closest point is in it). O(stages).
+fn clamped_is_feasible(
+    x: &[f64],
+    j: usize,
+    stride: usize,
+    stages: usize,
+    (lo, hi, rate): (f64, f64, f64),
+    prev: Option<f64>,
+) -> bool {
+    let mut before = prev;
+    for k in 0..stages {
+        let v = x[k * stride + j].max(lo).min(hi);
+        if before.is_some_and(|b| (v - b).abs() > rate) {
+            return false;
+        }
+        before = Some(v);
+    }
+    true
 }
 
 impl Constraint for RateLimitedBox {
@@ -330,6 +339,14 @@ impl Constraint for RateLimitedBox {
                 continue;
             }
             let prev = self.prev_bound.then(|| self.prev[j]);
+            if clamped_is_feasible(x, j, channels, stages, (lo, hi, rate), prev) {
+                // the closest point of the box is in the set: it is the projection
+                for k in 0..stages {
+                    let v = &mut x[k * channels + j];
+                    *v = v.max(lo).min(hi);
+                }
+                continue;
+            }
             project_channel(x, j, channels, stages, (lo, hi, rate), prev, &mut scratch);
         }
     }
