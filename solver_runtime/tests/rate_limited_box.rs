@@ -626,3 +626,60 @@ fn a_shorter_slice_is_projected_over_the_stages_it_holds() {
     three.project(&mut one);
     assert_eq!(one, [5.0]);
 }
+
+#[test]
+fn a_member_comes_back_bit_for_bit() {
+    // A member (clamped into the box it is itself) is returned exactly, also with steps of exactly
+    // the rate and at the box's ends, not recomputed with rounding. Random members of
+    // non-dyadic rates, and walks on a grid of the rate whose steps are exact.
+    let mut rng = Rng::new(99);
+    for case in 0..300 {
+        let n = 1 + case % 10;
+        let c = Channel {
+            lo: -1.0,
+            hi: 1.0,
+            rate: if case % 2 == 0 {
+                0.25
+            } else {
+                0.1 + 0.05 * rng.uniform(0.0, 1.0)
+            },
+        };
+        let prev = if case % 2 == 0 {
+            rng.pick(&[-1.0, -0.5, 0.0, 0.25, 1.0])
+        } else {
+            rng.uniform(-1.0, 1.0)
+        };
+        let z: Vec<f64> = if case % 2 == 0 {
+            let mut last = prev;
+            (0..n)
+                .map(|_| {
+                    last = (last + rng.pick(&[-0.25, 0.0, 0.25])).clamp(c.lo, c.hi);
+                    last
+                })
+                .collect()
+        } else if case % 4 == 1 {
+            random_member(&mut rng, n, c, Some(prev))
+        } else {
+            // steps of ±rate wherever the difference comes out exactly the rate in floating point
+            let mut last = prev;
+            (0..n)
+                .map(|_| {
+                    let next = (last + rng.pick(&[-c.rate, c.rate])).clamp(c.lo, c.hi);
+                    if (next - last).abs() <= c.rate {
+                        last = next;
+                    }
+                    last
+                })
+                .collect()
+        };
+        let mut set = single(n, c, Some(0));
+        set.bind_parameter(&[prev]).unwrap();
+        let mut x = z.clone();
+        set.project(&mut x);
+        assert_eq!(
+            x, z,
+            "case {case}: a member moved (prev {prev}, rate {})",
+            c.rate
+        );
+    }
+}
