@@ -12,7 +12,7 @@ mod common;
 
 use atrgen_runtime::constraints::{BallInf, NoConstraints, Rectangle};
 use atrgen_runtime::{AlmSets, ExitStatus, Optimizer, PanocIterate, Settings, SolverStatus};
-use common::Fns;
+use common::{identity_f1, projection_cost, Fns};
 use std::time::Duration;
 
 /// ψ is compared to its definition to this relative accuracy (the runtime sums in another
@@ -68,20 +68,6 @@ fn last_of_each_outer(seen: &[Seen]) -> Vec<&Seen> {
 
 fn close(a: f64, b: f64) -> bool {
     (a - b).abs() <= PSI_RTOL * (1.0 + b.abs())
-}
-
-/// ½‖u − z‖² with z = p; F1 = u.
-fn projection_cost(u: &[f64], p: &[f64], w1: &[f64], _: &[f64], g: &mut [f64]) -> f64 {
-    let mut f = 0.0;
-    for i in 0..u.len() {
-        g[i] = u[i] - p[i] + w1[i];
-        f += 0.5 * (u[i] - p[i]).powi(2);
-    }
-    f
-}
-
-fn identity_f1(u: &[f64], _: &[f64], f1: &mut [f64], _: &mut [f64]) {
-    f1.copy_from_slice(u);
 }
 
 fn projection_value(u: &[f64], z: &[f64]) -> f64 {

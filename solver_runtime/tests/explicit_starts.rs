@@ -8,21 +8,7 @@ mod common;
 
 use atrgen_runtime::constraints::{BallInf, Rectangle};
 use atrgen_runtime::{AlmSets, ExitStatus, Optimizer, Settings};
-use common::Fns;
-
-/// ½‖u − p‖², F1 = u.
-fn projection_cost(u: &[f64], p: &[f64], w1: &[f64], _: &[f64], g: &mut [f64]) -> f64 {
-    let mut f = 0.0;
-    for i in 0..u.len() {
-        g[i] = u[i] - p[i] + w1[i];
-        f += 0.5 * (u[i] - p[i]).powi(2);
-    }
-    f
-}
-
-fn identity_f1(u: &[f64], _: &[f64], f1: &mut [f64], _: &mut [f64]) {
-    f1.copy_from_slice(u);
-}
+use common::{identity_f1, projection_cost, Fns};
 
 /// Projection of p onto the box [-1, 1]², the box as ALM constraints F1 = u ∈ C, with
 /// per-constraint penalties (`exact_penalty`, C and Y boxes) or one shared c.

@@ -4,7 +4,7 @@ mod common;
 
 use atrgen_runtime::constraints::{Ball2, BallInf, NoConstraints, Rectangle, Sphere2};
 use atrgen_runtime::{AlmSets, ExitStatus, Optimizer, Settings};
-use common::{max_abs_diff, rosenbrock, Fns};
+use common::{identity_f1, max_abs_diff, projection_cost, rosenbrock, Fns};
 
 fn tight() -> Settings {
     Settings {
@@ -17,20 +17,6 @@ fn tight() -> Settings {
 
 fn rect(lo: &[f64], hi: &[f64]) -> Box<Rectangle> {
     Box::new(Rectangle::new(Some(lo.to_vec()), Some(hi.to_vec())).unwrap())
-}
-
-/// f(u, p) = ½‖u − p‖² with F1(u) = u (see [`identity_f1`]): the ALM form of projecting p onto C.
-fn projection_cost(u: &[f64], p: &[f64], w1: &[f64], _: &[f64], g: &mut [f64]) -> f64 {
-    let mut f = 0.0;
-    for i in 0..u.len() {
-        g[i] = u[i] - p[i] + w1[i];
-        f += 0.5 * (u[i] - p[i]).powi(2);
-    }
-    f
-}
-
-fn identity_f1(u: &[f64], _: &[f64], f1: &mut [f64], _: &mut [f64]) {
-    f1.copy_from_slice(u);
 }
 
 /// Rosenbrock (p = [a, b]) over the box [-2, 2] × [-2, 2] with the upper bounds given.

@@ -77,6 +77,21 @@ pub fn rosenbrock(u: &[f64], p: &[f64], _: &[f64], _: &[f64], g: &mut [f64]) -> 
     (a - x).powi(2) + b * (y - x * x).powi(2)
 }
 
+/// f(u, p) = ½‖u − p‖² with F1(u) = u ([`identity_f1`]): the ALM form of projecting p onto C.
+pub fn projection_cost(u: &[f64], p: &[f64], w1: &[f64], _: &[f64], g: &mut [f64]) -> f64 {
+    let mut f = 0.0;
+    for i in 0..u.len() {
+        g[i] = u[i] - p[i] + w1[i];
+        f += 0.5 * (u[i] - p[i]).powi(2);
+    }
+    f
+}
+
+/// F1(u) = u.
+pub fn identity_f1(u: &[f64], _: &[f64], f1: &mut [f64], _: &mut [f64]) {
+    f1.copy_from_slice(u);
+}
+
 pub fn max_abs_diff(a: &[f64], b: &[f64]) -> f64 {
     a.iter()
         .zip(b)
