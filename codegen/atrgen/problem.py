@@ -131,11 +131,7 @@ class Problem:
     # -- builders ---------------------------------------------------------------------------
 
     def with_constraints(self, u_set: Constraint) -> Problem:
-        """Constrain the decision variables to `u_set` (projected on by PANOC)."""
-        if not isinstance(u_set, Constraint):
-            raise ConfigError(f"U: got {u_set!r}, expected a set from atrgen.constraints")
-        u_set.check_dimension(self.n_u, "U")
-        _check_parameter_reach(u_set, self.n_p)
+        """Constrain the decision variables to `u_set` (projected on by PANOC); `__post_init__` checks it."""
         return replace(self, u_set=u_set)
 
     def with_penalty_constraints(self, f2: object) -> Problem:
