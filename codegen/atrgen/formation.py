@@ -592,10 +592,16 @@ def _band_penalty(d2: Any, nominal: float, delta: float) -> Any:
     return ca.vertcat(ca.fmax(0, d2 - (nominal + delta) ** 2), ca.fmax(0, (nominal - delta) ** 2 - d2))
 
 
+def _config_with(config: FormationConfig | None, overrides: dict[str, Any]) -> FormationConfig:
+    """`config` (the built-in one when None) with the builders' keyword `overrides` applied, if any."""
+    cfg = config or FormationConfig()
+    return cfg.with_overrides(**overrides) if overrides else cfg
+
+
 def formation_ocp(config: FormationConfig | None = None, **overrides: Any) -> OptimalControlProblem:
     """The formation problem as an optimal-control problem (before lowering; the input-rate limits, which couple
     consecutive stages, are added by `formation_problem` to U, by `formation_problem_with_rate_rows` as rows)."""
-    cfg = (config or FormationConfig()).with_overrides(**overrides) if overrides else (config or FormationConfig())
+    cfg = _config_with(config, overrides)
     n, nx, nu = cfg.N, cfg.nx, cfg.nu
     q = ca.diag(ca.DM(cfg.q_diag))
     qf = ca.diag(ca.DM(cfg.qf_diag))
@@ -680,7 +686,7 @@ def formation_problem(config: FormationConfig | None = None, **overrides: Any) -
     ill-conditioned (docs/BENCHMARKS.md, "Fleets"); `formation_problem_with_rate_rows` is the row form, for
     peers that have no such set.
     """
-    cfg = (config or FormationConfig()).with_overrides(**overrides) if overrides else (config or FormationConfig())
+    cfg = _config_with(config, overrides)
     prob = _with_distance_rows(cfg, formation_ocp(cfg).to_problem(), None, [])
     return prob.with_constraints(_rate_limited_inputs(cfg)) if cfg.input_rate else prob
 
@@ -691,7 +697,7 @@ def formation_problem_with_rate_rows(config: FormationConfig | None = None, **ov
     max(0, |du| - a Ts) as F2 rows ("penalty"), and U the plain input box. The form of IPOPT's hard-constrained
     reference and of Optimization Engine, which has no rate-limited set (`atrgen.bench.fleet`). Without rate
     limits it is `formation_problem`."""
-    cfg = (config or FormationConfig()).with_overrides(**overrides) if overrides else (config or FormationConfig())
+    cfg = _config_with(config, overrides)
     prob = formation_ocp(cfg).to_problem()
     rate, rate_bounds = _rate_rows(cfg, prob.u, prob.p) if cfg.input_rate else (None, [])
     return _with_distance_rows(cfg, prob, rate, rate_bounds)
