@@ -7,29 +7,13 @@ use atrgen_runtime::{
     SolverError,
 };
 
-const N: usize = 5;
+mod common;
 
-/// A small "rollout" from x_0 = 0.45: x_{k+1} = x_k + 0.1 sin(u_k), cost Σ (x_k − p)² + 0.1 u_k², and
-/// F2_k = x_{k+1}² − 0.25 (each state on a circle of radius 0.5, as a penalty).
-fn rollout(u: &[f64], p: &[f64], x: &mut [f64; N + 1]) -> f64 {
-    x[0] = 0.45;
-    let mut f = 0.0;
-    for k in 0..N {
-        x[k + 1] = x[k] + 0.1 * u[k].sin();
-        f += (x[k + 1] - p[0]).powi(2) + 0.1 * u[k] * u[k];
-    }
-    f
-}
+use common::{rollout, rollout_adjoint, ROLLOUT_STAGES};
 
-/// ∇f + J_F2ᵀ w2 by the adjoint of the rollout.
-fn adjoint(u: &[f64], p: &[f64], x: &[f64; N + 1], w2: &[f64], g: &mut [f64]) {
-    let mut lam = 0.0; // ∂(f + w2ᵀF2)/∂x_{k+1}, accumulated backwards
-    for k in (0..N).rev() {
-        lam += 2.0 * (x[k + 1] - p[0]) + 2.0 * w2[k] * x[k + 1];
-        g[k] = lam * 0.1 * u[k].cos() + 0.2 * u[k];
-    }
-}
+const N: usize = ROLLOUT_STAGES;
 
+/// F2_k = x_{k+1}² − 0.25: each state on a circle of radius 0.5, as a penalty.
 fn constraints_of(x: &[f64; N + 1], f2: &mut [f64]) {
     for (k, v) in f2.iter_mut().enumerate() {
         *v = x[k + 1] * x[k + 1] - 0.25;
@@ -76,7 +60,7 @@ impl ProblemFunctions for TwoCalls {
         self.cost_calls += 1;
         let mut x = [0.0; N + 1];
         let f = rollout(u, p, &mut x);
-        adjoint(u, p, &x, w2, g);
+        rollout_adjoint(u, p, &x, w2, g);
         Ok(f)
     }
 }
@@ -124,7 +108,7 @@ impl ProblemFunctions for Fused {
         let f = rollout(u, p, &mut x);
         constraints_of(&x, w2);
         let f2_sq = scale_penalty_weights(c, w2);
-        adjoint(u, p, &x, w2, g);
+        rollout_adjoint(u, p, &x, w2, g);
         Ok((f, f2_sq))
     }
 }

@@ -8,32 +8,16 @@ use atrgen_runtime::{
     SolverError,
 };
 
-const N: usize = 5;
+mod common;
+
+use common::{rollout, rollout_adjoint, ROLLOUT_STAGES};
+
+const N: usize = ROLLOUT_STAGES;
 /// C = [LO, HI]^N: each state's square in a band around 0.25 (a ring of radius ≈ 0.5).
 const LO: f64 = 0.24;
 const HI: f64 = 0.26;
 /// Y = BallInf(BOUND): the multipliers' bound (the exact penalty's weight with `exact_penalty`).
 const BOUND: f64 = 50.0;
-
-/// x_0 = 0.45, x_{k+1} = x_k + 0.1 sin(u_k); f = Σ (x_{k+1} − p)² + 0.1 u_k²; F1_k = x_{k+1}².
-fn rollout(u: &[f64], p: &[f64], x: &mut [f64; N + 1]) -> f64 {
-    x[0] = 0.45;
-    let mut f = 0.0;
-    for k in 0..N {
-        x[k + 1] = x[k] + 0.1 * u[k].sin();
-        f += (x[k + 1] - p[0]).powi(2) + 0.1 * u[k] * u[k];
-    }
-    f
-}
-
-/// ∇f + J_F1ᵀ w1 by the adjoint of the rollout.
-fn adjoint(u: &[f64], p: &[f64], x: &[f64; N + 1], w1: &[f64], g: &mut [f64]) {
-    let mut lam = 0.0;
-    for k in (0..N).rev() {
-        lam += 2.0 * (x[k + 1] - p[0]) + 2.0 * w1[k] * x[k + 1];
-        g[k] = lam * 0.1 * u[k].cos() + 0.2 * u[k];
-    }
-}
 
 /// The two-call path: `augmented_cost_gradient` keeps its default (not provided).
 #[derive(Default)]
@@ -77,7 +61,7 @@ impl ProblemFunctions for TwoCalls {
         self.cost_calls += 1;
         let mut x = [0.0; N + 1];
         let f = rollout(u, p, &mut x);
-        adjoint(u, p, &x, w1, g);
+        rollout_adjoint(u, p, &x, w1, g);
         Ok(f)
     }
 }
@@ -137,7 +121,7 @@ impl ProblemFunctions for Fused {
                 w
             };
         }
-        adjoint(u, p, &x, &w1, g);
+        rollout_adjoint(u, p, &x, &w1, g);
         Ok(Some(f))
     }
 }

@@ -92,6 +92,36 @@ pub fn identity_f1(u: &[f64], _: &[f64], f1: &mut [f64], _: &mut [f64]) {
     f1.copy_from_slice(u);
 }
 
+/// Stages of [`rollout`], the small problem of the fused-evaluation tests (fused.rs, fused_alm.rs).
+pub const ROLLOUT_STAGES: usize = 5;
+
+/// x_0 = 0.45, x_{k+1} = x_k + 0.1 sin(u_k); returns f = Σ (x_{k+1} − p)² + 0.1 u_k². The tests'
+/// constraints are the squares x_{k+1}² (as F1 in a band, or as F2 = x_{k+1}² − 0.25).
+pub fn rollout(u: &[f64], p: &[f64], x: &mut [f64; ROLLOUT_STAGES + 1]) -> f64 {
+    x[0] = 0.45;
+    let mut f = 0.0;
+    for k in 0..ROLLOUT_STAGES {
+        x[k + 1] = x[k] + 0.1 * u[k].sin();
+        f += (x[k + 1] - p[0]).powi(2) + 0.1 * u[k] * u[k];
+    }
+    f
+}
+
+/// ∇f + Jᵀ w, J the Jacobian of the constraints x_{k+1}² weighted by `w`, by the adjoint of [`rollout`].
+pub fn rollout_adjoint(
+    u: &[f64],
+    p: &[f64],
+    x: &[f64; ROLLOUT_STAGES + 1],
+    w: &[f64],
+    g: &mut [f64],
+) {
+    let mut lam = 0.0; // ∂(f + wᵀ constraints)/∂x_{k+1}, accumulated backwards
+    for k in (0..ROLLOUT_STAGES).rev() {
+        lam += 2.0 * (x[k + 1] - p[0]) + 2.0 * w[k] * x[k + 1];
+        g[k] = lam * 0.1 * u[k].cos() + 0.2 * u[k];
+    }
+}
+
 pub fn max_abs_diff(a: &[f64], b: &[f64]) -> f64 {
     a.iter()
         .zip(b)
