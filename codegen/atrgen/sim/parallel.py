@@ -118,9 +118,8 @@ class RunSpec:
     sim_options: tuple[tuple[str, Any], ...] = ()
     solver: SolverSource | None = None
     labels: tuple[tuple[str, Any], ...] = ()
-    initial_penalty: float | None = (
-        None  # tcp, inprocess: every solve's starting penalty (None: the server's warm start)
-    )
+    # tcp, inprocess: every solve's starting penalty (None: the server's warm start)
+    initial_penalty: float | None = None
 
     def __post_init__(self) -> None:
         if self.controller not in ("tcp", "inprocess", "ipopt"):

@@ -10,6 +10,7 @@ matplotlib.use("Agg")  # files only: no display on servers and in CI
 
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
+from matplotlib.axes import Axes  # noqa: E402
 from matplotlib.figure import Figure  # noqa: E402
 
 from atrgen.sim.runner import RunResult  # noqa: E402
@@ -78,12 +79,7 @@ def plot_paths(result: RunResult, path: Path, n_snapshots: int = 7) -> Path:
                 zorder=5,
                 label="trajectory point" if n == 0 and j == 0 else None,
             )
-    ax.set_aspect("equal", adjustable="datalim")
-    ax.set_xlabel("X [m]")
-    ax.set_ylabel("Y [m]")
-    ax.set_title(_run_title(result))
-    ax.grid(True, lw=0.3)
-    ax.legend(loc="best", fontsize=8)
+    _finish_plan(ax, result, legend_fontsize=8)
     return _save(fig, path)
 
 
@@ -145,13 +141,18 @@ def plot_fleet(result: RunResult, path: Path, interval_s: float = 2.0) -> Path:
             track = result.obstacle_track
             if track is not None:
                 ax.plot(track[:, i, 0], track[:, i, 1], ":", color="tab:red", lw=0.8, zorder=1)
+    _finish_plan(ax, result, legend_fontsize=7)
+    return _save(fig, path)
+
+
+def _finish_plan(ax: Axes, result: RunResult, legend_fontsize: float) -> None:
+    """The plan view's axes: equal scale in metres, the run's title, a light grid and the legend."""
     ax.set_aspect("equal", adjustable="datalim")
     ax.set_xlabel("X [m]")
     ax.set_ylabel("Y [m]")
     ax.set_title(_run_title(result))
     ax.grid(True, lw=0.3)
-    ax.legend(loc="best", fontsize=7)
-    return _save(fig, path)
+    ax.legend(loc="best", fontsize=legend_fontsize)
 
 
 def _triangle(pose: np.ndarray, size: float) -> tuple[np.ndarray, np.ndarray]:
