@@ -32,7 +32,8 @@ REFERENCE_MAIN = textwrap.dedent(
     """\
     //! Reads `cold|warm HEX..` lines (parameter as f64 bit patterns) and solves each in process,
     //! cold = a fresh Solver from zeros, warm = the previous solution and multipliers (and the previous
-    //! penalty for a problem without F1), exactly as the server does per connection; prints
+    //! penalty for a problem without F1) through `solve_continued`, exactly as the server does per
+    //! connection; prints
     //! `ITERS EXIT HEX..` (solution bit patterns).
     use std::io::{self, BufRead, Write};
 
@@ -61,7 +62,12 @@ REFERENCE_MAIN = textwrap.dedent(
             }
             let y0 = if warm { Some(&y[..]) } else { None };
             let c0 = if warm && {crate}::NUM_F1 == 0 { c } else { None };
-            let status = solver.solve(&p, &mut u, y0, c0).expect("solve");
+            let status = if warm {
+                solver.solve_continued(&p, &mut u, y0, c0)
+            } else {
+                solver.solve(&p, &mut u, y0, c0)
+            }
+            .expect("solve");
             y = solver.multipliers().to_vec();
             c = Some(status.penalty);
             write!(out, "{} {}", status.num_inner_iterations, status.exit_status).expect("out");

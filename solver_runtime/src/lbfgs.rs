@@ -50,6 +50,11 @@ impl Lbfgs {
         self.len = 0;
     }
 
+    /// Forgets all but the newest `k` pairs.
+    pub(crate) fn keep_newest(&mut self, k: usize) {
+        self.len = self.len.min(k);
+    }
+
     pub(crate) fn is_empty(&self) -> bool {
         self.len == 0
     }

@@ -122,8 +122,21 @@ fn solve_allocates_nothing() {
 
     let y = [0.1, -0.1];
     let (count, status) = allocations(|| opt.solve(&p, &mut u, Some(&y), Some(status.penalty)));
-    status.unwrap();
+    let status = status.unwrap();
     assert_eq!(count, 0, "warm solve allocated {count} times");
+
+    // A continued solve (the server's warm start) after one that converged in one outer iteration
+    // (the same problem again, from its solution and multipliers).
+    let y: Vec<f64> = opt.multipliers().to_vec();
+    let status = opt
+        .solve(&p, &mut u, Some(&y), Some(status.penalty))
+        .unwrap();
+    assert_eq!(status.num_outer_iterations, 1, "{status:?}");
+    let y: Vec<f64> = opt.multipliers().to_vec();
+    let (count, status) =
+        allocations(|| opt.solve_continued(&[1.01], &mut u, Some(&y), Some(status.penalty)));
+    status.unwrap();
+    assert_eq!(count, 0, "continued solve allocated {count} times");
 
     // Error paths allocate nothing either.
     let (count, r) = allocations(|| opt.solve(&[], &mut u, None, None));

@@ -45,11 +45,25 @@ fn a_solve_with_explicit_starts_does_not_depend_on_the_solves_before_it() {
         // After solves of one and of several outer iterations (their last L, γ and pairs are
         // in the cache).
         let mut opt = projection_onto_a_box(exact_penalty);
-        for q in [[3.0, -0.5], [0.3, 0.2], [-4.0, 2.0]] {
+        for q in [
+            [3.0, -0.5],
+            [0.3, 0.2],
+            [-4.0, 2.0],
+            [0.2, 0.1],
+            [0.25, 0.1],
+        ] {
             let mut u = [0.0, 0.0];
             let st = opt.solve(&q, &mut u, None, Some(2.0)).unwrap();
             assert_eq!(st.exit_status, ExitStatus::Converged, "{st:?}");
         }
+        // A continued solve leaves its L, γ and pairs for the next continued one; an explicit
+        // solve must not see them.
+        let mut u = [0.25, 0.1];
+        let y: Vec<f64> = opt.multipliers().to_vec();
+        let st = opt
+            .solve_continued(&[0.26, 0.1], &mut u, Some(&y), Some(2.0))
+            .unwrap();
+        assert_eq!(st.exit_status, ExitStatus::Converged, "{st:?}");
         let before = opt.problem().evaluations;
         let mut u = u0;
         let again = opt.solve(&p, &mut u, Some(&y0), Some(10.0)).unwrap();

@@ -9,8 +9,8 @@
 //! (wall s, solver s, exit code, outer iterations, inner iterations, cost, ‖F2‖, penalty) and the solution.
 //! Exit codes: 0 Converged, 1 NotConvergedIterations, 2 NotConvergedOutOfTime, 3 error.
 //!
-//! `warm` continues from the previous solution and multipliers (and, without F1, the penalty), as the
-//! server does within a connection; `cold` starts every solve from u = 0 with the default penalty. `--repeat K` replays the
+//! `warm` continues from the previous solution and multipliers (and, without F1, the penalty) with
+//! `Optimizer::solve_continued`, as the server does within a connection; `cold` starts every solve from u = 0 with the default penalty. `--repeat K` replays the
 //! workload K times (for profilers) and records the last pass. `--tolerance` replaces the generated
 //! inner tolerance (and the initial one, when larger), to trade time for accuracy. A one-line JSON summary
 //! goes to stdout.
@@ -198,7 +198,11 @@ fn run<P: ProblemFunctions>(
                 None
             };
             let t0 = Instant::now();
-            let result = solver.solve(p, &mut u, y0, c0);
+            let result = if args.warm && have_warm {
+                solver.solve_continued(p, &mut u, y0, c0)
+            } else {
+                solver.solve(p, &mut u, y0, c0)
+            };
             let wall = t0.elapsed().as_secs_f64();
             let rec = &mut records[k * width..(k + 1) * width];
             rec[0] = wall;

@@ -232,9 +232,19 @@ impl<P: ProblemFunctions> Session<P> {
         let c0 = inputs
             .initial_penalty
             .or(warm_penalty(dims.n_f1, self.warm_penalty));
-        let status = solver
-            .solve(inputs.parameter, &mut self.work_u, y0, c0)
-            .map_err(|e| solver_failed(format!("solver failed: {e}")))?;
+        // A Run that gives no initial values continues this session's previous solve (its step
+        // size and curvature too, `Optimizer::solve_continued`); one that gives any starts from
+        // what it gives, so its answer depends on the request alone.
+        let continues = self.have_warm_y
+            && inputs.initial_guess.is_none()
+            && inputs.initial_lagrange_multipliers.is_none()
+            && inputs.initial_penalty.is_none();
+        let result = if continues {
+            solver.solve_continued(inputs.parameter, &mut self.work_u, y0, c0)
+        } else {
+            solver.solve(inputs.parameter, &mut self.work_u, y0, c0)
+        };
+        let status = result.map_err(|e| solver_failed(format!("solver failed: {e}")))?;
         let multipliers = solver.multipliers();
         if multipliers.len() != dims.n_f1 {
             return Err(solver_failed(format!(

@@ -3,7 +3,7 @@
 use super::augmented::{AlmCache, AugmentedCost};
 use crate::constraints::Constraint;
 use crate::panoc::cache::PanocCache;
-use crate::panoc::engine::{minimise, InnerStatus, PanocIterate};
+use crate::panoc::engine::{minimise, InnerStart, InnerStatus, PanocIterate};
 use crate::{
     check_len, Dimensions, ExitStatus, ProblemFunctions, Settings, SolverError, SolverStatus,
 };
@@ -33,6 +33,9 @@ pub struct Optimizer<P: ProblemFunctions> {
     dims: Dimensions,
     panoc: PanocCache,
     alm: AlmCache,
+    /// The penalty at which the last solve converged in its first outer iteration (its step and
+    /// curvature pairs are then still in `panoc`), for [`Optimizer::solve_continued`].
+    continuable_at: Option<f64>,
 }
 
 fn check_set_dim(what: &'static str, set: &dyn Constraint, n: usize) -> Result<(), SolverError> {
@@ -111,6 +114,7 @@ impl<P: ProblemFunctions> Optimizer<P> {
             alm_sets,
             settings,
             dims,
+            continuable_at: None,
         })
     }
 
@@ -119,7 +123,8 @@ impl<P: ProblemFunctions> Optimizer<P> {
     /// multipliers and the penalty; by default y = 0 and c = `initial_penalty`.
     ///
     /// Not converging is reported in the status; errors are wrong lengths, non-finite inputs
-    /// or computations, and an invalid `c0`. Allocates nothing.
+    /// or computations, and an invalid `c0`. Allocates nothing. The answer depends only on the
+    /// arguments, never on earlier solves.
     pub fn solve(
         &mut self,
         p: &[f64],
@@ -127,7 +132,27 @@ impl<P: ProblemFunctions> Optimizer<P> {
         y0: Option<&[f64]>,
         c0: Option<f64>,
     ) -> Result<SolverStatus, SolverError> {
-        self.solve_observed(p, u, y0, c0, |_| {})
+        self.solve_from(p, u, y0, c0, false, |_| {})
+    }
+
+    /// [`solve`](Self::solve) for the next problem of a sequence, the next step of a
+    /// warm-started MPC loop (`u`, `y0` the previous solution and multipliers): if the previous
+    /// solve on this optimizer converged in its first outer iteration and this one starts at the
+    /// same penalty, the first inner solve starts from that solve's step size γ and its newest
+    /// L-BFGS pairs instead of a new Lipschitz estimate and an empty memory. Where consecutive
+    /// problems barely differ (robots waiting at an obstacle) that is one PANOC iteration instead
+    /// of 15; the pairs are dropped at once if their first step does not decrease the envelope.
+    /// Otherwise it is `solve`. Unlike `solve`, the answer depends on the previous solve, as the
+    /// warm start it continues does; the server uses it only within a connection, for a `Run`
+    /// that gives no initial values.
+    pub fn solve_continued(
+        &mut self,
+        p: &[f64],
+        u: &mut [f64],
+        y0: Option<&[f64]>,
+        c0: Option<f64>,
+    ) -> Result<SolverStatus, SolverError> {
+        self.solve_from(p, u, y0, c0, true, |_| {})
     }
 
     /// [`solve`](Self::solve), showing every PANOC iterate to `observer` (for tests that check
@@ -139,9 +164,35 @@ impl<P: ProblemFunctions> Optimizer<P> {
         u: &mut [f64],
         y0: Option<&[f64]>,
         c0: Option<f64>,
+        observer: F,
+    ) -> Result<SolverStatus, SolverError> {
+        self.solve_from(p, u, y0, c0, false, observer)
+    }
+
+    /// [`solve_continued`](Self::solve_continued) with an observer, as `solve_observed`.
+    pub fn solve_continued_observed<F: FnMut(&PanocIterate<'_>)>(
+        &mut self,
+        p: &[f64],
+        u: &mut [f64],
+        y0: Option<&[f64]>,
+        c0: Option<f64>,
+        observer: F,
+    ) -> Result<SolverStatus, SolverError> {
+        self.solve_from(p, u, y0, c0, true, observer)
+    }
+
+    fn solve_from<F: FnMut(&PanocIterate<'_>)>(
+        &mut self,
+        p: &[f64],
+        u: &mut [f64],
+        y0: Option<&[f64]>,
+        c0: Option<f64>,
+        continued: bool,
         mut observer: F,
     ) -> Result<SolverStatus, SolverError> {
         let start = Instant::now();
+        // Whatever happens below, the state of an earlier solve is used at most once.
+        let continuable_at = self.continuable_at.take();
         let dims = self.dims;
         check_len("parameter", dims.n_p, p.len())?;
         check_len("initial guess", dims.n_u, u.len())?;
@@ -179,12 +230,14 @@ impl<P: ProblemFunctions> Optimizer<P> {
 
         let s = self.settings;
         let deadline = start.checked_add(s.max_duration);
+        let continue_first = continued && continuable_at == Some(c);
         let Optimizer {
             problem,
             u_set,
             alm_sets,
             panoc,
             alm,
+            continuable_at: continuable_next,
             ..
         } = self;
         let set_c = alm_sets.as_ref().map(|a| a.c.as_ref());
@@ -233,7 +286,13 @@ impl<P: ProblemFunctions> Optimizer<P> {
         // cache); without F1 the next ψ is the same function when c is, so PANOC resumes.
         let mut converged_at: Option<f64> = None;
         for outer in 0..s.max_outer_iterations {
-            let resume = dims.n_f1 == 0 && converged_at == Some(c);
+            let inner_start = if dims.n_f1 == 0 && converged_at == Some(c) {
+                InnerStart::Resume
+            } else if outer == 0 && continue_first {
+                InnerStart::Continue
+            } else {
+                InnerStart::Fresh
+            };
             if !per_constraint {
                 alm.c1.fill(c);
             }
@@ -258,7 +317,7 @@ impl<P: ProblemFunctions> Optimizer<P> {
                 tolerance,
                 s.max_inner_iterations,
                 deadline,
-                resume,
+                inner_start,
                 &mut |it: &PanocIterate<'_>| {
                     observer(&PanocIterate {
                         outer_iteration: outer,
@@ -326,6 +385,9 @@ impl<P: ProblemFunctions> Optimizer<P> {
                 && f2_norm <= s.delta_tolerance
             {
                 status.exit_status = ExitStatus::Converged;
+                if outer == 0 {
+                    *continuable_next = Some(c);
+                }
                 break;
             }
             if inner.status == InnerStatus::OutOfTime

@@ -19,6 +19,10 @@ const LIPSCHITZ_SLACK: f64 = 1e-6;
 const MAX_LIPSCHITZ_BACKTRACKS: usize = 80;
 /// At most this many halvings of τ before falling back to the safe step τ = 0.
 const MAX_LINE_SEARCH: usize = 10;
+/// A continued solve keeps this many of the previous solve's newest L-BFGS pairs. The older ones
+/// describe ψ further from the new solution; keeping 2, 5, 10 or all 30 gave the same iterations
+/// on the fleet's closed loop and 5 the fewest on case 2 after 2 (docs/BENCHMARKS.md).
+const CONTINUED_PAIRS: usize = 5;
 
 /// A smooth cost ψ and its gradient.
 pub(crate) trait Oracle {
@@ -32,6 +36,23 @@ pub(crate) enum InnerStatus {
     Converged,
     MaxIterations,
     OutOfTime,
+}
+
+/// Where an inner solve starts from.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub(crate) enum InnerStart {
+    /// A new ψ: evaluate it, estimate L, empty L-BFGS memory.
+    Fresh,
+    /// The previous inner solve converged on this same ψ (`last_evaluated`): carry on from where
+    /// it stopped. `cache.psi` and `cache.grad` already hold ψ and ∇ψ at `cache.u`, and its L, γ
+    /// and L-BFGS pairs (all valid for this ψ) are kept, as if one run had simply been given the
+    /// tighter tolerance.
+    Resume,
+    /// The previous solve converged on a neighbouring ψ (the same problem at the next
+    /// parameter, a warm-started MPC step): evaluate ψ, but keep that solve's L and γ, and its
+    /// newest [`CONTINUED_PAIRS`] pairs on probation: the first quasi-Newton step is tried at
+    /// τ = 1 only, and if the decrease fails the pairs are dropped and ū taken.
+    Continue,
 }
 
 /// Result of an inner solve; the point itself is left in `cache.u`.
@@ -154,10 +175,7 @@ fn estimate_lipschitz<O: Oracle>(
 /// ‖R − ∇ψ(u) + ∇ψ(ū)‖∞, the residual of the optimality condition at ū. On reaching
 /// `max_iterations` or `deadline`, it returns the best forward-backward point seen.
 ///
-/// `resume`: the previous call converged (`last_evaluated`) on this same ψ, so this one carries
-/// on from where it stopped: `cache.psi` and `cache.grad` already hold ψ and ∇ψ at `cache.u`,
-/// and its L, γ and L-BFGS pairs (all valid for this ψ) are kept, as if one run had simply
-/// been given the tighter tolerance.
+/// `start` says what of the previous call's state is reused ([`InnerStart`]).
 ///
 /// `observe` sees every iterate once its step is fixed (a no-op closure in `solve`, compiled
 /// away). Its `outer_iteration` and `penalty` are 0 and NaN here, `multipliers` and
@@ -170,23 +188,30 @@ pub(crate) fn minimise<O: Oracle, F: FnMut(&PanocIterate<'_>)>(
     tolerance: f64,
     max_iterations: usize,
     deadline: Option<Instant>,
-    resume: bool,
+    start: InnerStart,
     observe: &mut F,
 ) -> Result<InnerOutcome, SolverError> {
     let c = cache;
-    let mut psi = if resume {
+    let mut psi = if start == InnerStart::Resume {
         c.psi
     } else {
         eval_checked(oracle, &c.u, &mut c.grad)?.0
     };
-    let (mut lip, mut gamma) = if resume {
+    let (mut lip, mut gamma) = match start {
         // The same ψ: carry on with the step and the curvature pairs of the previous solve.
-        (c.lip, c.gamma)
-    } else {
-        c.lbfgs.reset();
-        let lip = estimate_lipschitz(oracle, &c.u, &c.grad, &mut c.u_trial, &mut c.grad_trial)?;
-        (lip, GAMMA_L_COEFF / lip)
+        InnerStart::Resume => (c.lip, c.gamma),
+        InnerStart::Continue => {
+            c.lbfgs.keep_newest(CONTINUED_PAIRS);
+            (c.lip, c.gamma)
+        }
+        InnerStart::Fresh => {
+            c.lbfgs.reset();
+            let lip = estimate_lipschitz(oracle, &c.u, &c.grad, &mut c.u_trial, &mut c.grad_trial)?;
+            (lip, GAMMA_L_COEFF / lip)
+        }
     };
+    // Continued pairs come from another ψ: they get one chance (τ = 1) at the first step.
+    let mut on_probation = start == InnerStart::Continue && !c.lbfgs.is_empty();
     let mut r_sq = forward_backward(&c.u, &c.grad, gamma, u_set, &mut c.u_bar, &mut c.r)?;
 
     let mut best = (f64::INFINITY, f64::INFINITY, f64::NAN); // (criterion, ‖R‖∞, f)
@@ -295,7 +320,8 @@ pub(crate) fn minimise<O: Oracle, F: FnMut(&PanocIterate<'_>)>(
             c.d.copy_from_slice(&c.r);
             c.lbfgs.apply(&mut c.d);
             let mut tau = 1.0;
-            for _ in 0..MAX_LINE_SEARCH {
+            let trials = if on_probation { 1 } else { MAX_LINE_SEARCH };
+            for _ in 0..trials {
                 let a = (1.0 - tau) * gamma;
                 for (((t, &ui), &ri), &di) in c.u_trial.iter_mut().zip(&c.u).zip(&c.r).zip(&c.d) {
                     *t = ui - a * ri - tau * di;
@@ -326,6 +352,10 @@ pub(crate) fn minimise<O: Oracle, F: FnMut(&PanocIterate<'_>)>(
                 tau *= 0.5;
             }
         }
+        if on_probation && !accepted {
+            c.lbfgs.reset();
+        }
+        on_probation = false;
         if !accepted {
             c.u_trial.copy_from_slice(&c.u_bar);
             c.grad_trial.copy_from_slice(&c.grad_bar);
@@ -344,5 +374,80 @@ pub(crate) fn minimise<O: Oracle, F: FnMut(&PanocIterate<'_>)>(
         std::mem::swap(&mut c.u_bar, &mut c.u_bar_trial);
         std::mem::swap(&mut c.r, &mut c.r_trial);
         k += 1;
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::constraints::NoConstraints;
+
+    /// ψ(u) = ½ Σ d_i (u_i − a_i)² with d = (1, 4), counting evaluations.
+    struct Quadratic {
+        a: [f64; 2],
+        evaluations: usize,
+    }
+
+    impl Oracle for Quadratic {
+        fn eval(&mut self, u: &[f64], grad: &mut [f64]) -> Result<(f64, f64), SolverError> {
+            self.evaluations += 1;
+            let mut f = 0.0;
+            for (i, d) in [1.0, 4.0].into_iter().enumerate() {
+                grad[i] = d * (u[i] - self.a[i]);
+                f += 0.5 * d * (u[i] - self.a[i]).powi(2);
+            }
+            Ok((f, f))
+        }
+    }
+
+    /// Evaluations of one continued inner solve from u = 0, the cache holding L = 4 and, if
+    /// `misleading`, one stored pair that claims a curvature 1000 times too small along the
+    /// first axis; and the solution.
+    fn continued_evaluations(misleading: bool) -> (usize, Vec<f64>) {
+        let mut cache = PanocCache::new(2, 5);
+        cache.lip = 4.0;
+        cache.gamma = GAMMA_L_COEFF / 4.0;
+        if misleading {
+            assert!(cache
+                .lbfgs
+                .update(&[1e3, 0.0], &[0.0, 0.0], &[1.0, 0.0], &[0.0, 0.0], 1.0));
+        }
+        let mut psi = Quadratic {
+            a: [0.3, -0.2],
+            evaluations: 0,
+        };
+        let outcome = minimise(
+            &mut cache,
+            &mut psi,
+            &NoConstraints::new(),
+            1e-10,
+            100,
+            None,
+            InnerStart::Continue,
+            &mut |_| {},
+        )
+        .unwrap();
+        assert_eq!(outcome.status, InnerStatus::Converged);
+        (psi.evaluations, cache.u)
+    }
+
+    #[test]
+    fn continued_pairs_that_fail_their_first_step_are_dropped_at_once() {
+        let (clean, u_clean) = continued_evaluations(false);
+        let (misled, u_misled) = continued_evaluations(true);
+        for u in [&u_clean, &u_misled] {
+            assert!(
+                (u[0] - 0.3).abs() < 1e-9 && (u[1] + 0.2).abs() < 1e-9,
+                "{u:?}"
+            );
+        }
+        // The pair gets one trial step (one evaluation) and is then forgotten, so the rest of
+        // the solve is the one without it. Halving τ along its direction, or keeping it for
+        // the next iterations, costs ten or more.
+        assert_eq!(
+            misled,
+            clean + 1,
+            "with the misleading pair {misled}, without {clean}"
+        );
     }
 }
