@@ -572,7 +572,7 @@ def test_cost_grad_is_the_gradient_of_the_weighted_lagrangian() -> None:
         .with_penalty_constraints(ca.vertcat(u[0] * u[2], ca.sin(u[1])))
         .with_aug_lagrangian_constraints(u[0] + u[1] ** 2, C.Rectangle([-1.0], [1.0]))
     )
-    cost_grad, constraints = build_functions(prob, "t")
+    cost_grad, constraints, _ = build_functions(prob, "t")
     uv, pv, w1, w2 = np.array([0.3, -0.4, 0.7]), np.array([10.0]), np.array([0.5]), np.array([2.0, -1.0])
 
     def lag(x: np.ndarray) -> float:

@@ -13,7 +13,7 @@ from atrgen.problem import Problem
 
 def test_psi_grad_equals_the_two_call_evaluation_on_the_formation_problem() -> None:
     prob = formation_problem(N=4, distance_constraint="penalty")
-    cost_grad, constraints = build_functions(prob, "t")
+    cost_grad, constraints, _ = build_functions(prob, "t")
     psi_grad = build_psi_grad(prob, "t")
     assert psi_grad is not None and psi_grad.name() == "t_psi_grad"
     rng = np.random.default_rng(3)
@@ -52,7 +52,7 @@ def _alm_weights(f1: np.ndarray, y: np.ndarray, c1: np.ndarray, lo: float, hi: f
 def test_alm_psi_grad_equals_the_two_call_evaluation_on_the_formation_band() -> None:
     cfg = FormationConfig(N=4)
     prob = formation_problem(cfg)
-    cost_grad, constraints = build_functions(prob, "t")
+    cost_grad, constraints, _ = build_functions(prob, "t")
     fused = build_alm_psi_grad(prob, "t")
     assert fused is not None and fused.name() == "t_alm_psi_grad"
     lo, hi = (cfg.l - cfg.delta) ** 2, (cfg.l + cfg.delta) ** 2
@@ -85,3 +85,23 @@ def test_alm_psi_grad_only_for_box_sets() -> None:
     ball = base.with_aug_lagrangian_constraints(u, C.Ball2(1.0), C.BallInf(10.0))
     assert build_alm_psi_grad(ball, "t") is None  # C is no box: its projection is not element-wise
     assert generate_c(ball, "t").alm_psi_grad_work is None
+
+
+def test_cost_constraints_gives_the_values_of_the_gradient_evaluations() -> None:
+    """`NAME_cost_constraints` is ψ's value without the adjoint: the same f, F1 and F2 as the other calls."""
+    for prob in (formation_problem(N=4), formation_problem(N=4, distance_constraint="penalty")):
+        cost_grad, constraints, cost_constraints = build_functions(prob, "t")
+        assert cost_constraints.name() == "t_cost_constraints"
+        rng = np.random.default_rng(11)
+        for _ in range(5):
+            u = rng.uniform(-1, 1, prob.n_u)
+            p = rng.uniform(-1, 1, prob.n_p)
+            f1, f2 = (np.array(a).ravel() for a in constraints(u, p))
+            w1, w2 = rng.uniform(-1, 1, f1.size), rng.uniform(-1, 1, f2.size)
+            f_ref = float(cost_grad(u, p, w1, w2)[0])
+            f, f1_v, f2_v = (np.array(a).ravel() for a in cost_constraints(u, p))
+            np.testing.assert_allclose(f, f_ref, rtol=1e-13)
+            np.testing.assert_allclose(f1_v, f1, rtol=1e-13, atol=1e-15)
+            np.testing.assert_allclose(f2_v, f2, rtol=1e-13, atol=1e-15)
+    gen = generate_c(formation_problem(N=2), "t")
+    assert "int t_cost_constraints(" in gen.header and gen.cost_constraints_work.sz_res == 3

@@ -4,6 +4,8 @@ Two functions are generated, both reentrant (the caller passes every work buffer
 helpers are prefixed `NAME__` and the generated code keeps no mutable state):
 
 - `NAME_constraints(u, p) -> (F1, F2)`
+- `NAME_cost_constraints(u, p) -> (f, F1, F2)`: ψ's value without its gradient (the rollout without its
+  adjoint), where the runtime needs only ψ (at the forward-backward point ū).
 - `NAME_cost_grad(u, p, w1, w2) -> (f, grad)` with grad = ∇f + J_F1ᵀ w1 + J_F2ᵀ w2, the gradient of
   f + w1ᵀF1 + w2ᵀF2 by reverse mode, so the runtime needs one call per iterate (DESIGN.md §1).
 - only for a penalty-only problem (no F1, some F2): `NAME_psi_grad(u, p, c) -> (f, F2, grad)` with
@@ -72,14 +74,15 @@ class GeneratedC:
     header: str
     cost_grad_work: WorkSizes
     constraints_work: WorkSizes
+    cost_constraints_work: WorkSizes
     #: Buffer sizes of `NAME_psi_grad`, None when it is not generated (the problem has F1 or no F2).
     psi_grad_work: WorkSizes | None = None
     #: Buffer sizes of `NAME_alm_psi_grad`, None when it is not generated (no F1, or C or Y not a box).
     alm_psi_grad_work: WorkSizes | None = None
 
 
-def build_functions(problem: Problem, name: str) -> tuple[ca.Function, ca.Function]:
-    """The two CasADi functions (`NAME_cost_grad`, `NAME_constraints`), before code generation."""
+def build_functions(problem: Problem, name: str) -> tuple[ca.Function, ca.Function, ca.Function]:
+    """`NAME_cost_grad`, `NAME_constraints` and `NAME_cost_constraints`, before code generation."""
     u, p = problem.u, problem.p
     kind = type(u)
     f1 = problem.f1_expr()
@@ -98,9 +101,12 @@ def build_functions(problem: Problem, name: str) -> tuple[ca.Function, ca.Functi
             f"{name}_cost_grad", [u, p, w1, w2], [problem.cost, grad], ["u", "p", "w1", "w2"], ["f", "grad"], opts
         )
         constraints = ca.Function(f"{name}_constraints", [u, p], [f1, f2], ["u", "p"], ["f1", "f2"], opts)
+        cost_constraints = ca.Function(
+            f"{name}_cost_constraints", [u, p], [problem.cost, f1, f2], ["u", "p"], ["f", "f1", "f2"], opts
+        )
     except RuntimeError as err:
         raise CodegenError(f"CasADi could not build the functions of {name!r}: {err}") from None
-    return cost_grad, constraints
+    return cost_grad, constraints, cost_constraints
 
 
 def build_psi_grad(problem: Problem, name: str) -> ca.Function | None:
@@ -199,7 +205,7 @@ def _work(header: str, fn_name: str) -> WorkSizes:
 
 def generate_c(problem: Problem, name: str) -> GeneratedC:
     """Generate `NAME_functions.c` / `.h` for `problem` (in memory; `render` writes them)."""
-    cost_grad, constraints = build_functions(problem, name)
+    cost_grad, constraints, cost_constraints = build_functions(problem, name)
     psi_grad = build_psi_grad(problem, name)
     alm_psi_grad = build_alm_psi_grad(problem, name)
     c_name = f"{name}_functions.c"
@@ -220,6 +226,7 @@ def generate_c(problem: Problem, name: str) -> GeneratedC:
         gen = ca.CodeGenerator(c_name, opts)
         gen.add(cost_grad)
         gen.add(constraints)
+        gen.add(cost_constraints)
         if psi_grad is not None:
             gen.add(psi_grad)
         if alm_psi_grad is not None:
@@ -239,6 +246,7 @@ def generate_c(problem: Problem, name: str) -> GeneratedC:
         header=_normalise(banner, h_src),
         cost_grad_work=_work(h_src, cost_grad.name()),
         constraints_work=_work(h_src, constraints.name()),
+        cost_constraints_work=_work(h_src, cost_constraints.name()),
         psi_grad_work=None if psi_grad is None else _work(h_src, psi_grad.name()),
         alm_psi_grad_work=None if alm_psi_grad is None else _work(h_src, alm_psi_grad.name()),
     )

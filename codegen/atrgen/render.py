@@ -237,6 +237,7 @@ def _context(
         "h_filename": gen.h_filename,
         "cost_grad_work": gen.cost_grad_work,
         "constraints_work": gen.constraints_work,
+        "cost_constraints_work": gen.cost_constraints_work,
         "psi_grad_work": gen.psi_grad_work,
         "alm_psi_grad_work": gen.alm_psi_grad_work,
         "bins": bins,

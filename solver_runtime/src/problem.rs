@@ -36,7 +36,8 @@ pub struct AugmentedWeights<'a> {
 /// when that is not provided [`constraints`](Self::constraints) and then
 /// [`cost_gradient`](Self::cost_gradient); for a penalty-only
 /// problem (n_f1 = 0) it calls [`penalty_cost_gradient`](Self::penalty_cost_gradient) instead,
-/// whose default does the same two calls. All slices have the lengths given by
+/// whose default does the same two calls. Where only ψ's value is needed it calls
+/// [`cost_constraints`](Self::cost_constraints) if the problem provides it. All slices have the lengths given by
 /// [`dimensions`](Self::dimensions).
 pub trait ProblemFunctions {
     /// The sizes of the problem; must not change between calls.
@@ -77,6 +78,24 @@ pub trait ProblemFunctions {
         let f2_sq = scale_penalty_weights(c, w2);
         let f = self.cost_gradient(u, p, &[], w2, grad)?;
         Ok((f, f2_sq))
+    }
+    /// f(u,p) with F1(u,p) in `f1` and F2(u,p) in `f2`, without any gradient: the optimizer
+    /// calls it where it needs only the value of ψ (at the forward-backward point ū, whose
+    /// gradient is needed only near convergence or when ū becomes the next iterate).
+    ///
+    /// The default returns `None` (not provided): the optimizer then evaluates ψ with its
+    /// gradient there. A generated solver provides it (the rollout without its adjoint). Its f,
+    /// F1 and F2 must equal, bit for bit, those of the gradient evaluations, so that ψ(ū) does
+    /// not depend on which of them computed it.
+    fn cost_constraints(
+        &mut self,
+        u: &[f64],
+        p: &[f64],
+        f1: &mut [f64],
+        f2: &mut [f64],
+    ) -> Result<Option<f64>, SolverError> {
+        let _ = (u, p, f1, f2);
+        Ok(None)
     }
     /// For n_f1 > 0, a fused evaluation of ψ when C and Y are boxes: returns `Some(f(u,p))`,
     /// writes F1(u,p) into `f1`, F2(u,p) into `f2` (unscaled) and grad = ∇f + J_F1ᵀ w1 +

@@ -1,6 +1,7 @@
 //! The fused ALM evaluation (`augmented_cost_gradient`) against the two-call path
 //! (`constraints` + `cost_gradient`) on the same problem with F1 in a box: same iterations,
-//! same answers, with and without the exact penalty, cold and warm-started.
+//! same answers, with and without the exact penalty, cold and warm-started; and the same with
+//! ψ's value alone (`cost_constraints`) where the gradient is not needed.
 
 use atrgen_runtime::constraints::{BallInf, Rectangle};
 use atrgen_runtime::{
@@ -126,6 +127,64 @@ impl ProblemFunctions for Fused {
     }
 }
 
+/// [`Fused`] that also gives ψ's value alone (`cost_constraints`): one rollout, no adjoint.
+#[derive(Default)]
+struct ValueToo {
+    fused: Fused,
+    value_calls: usize,
+}
+
+impl ProblemFunctions for ValueToo {
+    fn dimensions(&self) -> Dimensions {
+        self.fused.dimensions()
+    }
+    fn constraints(
+        &mut self,
+        u: &[f64],
+        p: &[f64],
+        f1: &mut [f64],
+        f2: &mut [f64],
+    ) -> Result<(), SolverError> {
+        self.fused.constraints(u, p, f1, f2)
+    }
+    fn cost_gradient(
+        &mut self,
+        u: &[f64],
+        p: &[f64],
+        w1: &[f64],
+        w2: &[f64],
+        g: &mut [f64],
+    ) -> Result<f64, SolverError> {
+        self.fused.cost_gradient(u, p, w1, w2, g)
+    }
+    fn augmented_cost_gradient(
+        &mut self,
+        u: &[f64],
+        p: &[f64],
+        weights: AugmentedWeights<'_>,
+        f1: &mut [f64],
+        f2: &mut [f64],
+        g: &mut [f64],
+    ) -> Result<Option<f64>, SolverError> {
+        self.fused.augmented_cost_gradient(u, p, weights, f1, f2, g)
+    }
+    fn cost_constraints(
+        &mut self,
+        u: &[f64],
+        p: &[f64],
+        f1: &mut [f64],
+        _: &mut [f64],
+    ) -> Result<Option<f64>, SolverError> {
+        self.value_calls += 1;
+        let mut x = [0.0; N + 1];
+        let f = rollout(u, p, &mut x);
+        for k in 0..N {
+            f1[k] = x[k + 1] * x[k + 1];
+        }
+        Ok(Some(f))
+    }
+}
+
 fn sets() -> (Box<Rectangle>, Option<AlmSets>) {
     let u = Rectangle::new(Some(vec![-2.0; N]), Some(vec![2.0; N])).unwrap();
     let c = Rectangle::new(Some(vec![LO; N]), Some(vec![HI; N])).unwrap();
@@ -144,7 +203,9 @@ fn check_same_solves(settings: Settings) {
     let (u_b, alm_b) = sets();
     let mut two = Optimizer::new(TwoCalls::default(), u_a, alm_a, settings).unwrap();
     let mut fused = Optimizer::new(Fused::default(), u_b, alm_b, settings).unwrap();
-    let (mut u_two, mut u_fused) = ([0.3; N], [0.3; N]);
+    let (u_c, alm_c) = sets();
+    let mut value_too = Optimizer::new(ValueToo::default(), u_c, alm_c, settings).unwrap();
+    let (mut u_two, mut u_fused, mut u_value) = ([0.3; N], [0.3; N], [0.3; N]);
     let mut warm: Option<(Vec<f64>, f64)> = None;
     // p far outside the ring pulls the states out of C: the band binds at every stage.
     for p in [[1.0], [0.8], [-0.6], [0.5]] {
@@ -154,6 +215,13 @@ fn check_same_solves(settings: Settings) {
         };
         let a = two.solve(&p, &mut u_two, y0.as_deref(), c0).unwrap();
         let b = fused.solve(&p, &mut u_fused, y0.as_deref(), c0).unwrap();
+        let v = value_too
+            .solve(&p, &mut u_value, y0.as_deref(), c0)
+            .unwrap();
+        // ψ's value alone at ū: the same iterates (ψ is computed from the same f and F1).
+        assert_eq!(v.num_inner_iterations, b.num_inner_iterations);
+        assert_eq!(v.cost.to_bits(), b.cost.to_bits());
+        assert_eq!(u_value, u_fused);
         assert_eq!(a.exit_status, ExitStatus::Converged, "{a:?}");
         assert_eq!(b.exit_status, a.exit_status);
         assert_eq!(b.num_inner_iterations, a.num_inner_iterations);
@@ -182,6 +250,17 @@ fn check_same_solves(settings: Settings) {
         two.problem().constraints_calls - two.problem().cost_calls,
         f.inner.constraints_calls
     );
+    // Where ψ's value alone will do (at ū, away from convergence, with a quasi-Newton step to
+    // try), the gradient is not computed: some fused calls become value calls.
+    let v = value_too.problem();
+    assert!(v.value_calls > 0, "no value-only evaluation");
+    assert!(
+        v.fused.fused_calls < f.fused_calls,
+        "fused calls with value-only evaluations {} vs without {}",
+        v.fused.fused_calls,
+        f.fused_calls
+    );
+    assert!(v.fused.fused_calls + v.value_calls >= f.fused_calls);
 }
 
 #[test]

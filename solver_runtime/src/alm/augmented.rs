@@ -1,6 +1,7 @@
 //! The augmented cost ψ and its gradient: one `penalty_cost_gradient` call for a penalty-only
 //! problem (n_f1 = 0); otherwise one `augmented_cost_gradient` call where the problem provides
-//! it, else one `constraints` and one `cost_gradient` call.
+//! it, else one `constraints` and one `cost_gradient` call. ψ's value alone: one
+//! `cost_constraints` call where the problem provides it.
 
 use crate::constraints::Constraint;
 use crate::panoc::engine::Oracle;
@@ -131,6 +132,24 @@ fn check_terms(dist_sq: f64, f2_sq: f64) -> Result<(), SolverError> {
 }
 
 impl<P: ProblemFunctions> Oracle for AugmentedCost<'_, P> {
+    fn value(&mut self, u: &[f64]) -> Result<Option<(f64, f64)>, SolverError> {
+        // The same f, F1 and F2 as the gradient evaluations, and ψ from them by the same
+        // arithmetic (`terms_from_values`, `scale_penalty_weights`), so ψ(ū) does not depend on
+        // which call computed it.
+        let Some(f) = self.problem.cost_constraints(u, self.p, self.f1, self.f2)? else {
+            return Ok(None);
+        };
+        let (dist_sq, f2_sq) = if self.f1.is_empty() {
+            let f2_sq = scale_penalty_weights(self.c, self.f2);
+            check_terms(0.0, f2_sq)?;
+            self.last_terms = (0.0, f2_sq);
+            (0.0, f2_sq)
+        } else {
+            self.terms_from_values()?
+        };
+        Ok(Some((f + 0.5 * self.c * (dist_sq + f2_sq), f)))
+    }
+
     fn eval(&mut self, u: &[f64], grad: &mut [f64]) -> Result<(f64, f64), SolverError> {
         if self.f1.is_empty() && !self.f2.is_empty() {
             // Penalty only: one fused call (the rollout is computed once for f, F2 and ∇ψ).

@@ -28,6 +28,9 @@ const CONTINUED_PAIRS: usize = 5;
 pub(crate) trait Oracle {
     /// Writes ∇ψ(u) into `grad` and returns (ψ(u), f(u)), f being the plain cost.
     fn eval(&mut self, u: &[f64], grad: &mut [f64]) -> Result<(f64, f64), SolverError>;
+    /// (ψ(u), f(u)) where the gradient is not needed: `Some` if the problem computes the value
+    /// alone (cheaper), `None` if it cannot, and [`eval`](Self::eval) is to be used.
+    fn value(&mut self, u: &[f64]) -> Result<Option<(f64, f64)>, SolverError>;
 }
 
 /// How an inner solve ended.
@@ -91,7 +94,8 @@ pub struct PanocIterate<'a> {
     pub lipschitz: f64,
     /// ‖R_k‖∞, R_k = (u_k − ū_k)/γ_k.
     pub fpr_norm: f64,
-    /// ‖R_k − ∇ψ(u_k) + ∇ψ(ū_k)‖∞.
+    /// ‖R_k − ∇ψ(u_k) + ∇ψ(ū_k)‖∞; NaN where ∇ψ(ū_k) was not evaluated (the problem gives ψ's
+    /// value alone, `ProblemFunctions::cost_constraints`, and ‖R_k‖∞ > tolerance decided).
     pub akkt: f64,
     /// ψ(u_k), the value the iteration uses (for tests that check ψ against its definition).
     pub psi: f64,
@@ -118,6 +122,20 @@ fn eval_checked<O: Oracle>(
         return Err(SolverError::NotFiniteComputation { what: "gradient" });
     }
     Ok((psi, f))
+}
+
+/// ψ and f at u, with ∇ψ(u) in `grad` only where the oracle cannot give the value alone;
+/// returns (ψ, f, whether `grad` was written).
+fn value_checked<O: Oracle>(
+    oracle: &mut O,
+    u: &[f64],
+    grad: &mut [f64],
+) -> Result<(f64, f64, bool), SolverError> {
+    match oracle.value(u)? {
+        Some((psi, f)) if psi.is_finite() && f.is_finite() => Ok((psi, f, false)),
+        Some(_) => Err(SolverError::NotFiniteComputation { what: "cost" }),
+        None => eval_checked(oracle, u, grad).map(|(psi, f)| (psi, f, true)),
+    }
 }
 
 /// ū = Π_U(u − γ g), R = (u − ū)/γ; returns ‖R‖².
@@ -219,16 +237,27 @@ pub(crate) fn minimise<O: Oracle, F: FnMut(&PanocIterate<'_>)>(
     loop {
         // Backtrack on L until ψ(ū) ≤ ψ(u) − γ⟨∇ψ(u), R⟩ + (L γ²/2)‖R‖²: the quadratic upper
         // bound that makes γ = 0.95/L a valid step.
+        // Only ψ(ū) is needed here; ∇ψ(ū) only for the AKKT test near convergence and when ū
+        // becomes the next iterate. Where either is certain (‖R‖∞ within tolerance; no L-BFGS
+        // pair to take a step with, and none this iteration can add), it is evaluated at once,
+        // otherwise lazily, with ψ's value alone where the problem allows.
         let mut backtracks = 0;
-        let (grad_dot_r, psi_bar, f_bar) = loop {
+        let (grad_dot_r, psi_bar, f_bar, have_grad_bar) = loop {
             let grad_dot_r = dot(&c.grad, &c.r);
-            match eval_checked(oracle, &c.u_bar, &mut c.grad_bar) {
-                Ok((psi_bar, f_bar)) => {
+            let near_convergence = c.r.iter().all(|ri| ri.abs() <= tolerance);
+            let falls_back = c.lbfgs.is_empty() && (k == 0 || backtracks > 0);
+            let evaluated = if near_convergence || falls_back {
+                eval_checked(oracle, &c.u_bar, &mut c.grad_bar).map(|(psi, f)| (psi, f, true))
+            } else {
+                value_checked(oracle, &c.u_bar, &mut c.grad_bar)
+            };
+            match evaluated {
+                Ok((psi_bar, f_bar, have_grad_bar)) => {
                     let bound = psi - gamma * grad_dot_r
                         + 0.5 * lip * gamma * gamma * r_sq
                         + LIPSCHITZ_SLACK * psi.abs();
                     if psi_bar <= bound || backtracks >= MAX_LIPSCHITZ_BACKTRACKS {
-                        break (grad_dot_r, psi_bar, f_bar);
+                        break (grad_dot_r, psi_bar, f_bar, have_grad_bar);
                     }
                 }
                 // A step too long for L overflowed the cost: a shorter one may not.
@@ -244,13 +273,23 @@ pub(crate) fn minimise<O: Oracle, F: FnMut(&PanocIterate<'_>)>(
             r_sq = forward_backward(&c.u, &c.grad, gamma, u_set, &mut c.u_bar, &mut c.r)?;
         };
 
-        let mut fpr_inf = 0.0f64;
-        let mut akkt = 0.0f64;
-        for ((&ri, &gi), &gbi) in c.r.iter().zip(&c.grad).zip(&c.grad_bar) {
-            fpr_inf = fpr_inf.max(ri.abs());
-            akkt = akkt.max((ri - gi + gbi).abs());
-        }
-        let criterion = fpr_inf.max(akkt);
+        let fpr_inf = c.r.iter().fold(0.0f64, |m, &ri| m.max(ri.abs()));
+        debug_assert!(have_grad_bar || fpr_inf > tolerance);
+        // AKKT is known where ∇ψ(ū) is; elsewhere ‖R‖∞ > tolerance already decides, and the
+        // criterion (which picks the best point for an early exit) is ‖R‖∞ alone.
+        let akkt = if have_grad_bar {
+            c.r.iter()
+                .zip(&c.grad)
+                .zip(&c.grad_bar)
+                .fold(0.0f64, |m, ((&ri, &gi), &gbi)| m.max((ri - gi + gbi).abs()))
+        } else {
+            f64::NAN
+        };
+        let criterion = if have_grad_bar {
+            fpr_inf.max(akkt)
+        } else {
+            fpr_inf
+        };
         observe(&PanocIterate {
             outer_iteration: 0,
             penalty: f64::NAN,
@@ -358,7 +397,11 @@ pub(crate) fn minimise<O: Oracle, F: FnMut(&PanocIterate<'_>)>(
         on_probation = false;
         if !accepted {
             c.u_trial.copy_from_slice(&c.u_bar);
-            c.grad_trial.copy_from_slice(&c.grad_bar);
+            if have_grad_bar {
+                c.grad_trial.copy_from_slice(&c.grad_bar);
+            } else {
+                eval_checked(oracle, &c.u_bar, &mut c.grad_trial)?;
+            }
             psi = psi_bar;
             r_sq = forward_backward(
                 &c.u_trial,
@@ -389,6 +432,9 @@ mod tests {
     }
 
     impl Oracle for Quadratic {
+        fn value(&mut self, _: &[f64]) -> Result<Option<(f64, f64)>, SolverError> {
+            Ok(None)
+        }
         fn eval(&mut self, u: &[f64], grad: &mut [f64]) -> Result<(f64, f64), SolverError> {
             self.evaluations += 1;
             let mut f = 0.0;

@@ -32,6 +32,7 @@ extern "C" {
 /* Add prefix to internal symbols */
 #define casadi_f0 CASADI_PREFIX(f0)
 #define casadi_f1 CASADI_PREFIX(f1)
+#define casadi_f2 CASADI_PREFIX(f2)
 #define casadi_fmax CASADI_PREFIX(fmax)
 #define casadi_s0 CASADI_PREFIX(s0)
 #define casadi_s1 CASADI_PREFIX(s1)
@@ -286,6 +287,110 @@ CASADI_SYMBOL_EXPORT int tiny_constraints_work(casadi_int *sz_arg, casadi_int* s
 CASADI_SYMBOL_EXPORT int tiny_constraints_work_bytes(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_iw, casadi_int *sz_w) {
   if (sz_arg) *sz_arg = 2*sizeof(const casadi_real*);
   if (sz_res) *sz_res = 2*sizeof(casadi_real*);
+  if (sz_iw) *sz_iw = 0*sizeof(casadi_int);
+  if (sz_w) *sz_w = 0*sizeof(casadi_real);
+  return 0;
+}
+
+/* tiny_cost_constraints:(u[2],p[2])->(f,f1,f2) */
+static int casadi_f2(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
+  casadi_real a0, a1, a2, a3, a4, a5;
+  a0=arg[1]? arg[1][0] : 0;
+  a1=arg[0]? arg[0][0] : 0;
+  a0=(a0-a1);
+  a0=casadi_sq(a0);
+  a2=arg[1]? arg[1][1] : 0;
+  a3=arg[0]? arg[0][1] : 0;
+  a4=casadi_sq(a1);
+  a5=(a3-a4);
+  a5=casadi_sq(a5);
+  a2=(a2*a5);
+  a0=(a0+a2);
+  if (res[0]!=0) res[0][0]=a0;
+  a0=casadi_sq(a3);
+  a4=(a4+a0);
+  if (res[1]!=0) res[1][0]=a4;
+  a4=0.;
+  a1=(a1+a3);
+  a3=1.5000000000000000e+00;
+  a1=(a1-a3);
+  a4=casadi_fmax(a4,a1);
+  if (res[2]!=0) res[2][0]=a4;
+  return 0;
+}
+
+CASADI_SYMBOL_EXPORT int tiny_cost_constraints(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem){
+  return casadi_f2(arg, res, iw, w, mem);
+}
+
+CASADI_SYMBOL_EXPORT int tiny_cost_constraints_checkout(void) {
+  return 0;
+}
+
+CASADI_SYMBOL_EXPORT void tiny_cost_constraints_release(int mem) {
+}
+
+CASADI_SYMBOL_EXPORT void tiny_cost_constraints_incref(void) {
+}
+
+CASADI_SYMBOL_EXPORT void tiny_cost_constraints_decref(void) {
+}
+
+CASADI_SYMBOL_EXPORT casadi_int tiny_cost_constraints_n_in(void) { return 2;}
+
+CASADI_SYMBOL_EXPORT casadi_int tiny_cost_constraints_n_out(void) { return 3;}
+
+CASADI_SYMBOL_EXPORT casadi_real tiny_cost_constraints_default_in(casadi_int i) {
+  switch (i) {
+    default: return 0;
+  }
+}
+
+CASADI_SYMBOL_EXPORT const char* tiny_cost_constraints_name_in(casadi_int i) {
+  switch (i) {
+    case 0: return "u";
+    case 1: return "p";
+    default: return 0;
+  }
+}
+
+CASADI_SYMBOL_EXPORT const char* tiny_cost_constraints_name_out(casadi_int i) {
+  switch (i) {
+    case 0: return "f";
+    case 1: return "f1";
+    case 2: return "f2";
+    default: return 0;
+  }
+}
+
+CASADI_SYMBOL_EXPORT const casadi_int* tiny_cost_constraints_sparsity_in(casadi_int i) {
+  switch (i) {
+    case 0: return casadi_s0;
+    case 1: return casadi_s0;
+    default: return 0;
+  }
+}
+
+CASADI_SYMBOL_EXPORT const casadi_int* tiny_cost_constraints_sparsity_out(casadi_int i) {
+  switch (i) {
+    case 0: return casadi_s1;
+    case 1: return casadi_s1;
+    case 2: return casadi_s1;
+    default: return 0;
+  }
+}
+
+CASADI_SYMBOL_EXPORT int tiny_cost_constraints_work(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_iw, casadi_int *sz_w) {
+  if (sz_arg) *sz_arg = 2;
+  if (sz_res) *sz_res = 3;
+  if (sz_iw) *sz_iw = 0;
+  if (sz_w) *sz_w = 0;
+  return 0;
+}
+
+CASADI_SYMBOL_EXPORT int tiny_cost_constraints_work_bytes(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_iw, casadi_int *sz_w) {
+  if (sz_arg) *sz_arg = 2*sizeof(const casadi_real*);
+  if (sz_res) *sz_res = 3*sizeof(casadi_real*);
   if (sz_iw) *sz_iw = 0*sizeof(casadi_int);
   if (sz_w) *sz_w = 0*sizeof(casadi_real);
   return 0;

@@ -54,6 +54,24 @@ int tiny_constraints_work_bytes(casadi_int *sz_arg, casadi_int* sz_res, casadi_i
 #define tiny_constraints_SZ_RES 2
 #define tiny_constraints_SZ_IW 0
 #define tiny_constraints_SZ_W 0
+int tiny_cost_constraints(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem);
+int tiny_cost_constraints_checkout(void);
+void tiny_cost_constraints_release(int mem);
+void tiny_cost_constraints_incref(void);
+void tiny_cost_constraints_decref(void);
+casadi_int tiny_cost_constraints_n_in(void);
+casadi_int tiny_cost_constraints_n_out(void);
+casadi_real tiny_cost_constraints_default_in(casadi_int i);
+const char* tiny_cost_constraints_name_in(casadi_int i);
+const char* tiny_cost_constraints_name_out(casadi_int i);
+const casadi_int* tiny_cost_constraints_sparsity_in(casadi_int i);
+const casadi_int* tiny_cost_constraints_sparsity_out(casadi_int i);
+int tiny_cost_constraints_work(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_iw, casadi_int *sz_w);
+int tiny_cost_constraints_work_bytes(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_iw, casadi_int *sz_w);
+#define tiny_cost_constraints_SZ_ARG 2
+#define tiny_cost_constraints_SZ_RES 3
+#define tiny_cost_constraints_SZ_IW 0
+#define tiny_cost_constraints_SZ_W 0
 void tiny__casadi_version(int* major, int* minor, int* patch);
 int tiny__casadi_int_size(void);
 int tiny__casadi_real_size(void);

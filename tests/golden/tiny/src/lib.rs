@@ -65,6 +65,9 @@ mod ffi {
     /// Buffer lengths of `tiny_constraints` (arg, res, iw, w).
     #[rustfmt::skip]
     pub const CONSTRAINTS_WORK: [usize; 4] = [2, 2, 0, 0];
+    /// Buffer lengths of `tiny_cost_constraints` (arg, res, iw, w).
+    #[rustfmt::skip]
+    pub const COST_CONSTRAINTS_WORK: [usize; 4] = [2, 3, 0, 0];
 
     extern "C" {
         #[link_name = "tiny_cost_grad"]
@@ -92,6 +95,21 @@ mod ffi {
         ) -> c_int;
         #[link_name = "tiny_constraints_work"]
         pub fn constraints_work(
+            sz_arg: *mut c_longlong,
+            sz_res: *mut c_longlong,
+            sz_iw: *mut c_longlong,
+            sz_w: *mut c_longlong,
+        ) -> c_int;
+        #[link_name = "tiny_cost_constraints"]
+        pub fn cost_constraints(
+            arg: *mut *const f64,
+            res: *mut *mut f64,
+            iw: *mut c_longlong,
+            w: *mut f64,
+            mem: c_int,
+        ) -> c_int;
+        #[link_name = "tiny_cost_constraints_work"]
+        pub fn cost_constraints_work(
             sz_arg: *mut c_longlong,
             sz_res: *mut c_longlong,
             sz_iw: *mut c_longlong,
@@ -133,6 +151,8 @@ pub struct Functions {
     cost_grad_w: Vec<f64>,
     constraints_iw: Vec<i64>,
     constraints_w: Vec<f64>,
+    cost_constraints_iw: Vec<i64>,
+    cost_constraints_w: Vec<f64>,
 }
 
 impl Functions {
@@ -147,11 +167,18 @@ impl Functions {
             ffi::constraints_work,
             ffi::CONSTRAINTS_WORK,
         )?;
+        let (cc_iw, cc_w) = work_sizes(
+            "cost_constraints work buffer",
+            ffi::cost_constraints_work,
+            ffi::COST_CONSTRAINTS_WORK,
+        )?;
         Ok(Functions {
             cost_grad_iw: vec![0; cg_iw],
             cost_grad_w: vec![0.0; cg_w],
             constraints_iw: vec![0; c_iw],
             constraints_w: vec![0.0; c_w],
+            cost_constraints_iw: vec![0; cc_iw],
+            cost_constraints_w: vec![0.0; cc_w],
         })
     }
 }
@@ -200,6 +227,41 @@ impl ProblemFunctions for Functions {
             });
         }
         Ok(())
+    }
+
+    fn cost_constraints(
+        &mut self,
+        u: &[f64],
+        p: &[f64],
+        f1: &mut [f64],
+        f2: &mut [f64],
+    ) -> Result<Option<f64>, SolverError> {
+        check_len("u", NUM_DECISION_VARIABLES, u.len())?;
+        check_len("parameter", NUM_PARAMETERS, p.len())?;
+        check_len("F1", NUM_F1, f1.len())?;
+        check_len("F2", NUM_F2, f2.len())?;
+        let mut cost = 0.0_f64;
+        let mut arg = [std::ptr::null::<f64>(); ffi::COST_CONSTRAINTS_WORK[0]];
+        let mut res = [std::ptr::null_mut::<f64>(); ffi::COST_CONSTRAINTS_WORK[1]];
+        arg[0] = u.as_ptr();
+        arg[1] = p.as_ptr();
+        res[0] = &mut cost;
+        res[1] = f1.as_mut_ptr();
+        res[2] = f2.as_mut_ptr();
+        // SAFETY: as in `constraints`.
+        let rc = unsafe {
+            ffi::cost_constraints(
+                arg.as_mut_ptr(),
+                res.as_mut_ptr(),
+                self.cost_constraints_iw.as_mut_ptr(),
+                self.cost_constraints_w.as_mut_ptr(),
+                0,
+            )
+        };
+        if rc != 0 {
+            return Err(SolverError::NotFiniteComputation { what: "cost" });
+        }
+        Ok(Some(cost))
     }
 
     fn cost_gradient(
