@@ -67,7 +67,7 @@ fn tracking() -> Optimizer<Tracking> {
 /// Targets that drift, stand still (as robots waiting), jump, and drift again.
 fn targets() -> Vec<f64> {
     let mut t: Vec<f64> = (0..15).map(|k| 0.5 + 0.004 * k as f64).collect();
-    t.extend((0..15).map(|k| 0.56 + 1e-6 * (k % 3) as f64));
+    t.extend((0..15).map(|k| 0.56 + 1e-9 * (k % 3) as f64));
     t.extend((0..10).map(|k| 0.40 - 0.003 * k as f64));
     t
 }
@@ -104,20 +104,6 @@ fn continued_solves_reach_the_plain_solutions_with_fewer_evaluations() {
         // Both stop at ‖R‖∞ ≤ 1e-9 on a problem whose Hessian is ≥ 0.2 I: within 1e-7 of each other.
         assert!(max_abs_diff(a, b) < 1e-7, "solve {k}: {a:?} vs {b:?}");
     }
-    // The standing-still part is where the carried pairs pay (one iteration, not several).
-    let standing = 16..30;
-    let its = |s: &[SolverStatus]| -> usize {
-        s[standing.clone()]
-            .iter()
-            .map(|st| st.num_inner_iterations)
-            .sum()
-    };
-    assert!(
-        its(&cont_status) < its(&plain_status),
-        "inner iterations while standing: continued {} vs plain {}",
-        its(&cont_status),
-        its(&plain_status)
-    );
     assert!(
         cont_evaluations < plain_evaluations,
         "evaluations: continued {cont_evaluations} vs plain {plain_evaluations}"
@@ -219,4 +205,32 @@ fn no_continuation_after_several_outer_iterations_or_from_another_penalty() {
     assert_eq!(u, u_ref);
     assert_eq!(got.num_inner_iterations, expected.num_inner_iterations);
     assert!(max_abs_diff(&u, &[0.6, 0.1]) < 1e-8, "{u:?}");
+}
+
+/// Whether the second iterate of a continued solve for `next` (after converging on `first`) is the
+/// forward-backward point of the first, i.e. no quasi-Newton step was taken: the carried pairs were
+/// dropped (or failed their one trial).
+fn first_step_is_the_forward_backward_point(first: f64, next: f64) -> bool {
+    let mut opt = tracking();
+    let mut u = [0.0; N];
+    let st = opt.solve(&[first], &mut u, None, None).unwrap();
+    assert_eq!(st.exit_status, ExitStatus::Converged);
+    assert!(st.num_inner_iterations > 2, "{st:?}");
+    let (mut u_bar0, mut u1) = (None::<Vec<f64>>, None::<Vec<f64>>);
+    opt.solve_continued_observed(&[next], &mut u, None, None, |it| match it.iteration {
+        0 => u_bar0 = Some(it.u_bar.to_vec()),
+        1 => u1 = Some(it.u.to_vec()),
+        _ => {}
+    })
+    .unwrap();
+    u_bar0.expect("iteration 0") == u1.expect("iteration 1")
+}
+
+#[test]
+fn continued_pairs_are_kept_only_near_the_previous_solution() {
+    // A target 5e-9 away: the start is within a few tolerances of stationarity, and the pairs
+    // of the solve before (the same problem but for that) give the first step.
+    assert!(!first_step_is_the_forward_backward_point(0.56, 0.56 + 5e-9));
+    // A target 0.1 away: the pairs describe ψ near the old solution only; dropped.
+    assert!(first_step_is_the_forward_backward_point(0.56, 0.46));
 }

@@ -23,6 +23,11 @@ const MAX_LINE_SEARCH: usize = 10;
 /// describe ψ further from the new solution; keeping 2, 5, 10 or all 30 gave the same iterations
 /// on the fleet's closed loop and 5 the fewest on case 2 after 2 (docs/BENCHMARKS.md).
 const CONTINUED_PAIRS: usize = 5;
+/// ... and only where the new start's ‖R‖∞ is within this many tolerances: where the problem
+/// barely moved (robots waiting at an obstacle: one iteration instead of four). Where it moved
+/// (sensor noise, a moving reference) the old pairs cost iterations: +9 % on case 3, +13 % of the
+/// instructions on the case-2 replay, which 10 (or 100) tolerances avoid (docs/BENCHMARKS.md).
+const CONTINUED_PAIRS_NEAR: f64 = 10.0;
 
 /// A smooth cost ψ and its gradient.
 pub(crate) trait Oracle {
@@ -52,9 +57,10 @@ pub(crate) enum InnerStart {
     /// tighter tolerance.
     Resume,
     /// The previous solve converged on a neighbouring ψ (the same problem at the next
-    /// parameter, a warm-started MPC step): evaluate ψ, but keep that solve's L and γ, and its
-    /// newest [`CONTINUED_PAIRS`] pairs on probation: the first quasi-Newton step is tried at
-    /// τ = 1 only, and if the decrease fails the pairs are dropped and ū taken.
+    /// parameter, a warm-started MPC step): evaluate ψ, but keep that solve's L and γ, and, if
+    /// the start is within [`CONTINUED_PAIRS_NEAR`] tolerances of stationarity, its newest
+    /// [`CONTINUED_PAIRS`] pairs on probation: the first quasi-Newton step is tried at τ = 1
+    /// only, and if the decrease fails the pairs are dropped and ū taken.
     Continue,
 }
 
@@ -228,9 +234,17 @@ pub(crate) fn minimise<O: Oracle, F: FnMut(&PanocIterate<'_>)>(
             (lip, GAMMA_L_COEFF / lip)
         }
     };
-    // Continued pairs come from another ψ: they get one chance (τ = 1) at the first step.
-    let mut on_probation = start == InnerStart::Continue && !c.lbfgs.is_empty();
     let mut r_sq = forward_backward(&c.u, &c.grad, gamma, u_set, &mut c.u_bar, &mut c.r)?;
+    // Continued pairs describe ψ near the previous solution: kept only if the new start is
+    // near stationarity too, and then given one chance (τ = 1) at the first step.
+    if start == InnerStart::Continue
+        && c.r
+            .iter()
+            .any(|ri| ri.abs() > CONTINUED_PAIRS_NEAR * tolerance)
+    {
+        c.lbfgs.reset();
+    }
+    let mut on_probation = start == InnerStart::Continue && !c.lbfgs.is_empty();
 
     let mut best = (f64::INFINITY, f64::INFINITY, f64::NAN); // (criterion, ‖R‖∞, f)
     let mut k = 0;
@@ -446,11 +460,12 @@ mod tests {
         }
     }
 
-    /// Evaluations of one continued inner solve from u = 0, the cache holding L = 4 and, if
-    /// `misleading`, one stored pair that claims a curvature 1000 times too small along the
-    /// first axis; and the solution.
+    /// Evaluations of one continued inner solve from near the minimiser (‖R‖∞ five tolerances,
+    /// so continued pairs are kept), the cache holding L = 4 and, if `misleading`, one stored
+    /// pair that claims a curvature 1000 times too small along the first axis; and the solution.
     fn continued_evaluations(misleading: bool) -> (usize, Vec<f64>) {
         let mut cache = PanocCache::new(2, 5);
+        cache.u.copy_from_slice(&[0.3 + 5e-10, -0.2]);
         cache.lip = 4.0;
         cache.gamma = GAMMA_L_COEFF / 4.0;
         if misleading {
