@@ -138,10 +138,11 @@ impl<P: ProblemFunctions> Optimizer<P> {
     /// [`solve`](Self::solve) for the next problem of a sequence, the next step of a
     /// warm-started MPC loop (`u`, `y0` the previous solution and multipliers): if the previous
     /// solve on this optimizer converged in its first outer iteration and this one starts at the
-    /// same penalty, the first inner solve starts from that solve's step size γ and its newest
-    /// L-BFGS pairs instead of a new Lipschitz estimate and an empty memory. Where consecutive
-    /// problems barely differ (robots waiting at an obstacle) that is one PANOC iteration instead
-    /// of 15; the pairs are dropped at once if their first step does not decrease the envelope.
+    /// same penalty, the first inner solve starts from that solve's step size γ instead of a new
+    /// Lipschitz estimate, and, if its start is already near stationarity, from its newest L-BFGS
+    /// pairs instead of an empty memory. Where consecutive problems barely differ (robots waiting
+    /// at an obstacle) that is one PANOC iteration instead of 15; the pairs are dropped at once
+    /// if their first step does not decrease the envelope.
     /// Otherwise it is `solve`. Unlike `solve`, the answer depends on the previous solve, as the
     /// warm start it continues does; the server uses it only within a connection, for a `Run`
     /// that gives no initial values.
