@@ -277,15 +277,10 @@ def run_binding_bench(
                 continue
             o = summary[best][part]
             s["ratio_open_over_this_median"] = stats.ratio(o["wall"]["median_us"], s["wall"]["median_us"])
-            both = np.array(s["ok_mask"]) & np.array(o["ok_mask"])
-            if both.any():
-                mine = np.median(pr.parts[part].wall_s[both])
-                theirs = np.median(next(q for q in peers if q.name == best).parts[part].wall_s[both])
-                s["ratio_open_over_this_median_both_ok"] = float(theirs / mine) if mine > 0 else None
-                s["both_ok"] = int(both.sum())
-            else:
-                s["ratio_open_over_this_median_both_ok"] = None
-                s["both_ok"] = 0
+            theirs = next(q for q in peers if q.name == best).parts[part].wall_s
+            s["ratio_open_over_this_median_both_ok"], s["both_ok"] = stats.ratio_where_both_ok(
+                theirs, pr.parts[part].wall_s, o["ok_mask"], s["ok_mask"]
+            )
     table = format_binding_table(summary, skipped)
     doc = {
         "command": "atrgen bench --workload binding" + (" --quick" if quick else "") + f" --out {out_dir}",

@@ -25,6 +25,7 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
+from atrgen.bench import stats
 from atrgen.bench.binding import TIGHT_IPOPT
 from atrgen.constraints import Rectangle
 from atrgen.errors import BuildError, ConfigError
@@ -42,6 +43,7 @@ __all__ = [
     "feasible_instances",
     "closed_loop_workload",
     "run_fleet_bench",
+    "open_over_atrgen",
     "format_fleet_table",
 ]
 
@@ -394,17 +396,17 @@ def _build_atrgen(cfg: Any, out: Path, log: Callable[[str], None]) -> Path:
     return binary
 
 
-def _judged(res: Any, params: np.ndarray, refs: list[FleetSolution], reference: FleetIpopt) -> dict[str, Any]:
+def _judged(
+    res: Any, params: np.ndarray, refs: list[FleetSolution], reference: FleetIpopt
+) -> tuple[dict[str, Any], np.ndarray]:
     """The figures of one replay: times and iterations of every solve, the verdicts against IPOPT on the problems
-    IPOPT solves with every constraint held (the others have no hard-constrained reference)."""
-    from atrgen.bench import stats
-
-    verdicts = [
-        judge(sol, res.exit_status[k], reference.evaluate(res.solutions[k], params[k]))
-        for k, sol in enumerate(refs)
-        if _held(sol)
-    ]
-    return {
+    IPOPT solves with every constraint held (the others have no hard-constrained reference); and, per solve,
+    whether it is within the targets (False where it is not judged)."""
+    judged = [k for k, sol in enumerate(refs) if _held(sol)]
+    verdicts = [judge(refs[k], res.exit_status[k], reference.evaluate(res.solutions[k], params[k])) for k in judged]
+    within = np.zeros(len(refs), dtype=bool)
+    within[judged] = [v.ok for v in verdicts]
+    figures = {
         "wall": stats.time_summary(res.wall_s),
         "inner_iterations": stats.iteration_summary(res.inner_iterations),
         "outer_iterations": stats.iteration_summary(res.outer_iterations),
@@ -414,6 +416,17 @@ def _judged(res: Any, params: np.ndarray, refs: list[FleetSolution], reference: 
         "max_cost_gap": max(v.cost_gap for v in verdicts),
         "solves": len(verdicts),
     }
+    return figures, within
+
+
+def open_over_atrgen(
+    atrgen_s: np.ndarray, open_s: np.ndarray, atrgen_ok: np.ndarray, open_ok: np.ndarray
+) -> dict[str, Any]:
+    """OpEn / atrgen, ratio of the median solve times over the whole workload and, at equal accuracy, over only
+    the solves both got within the targets (`stats.ratio_where_both_ok`; None with 0 solves when there are none)."""
+    both, solves = stats.ratio_where_both_ok(open_s, atrgen_s, open_ok, atrgen_ok)
+    every = stats.ratio(float(np.median(open_s)), float(np.median(atrgen_s)))
+    return {"all": every, "both_within_targets": both, "both_within_targets_solves": solves}
 
 
 def run_fleet_bench(
@@ -431,9 +444,11 @@ def run_fleet_bench(
 
     Both solvers get the same problem (ALM form), the same settings (the built-in problem's) and the same
     workload; each program replays it `repeats` times, interleaved, and each solve's time is its median over
-    the passes (`harness.replay_interleaved`). Every solution is judged against IPOPT's by `judge`.
+    the passes (`harness.replay_interleaved`). Every solution is judged against IPOPT's by `judge`; the
+    speed ratio OpEn / atrgen is taken over all solves and over those both got within the targets
+    (`open_over_atrgen`).
     """
-    from atrgen.bench import opengen_peer, stats
+    from atrgen.bench import opengen_peer
     from atrgen.bench.formulation import BenchProblem
     from atrgen.bench.harness import Run, replay_interleaved
     from atrgen.bench.records import write_workload
@@ -502,10 +517,14 @@ def run_fleet_bench(
         replay_interleaved(
             [(runs[0], atrgen_bin, mode, ()), (runs[1], open_build["bench_binary"], mode, ())], workload, work, repeats
         )
+        walls, within = [], []
         for run in runs:
-            summary["runs"][run.name] = _judged(run.results, params, refs, reference)
-        a, o = (summary["runs"][r.name]["wall"]["median_us"] for r in runs)
-        summary["open_over_atrgen_median"][label] = stats.ratio(o, a)
+            if run.results is None:
+                raise BuildError(f"{run.name}: the replay left no results")
+            summary["runs"][run.name], ok = _judged(run.results, params, refs, reference)
+            walls.append(run.results.wall_s)
+            within.append(ok)
+        summary["open_over_atrgen_median"][label] = open_over_atrgen(walls[0], walls[1], within[0], within[1])
     return summary
 
 
@@ -513,14 +532,19 @@ def format_fleet_table(summaries: list[dict[str, Any]]) -> str:
     """The Markdown rows of docs/BENCHMARKS.md's fleet table."""
     head = (
         "| run | solves | median µs | p90 µs | max µs | inner it. median / max | converged | within targets (judged) "
-        "| max violation | max cost gap | OpEn / atrgen (median) |\n"
+        "| max violation | max cost gap | OpEn / atrgen, median (all; both within targets) |\n"
         "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|\n"
     )
     rows = []
     for s in summaries:
         for name, r in s["runs"].items():
             label = name.split(" ", 2)[2]
-            ratio = f"{s['open_over_atrgen_median'][label]:.2f}" if name.startswith("OpEn") else "—"
+            ratio = "—"
+            if name.startswith("OpEn"):
+                o = s["open_over_atrgen_median"][label]
+                both = o["both_within_targets"]
+                both_txt = "none both within" if both is None else f"{both:.2f} on {o['both_within_targets_solves']}"
+                ratio = f"{o['all']:.2f}; {both_txt}"
             rows.append(
                 f"| {name} | {r['wall']['n']} | {r['wall']['median_us']:.1f} | {r['wall']['p90_us']:.1f} | "
                 f"{r['wall']['max_us']:.1f} | {r['inner_iterations']['median']:.0f} / "

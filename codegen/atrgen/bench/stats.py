@@ -56,6 +56,26 @@ def ratio(peer_us: float, atrgen_us: float) -> float:
     return float(peer_us / atrgen_us)
 
 
+def ratio_where_both_ok(
+    peer_s: Sequence[float] | np.ndarray,
+    this_s: Sequence[float] | np.ndarray,
+    peer_ok: Sequence[bool] | np.ndarray,
+    this_ok: Sequence[bool] | np.ndarray,
+) -> tuple[float | None, int]:
+    """Speed at equal accuracy: the ratio of medians peer / this over only the solves that both solvers got
+    within the targets (same workload, solve by solve), and how many those are; (None, 0) when there are none."""
+    peer, this = np.asarray(peer_s, dtype=float).reshape(-1), np.asarray(this_s, dtype=float).reshape(-1)
+    both = np.asarray(peer_ok, dtype=bool).reshape(-1) & np.asarray(this_ok, dtype=bool).reshape(-1)
+    if not peer.size == this.size == both.size:
+        raise ConfigError(
+            f"times and verdicts: got {peer.size} and {this.size} times, {both.size} verdicts, expected one of each "
+            "per solve of the same workload"
+        )
+    if not both.any():
+        return None, 0
+    return ratio(float(np.median(peer[both])), float(np.median(this[both]))), int(both.sum())
+
+
 def ratios(summaries: Mapping[str, Mapping[str, float]], baseline: str, key: str = "median_us") -> dict[str, float]:
     """`ratio(s[key], s[baseline][key])` for every run `s` in `summaries`."""
     if baseline not in summaries:
