@@ -9,7 +9,16 @@ import numpy as np
 import pytest
 
 from atrgen.bench import stats
-from atrgen.bench.fleet import FleetSolution, _judged, format_fleet_table, open_over_atrgen
+from atrgen.bench.fleet import (
+    LOOP_STEPS,
+    FleetSolution,
+    _judged,
+    format_fleet_table,
+    format_loop_phase_table,
+    loop_phase_columns,
+    loop_phases,
+    open_over_atrgen,
+)
 from atrgen.errors import ConfigError
 
 
@@ -100,3 +109,32 @@ def test_table_shows_both_ratios_on_the_opens_rows() -> None:
     )
     assert lines[3].endswith("| 3.33; 2.50 on 3 |")
     assert lines[5].endswith("| 0.50; none both within |")
+
+
+def test_loop_phases_split_the_closed_loop_as_the_docs_do() -> None:
+    steps = np.arange(LOOP_STEPS)
+    status = ["NotConvergedIterations" if 40 <= k < 48 else "Converged" for k in steps]
+    res = _replay(list(steps * 1.0), status)
+    res.inner_iterations = 2 * steps
+    phases = loop_phases(res)
+    # steps 0-39, 40-59, 60-199, 200-239, 240-299: the medians of k and 2k over each
+    assert [ph["steps"] for ph in phases] == [[0, 39], [40, 59], [60, 199], [200, 239], [240, 299]]
+    assert [ph["median_us"] for ph in phases] == pytest.approx([19.5, 49.5, 129.5, 219.5, 269.5])
+    assert [ph["inner_median"] for ph in phases] == [39, 99, 259, 439, 539]
+    assert [(ph["converged"], ph["solves"]) for ph in phases] == [(40, 40), (12, 20), (140, 140), (40, 40), (60, 60)]
+    with pytest.raises(ConfigError, match="expected the closed loop's 300"):
+        loop_phases(_replay([1.0, 2.0], ["Converged"] * 2))
+
+    slow = _replay(list(steps * 1.2e4), status)  # 594 ms median braking, 1.554 s waiting
+    slow.inner_iterations = 2 * steps
+    summary = {
+        "runs": {
+            "atrgen n=3 closed loop, warm": {"loop_phases": phases},
+            "atrgen n=3 random instances, cold": {},
+            "OpEn n=3 closed loop, warm": {"loop_phases": loop_phases(slow)},
+        }
+    }
+    lines = format_loop_phase_table(loop_phase_columns([summary])).splitlines()
+    assert lines[0] == "| phase (steps) | atrgen n=3 | OpEn n=3 |"
+    assert lines[3] == "| braking (40–59) | 49.5 µs, 99, 12/20 | 594 ms, 99, 12/20 |"
+    assert lines[4] == "| waiting at the circle (60–199) | 130 µs, 259, 140/140 | 1.55 s, 259, 140/140 |"

@@ -45,6 +45,10 @@ __all__ = [
     "run_fleet_bench",
     "open_over_atrgen",
     "format_fleet_table",
+    "LOOP_PHASES",
+    "loop_phases",
+    "format_loop_phase_table",
+    "loop_phase_columns",
 ]
 
 #: Three robots at the corners of an equilateral triangle of side 0.5 m (the issue's example, rounded as there).
@@ -340,6 +344,71 @@ def closed_loop_workload(config: Any) -> tuple[np.ndarray, list[FleetSolution]]:
     return np.array(params), solutions
 
 
+#: The closed loop's phases (name, first step, step after the last), as docs/BENCHMARKS.md splits the loop: the
+#: person stands ahead from step LOOP_PERSON[0], the robots brake, wait at the circle until LOOP_PERSON[1] and
+#: accelerate again.
+LOOP_PHASES = (
+    ("driving, the person not yet near", 0, 40),
+    ("braking", 40, 60),
+    ("waiting at the circle", 60, LOOP_PERSON[1]),
+    ("accelerating again", LOOP_PERSON[1], 240),
+    ("driving on", 240, LOOP_STEPS),
+)
+
+
+def loop_phases(res: Any) -> list[dict[str, Any]]:
+    """Per phase of a replay of the closed loop (LOOP_PHASES): the median wall time [µs], the median inner
+    iterations and how many solves converged."""
+    if len(res.wall_s) != LOOP_STEPS:
+        raise ConfigError(f"results: got {len(res.wall_s)} solves, expected the closed loop's {LOOP_STEPS}")
+    out = []
+    for name, first, end in LOOP_PHASES:
+        out.append(
+            {
+                "phase": name,
+                "steps": [first, end - 1],
+                "median_us": float(np.median(res.wall_s[first:end]) * 1e6),
+                "inner_median": float(np.median(res.inner_iterations[first:end])),
+                "converged": sum(status == "Converged" for status in res.exit_status[first:end]),
+                "solves": end - first,
+            }
+        )
+    return out
+
+
+def _duration(us: float) -> str:
+    """A time to three significant digits in the unit that suits it."""
+    for unit, scale in (("s", 1e6), ("ms", 1e3)):
+        if us >= scale:
+            return f"{us / scale:.3g} {unit}"
+    return f"{us:.3g} µs"
+
+
+def format_loop_phase_table(columns: dict[str, list[dict[str, Any]]]) -> str:
+    """Markdown: the closed loop by phase, one column per replay (its `loop_phases`), each cell the median time,
+    the median inner iterations and the converged solves of that phase."""
+    names = list(columns)
+    head = "| phase (steps) | " + " | ".join(names) + " |\n" + "|---|" + "---|" * len(names) + "\n"
+    rows = []
+    for k, (name, first, end) in enumerate(LOOP_PHASES):
+        cells = []
+        for column in names:
+            ph = columns[column][k]
+            cells.append(f"{_duration(ph['median_us'])}, {ph['inner_median']:.0f}, {ph['converged']}/{ph['solves']}")
+        rows.append(f"| {name} ({first}–{end - 1}) | " + " | ".join(cells) + " |")
+    return head + "\n".join(rows) + "\n"
+
+
+def loop_phase_columns(summaries: list[dict[str, Any]]) -> dict[str, list[dict[str, Any]]]:
+    """The closed-loop replays of `run_fleet_bench`'s summaries by phase, keyed 'atrgen n=3' etc."""
+    return {
+        name.split(" closed loop")[0]: r["loop_phases"]
+        for s in summaries
+        for name, r in s["runs"].items()
+        if "loop_phases" in r
+    }
+
+
 # -- the benchmark: atrgen against Optimization Engine on the same instances ---------------------------------
 
 #: OpEn's templates print the bounds as Python writes floats, so C's +inf becomes this (every clearance row of
@@ -522,6 +591,8 @@ def run_fleet_bench(
             if run.results is None:
                 raise BuildError(f"{run.name}: the replay left no results")
             summary["runs"][run.name], ok = _judged(run.results, params, refs, reference)
+            if mode == "warm":
+                summary["runs"][run.name]["loop_phases"] = loop_phases(run.results)
             walls.append(run.results.wall_s)
             within.append(ok)
         summary["open_over_atrgen_median"][label] = open_over_atrgen(walls[0], walls[1], within[0], within[1])
@@ -556,7 +627,7 @@ def format_fleet_table(summaries: list[dict[str, Any]]) -> str:
 
 def main(argv: list[str] | None = None) -> None:
     """`python -m atrgen.bench.fleet [--robots 3 --robots 4] [--count 60] [--repeats 5] [--no-loop] --out DIR`: the rows
-    of docs/BENCHMARKS.md, printed and written to DIR/fleet.md and DIR/fleet.json."""
+    of docs/BENCHMARKS.md (and the closed loop by phase), printed and written to DIR/fleet.md and DIR/fleet.json."""
     import json
 
     import click
@@ -574,6 +645,10 @@ def main(argv: list[str] | None = None) -> None:
 
         summaries = [run_fleet_bench(n, out, count, seed, repeats, log, loop) for n in robots]
         table = format_fleet_table(summaries)
+        phases = loop_phase_columns(summaries)
+        if phases:
+            table += "\nThe closed loop by phase (median wall time, median inner iterations, converged):\n\n"
+            table += format_loop_phase_table(phases)
         out.mkdir(parents=True, exist_ok=True)
         (out / "fleet.md").write_text(table, encoding="utf-8")
         (out / "fleet.json").write_text(json.dumps(summaries, indent=1, default=str), encoding="utf-8")
