@@ -15,6 +15,7 @@ from atrgen.bench.fleet import (
     _judged,
     format_fleet_table,
     format_loop_phase_table,
+    judge,
     loop_phase_columns,
     loop_phases,
     open_over_atrgen,
@@ -138,3 +139,13 @@ def test_loop_phases_split_the_closed_loop_as_the_docs_do() -> None:
     assert lines[0] == "| phase (steps) | atrgen n=3 | OpEn n=3 |"
     assert lines[3] == "| braking (40–59) | 49.5 µs, 99, 12/20 | 594 ms, 99, 12/20 |"
     assert lines[4] == "| waiting at the circle (60–199) | 130 µs, 259, 140/140 | 1.55 s, 259, 140/140 |"
+
+
+def test_a_near_zero_cost_is_judged_against_the_cost_floor() -> None:
+    # the loop's driving steps: IPOPT's cost ~1e-20; 5e-10 more is a gap of 5e-4 of stats.COST_FLOOR = 1e-6
+    tracked = judge(_sol(1e-20), "Converged", _sol(5e-10))
+    assert tracked.ok and tracked.cost_gap == pytest.approx(5e-4)
+    assert not judge(_sol(1e-20), "Converged", _sol(2e-9)).ok  # 2e-3 of the floor
+    # above the floor the gap is relative to the reference's cost
+    assert judge(_sol(0.1), "Converged", _sol(0.10009)).ok
+    assert not judge(_sol(0.1), "Converged", _sol(0.1002)).ok

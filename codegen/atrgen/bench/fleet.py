@@ -258,7 +258,9 @@ VIOLATION_TOLERANCE = 1e-5
 #: ... the clearance to this [m]: the solver stops at a residual of delta_tolerance = 5e-6 on the row
 #: ||p - c||^2 - R^2, i.e. 5e-6 / (2 R) m, up to 2.5e-5 m for the smallest R = r + margin = 0.1 m here ...
 CLEARANCE_TOLERANCE = 3e-5
-#: ... and its cost is within this relative gap of IPOPT's (or lower).
+#: ... and its cost is within this relative gap of IPOPT's (or lower), relative to |IPOPT's cost| or, below it,
+#: stats.COST_FLOOR (1e-6, as in every other benchmark: the closed loop's driving steps track the reference with
+#: IPOPT's cost 1e-26-3e-13, and with a floor of 1e-9 an excess of 3e-11 counted as a 3 % gap).
 COST_TOLERANCE = 1e-3
 
 
@@ -268,7 +270,7 @@ class FleetVerdict:
 
     converged: bool
     max_violation: float  # the largest of the band, clearance and rate violations
-    cost_gap: float  # (cost - reference cost) / max(|reference cost|, 1e-9)
+    cost_gap: float  # (cost - reference cost) / max(|reference cost|, stats.COST_FLOOR)
     constraints_within: bool  # every violation within its tolerance
     ok: bool
 
@@ -280,7 +282,7 @@ def judge(reference: FleetSolution, exit_status: str, solution: FleetSolution) -
     violation = max(solution.band_violation_m, solution.clearance_violation_m, solution.rate_violation)
     within = max(solution.band_violation_m, solution.rate_violation) <= VIOLATION_TOLERANCE
     within = within and solution.clearance_violation_m <= CLEARANCE_TOLERANCE
-    gap = (solution.cost - reference.cost) / max(abs(reference.cost), 1e-9)
+    gap = float(stats.relative_cost_gap(np.asarray(solution.cost), np.asarray(reference.cost)))
     ok = converged and within and gap <= COST_TOLERANCE
     return FleetVerdict(converged, violation, gap, within, ok)
 
