@@ -25,6 +25,7 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
+from atrgen.bench import stats
 from atrgen.bench.binding import TIGHT_IPOPT
 from atrgen.constraints import Rectangle
 from atrgen.errors import BuildError, ConfigError
@@ -42,7 +43,12 @@ __all__ = [
     "feasible_instances",
     "closed_loop_workload",
     "run_fleet_bench",
+    "open_over_atrgen",
     "format_fleet_table",
+    "LOOP_PHASES",
+    "loop_phases",
+    "format_loop_phase_table",
+    "loop_phase_columns",
 ]
 
 #: Three robots at the corners of an equilateral triangle of side 0.5 m (the issue's example, rounded as there).
@@ -252,7 +258,9 @@ VIOLATION_TOLERANCE = 1e-5
 #: ... the clearance to this [m]: the solver stops at a residual of delta_tolerance = 5e-6 on the row
 #: ||p - c||^2 - R^2, i.e. 5e-6 / (2 R) m, up to 2.5e-5 m for the smallest R = r + margin = 0.1 m here ...
 CLEARANCE_TOLERANCE = 3e-5
-#: ... and its cost is within this relative gap of IPOPT's (or lower).
+#: ... and its cost is within this relative gap of IPOPT's (or lower), relative to |IPOPT's cost| or, below it,
+#: stats.COST_FLOOR (1e-6, as in every other benchmark: the closed loop's driving steps track the reference with
+#: IPOPT's cost 1e-26-3e-13, and with a floor of 1e-9 an excess of 3e-11 counted as a 3 % gap).
 COST_TOLERANCE = 1e-3
 
 
@@ -262,7 +270,7 @@ class FleetVerdict:
 
     converged: bool
     max_violation: float  # the largest of the band, clearance and rate violations
-    cost_gap: float  # (cost - reference cost) / max(|reference cost|, 1e-9)
+    cost_gap: float  # (cost - reference cost) / max(|reference cost|, stats.COST_FLOOR)
     constraints_within: bool  # every violation within its tolerance
     ok: bool
 
@@ -274,7 +282,7 @@ def judge(reference: FleetSolution, exit_status: str, solution: FleetSolution) -
     violation = max(solution.band_violation_m, solution.clearance_violation_m, solution.rate_violation)
     within = max(solution.band_violation_m, solution.rate_violation) <= VIOLATION_TOLERANCE
     within = within and solution.clearance_violation_m <= CLEARANCE_TOLERANCE
-    gap = (solution.cost - reference.cost) / max(abs(reference.cost), 1e-9)
+    gap = float(stats.relative_cost_gap(np.asarray(solution.cost), np.asarray(reference.cost)))
     ok = converged and within and gap <= COST_TOLERANCE
     return FleetVerdict(converged, violation, gap, within, ok)
 
@@ -338,6 +346,71 @@ def closed_loop_workload(config: Any) -> tuple[np.ndarray, list[FleetSolution]]:
     return np.array(params), solutions
 
 
+#: The closed loop's phases (name, first step, step after the last), as docs/BENCHMARKS.md splits the loop: the
+#: person stands ahead from step LOOP_PERSON[0], the robots brake, wait at the circle until LOOP_PERSON[1] and
+#: accelerate again.
+LOOP_PHASES = (
+    ("driving, the person not yet near", 0, 40),
+    ("braking", 40, 60),
+    ("waiting at the circle", 60, LOOP_PERSON[1]),
+    ("accelerating again", LOOP_PERSON[1], 240),
+    ("driving on", 240, LOOP_STEPS),
+)
+
+
+def loop_phases(res: Any) -> list[dict[str, Any]]:
+    """Per phase of a replay of the closed loop (LOOP_PHASES): the median wall time [µs], the median inner
+    iterations and how many solves converged."""
+    if len(res.wall_s) != LOOP_STEPS:
+        raise ConfigError(f"results: got {len(res.wall_s)} solves, expected the closed loop's {LOOP_STEPS}")
+    out = []
+    for name, first, end in LOOP_PHASES:
+        out.append(
+            {
+                "phase": name,
+                "steps": [first, end - 1],
+                "median_us": float(np.median(res.wall_s[first:end]) * 1e6),
+                "inner_median": float(np.median(res.inner_iterations[first:end])),
+                "converged": sum(status == "Converged" for status in res.exit_status[first:end]),
+                "solves": end - first,
+            }
+        )
+    return out
+
+
+def _duration(us: float) -> str:
+    """A time to three significant digits in the unit that suits it."""
+    for unit, scale in (("s", 1e6), ("ms", 1e3)):
+        if us >= scale:
+            return f"{us / scale:.3g} {unit}"
+    return f"{us:.3g} µs"
+
+
+def format_loop_phase_table(columns: dict[str, list[dict[str, Any]]]) -> str:
+    """Markdown: the closed loop by phase, one column per replay (its `loop_phases`), each cell the median time,
+    the median inner iterations and the converged solves of that phase."""
+    names = list(columns)
+    head = "| phase (steps) | " + " | ".join(names) + " |\n" + "|---|" + "---|" * len(names) + "\n"
+    rows = []
+    for k, (name, first, end) in enumerate(LOOP_PHASES):
+        cells = []
+        for column in names:
+            ph = columns[column][k]
+            cells.append(f"{_duration(ph['median_us'])}, {ph['inner_median']:.0f}, {ph['converged']}/{ph['solves']}")
+        rows.append(f"| {name} ({first}–{end - 1}) | " + " | ".join(cells) + " |")
+    return head + "\n".join(rows) + "\n"
+
+
+def loop_phase_columns(summaries: list[dict[str, Any]]) -> dict[str, list[dict[str, Any]]]:
+    """The closed-loop replays of `run_fleet_bench`'s summaries by phase, keyed 'atrgen n=3' etc."""
+    return {
+        name.split(" closed loop")[0]: r["loop_phases"]
+        for s in summaries
+        for name, r in s["runs"].items()
+        if "loop_phases" in r
+    }
+
+
 # -- the benchmark: atrgen against Optimization Engine on the same instances ---------------------------------
 
 #: OpEn's templates print the bounds as Python writes floats, so C's +inf becomes this (every clearance row of
@@ -394,17 +467,17 @@ def _build_atrgen(cfg: Any, out: Path, log: Callable[[str], None]) -> Path:
     return binary
 
 
-def _judged(res: Any, params: np.ndarray, refs: list[FleetSolution], reference: FleetIpopt) -> dict[str, Any]:
+def _judged(
+    res: Any, params: np.ndarray, refs: list[FleetSolution], reference: FleetIpopt
+) -> tuple[dict[str, Any], np.ndarray]:
     """The figures of one replay: times and iterations of every solve, the verdicts against IPOPT on the problems
-    IPOPT solves with every constraint held (the others have no hard-constrained reference)."""
-    from atrgen.bench import stats
-
-    verdicts = [
-        judge(sol, res.exit_status[k], reference.evaluate(res.solutions[k], params[k]))
-        for k, sol in enumerate(refs)
-        if _held(sol)
-    ]
-    return {
+    IPOPT solves with every constraint held (the others have no hard-constrained reference); and, per solve,
+    whether it is within the targets (False where it is not judged)."""
+    judged = [k for k, sol in enumerate(refs) if _held(sol)]
+    verdicts = [judge(refs[k], res.exit_status[k], reference.evaluate(res.solutions[k], params[k])) for k in judged]
+    within = np.zeros(len(refs), dtype=bool)
+    within[judged] = [v.ok for v in verdicts]
+    figures = {
         "wall": stats.time_summary(res.wall_s),
         "inner_iterations": stats.iteration_summary(res.inner_iterations),
         "outer_iterations": stats.iteration_summary(res.outer_iterations),
@@ -414,6 +487,17 @@ def _judged(res: Any, params: np.ndarray, refs: list[FleetSolution], reference: 
         "max_cost_gap": max(v.cost_gap for v in verdicts),
         "solves": len(verdicts),
     }
+    return figures, within
+
+
+def open_over_atrgen(
+    atrgen_s: np.ndarray, open_s: np.ndarray, atrgen_ok: np.ndarray, open_ok: np.ndarray
+) -> dict[str, Any]:
+    """OpEn / atrgen, ratio of the median solve times over the whole workload and, at equal accuracy, over only
+    the solves both got within the targets (`stats.ratio_where_both_ok`; None with 0 solves when there are none)."""
+    both, solves = stats.ratio_where_both_ok(open_s, atrgen_s, open_ok, atrgen_ok)
+    every = stats.ratio(float(np.median(open_s)), float(np.median(atrgen_s)))
+    return {"all": every, "both_within_targets": both, "both_within_targets_solves": solves}
 
 
 def run_fleet_bench(
@@ -431,9 +515,11 @@ def run_fleet_bench(
 
     Both solvers get the same problem (ALM form), the same settings (the built-in problem's) and the same
     workload; each program replays it `repeats` times, interleaved, and each solve's time is its median over
-    the passes (`harness.replay_interleaved`). Every solution is judged against IPOPT's by `judge`.
+    the passes (`harness.replay_interleaved`). Every solution is judged against IPOPT's by `judge`; the
+    speed ratio OpEn / atrgen is taken over all solves and over those both got within the targets
+    (`open_over_atrgen`).
     """
-    from atrgen.bench import opengen_peer, stats
+    from atrgen.bench import opengen_peer
     from atrgen.bench.formulation import BenchProblem
     from atrgen.bench.harness import Run, replay_interleaved
     from atrgen.bench.records import write_workload
@@ -502,10 +588,16 @@ def run_fleet_bench(
         replay_interleaved(
             [(runs[0], atrgen_bin, mode, ()), (runs[1], open_build["bench_binary"], mode, ())], workload, work, repeats
         )
+        walls, within = [], []
         for run in runs:
-            summary["runs"][run.name] = _judged(run.results, params, refs, reference)
-        a, o = (summary["runs"][r.name]["wall"]["median_us"] for r in runs)
-        summary["open_over_atrgen_median"][label] = stats.ratio(o, a)
+            if run.results is None:
+                raise BuildError(f"{run.name}: the replay left no results")
+            summary["runs"][run.name], ok = _judged(run.results, params, refs, reference)
+            if mode == "warm":
+                summary["runs"][run.name]["loop_phases"] = loop_phases(run.results)
+            walls.append(run.results.wall_s)
+            within.append(ok)
+        summary["open_over_atrgen_median"][label] = open_over_atrgen(walls[0], walls[1], within[0], within[1])
     return summary
 
 
@@ -513,14 +605,19 @@ def format_fleet_table(summaries: list[dict[str, Any]]) -> str:
     """The Markdown rows of docs/BENCHMARKS.md's fleet table."""
     head = (
         "| run | solves | median µs | p90 µs | max µs | inner it. median / max | converged | within targets (judged) "
-        "| max violation | max cost gap | OpEn / atrgen (median) |\n"
+        "| max violation | max cost gap | OpEn / atrgen, median (all; both within targets) |\n"
         "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|\n"
     )
     rows = []
     for s in summaries:
         for name, r in s["runs"].items():
             label = name.split(" ", 2)[2]
-            ratio = f"{s['open_over_atrgen_median'][label]:.2f}" if name.startswith("OpEn") else "—"
+            ratio = "—"
+            if name.startswith("OpEn"):
+                o = s["open_over_atrgen_median"][label]
+                both = o["both_within_targets"]
+                both_txt = "none both within" if both is None else f"{both:.2f} on {o['both_within_targets_solves']}"
+                ratio = f"{o['all']:.2f}; {both_txt}"
             rows.append(
                 f"| {name} | {r['wall']['n']} | {r['wall']['median_us']:.1f} | {r['wall']['p90_us']:.1f} | "
                 f"{r['wall']['max_us']:.1f} | {r['inner_iterations']['median']:.0f} / "
@@ -532,7 +629,7 @@ def format_fleet_table(summaries: list[dict[str, Any]]) -> str:
 
 def main(argv: list[str] | None = None) -> None:
     """`python -m atrgen.bench.fleet [--robots 3 --robots 4] [--count 60] [--repeats 5] [--no-loop] --out DIR`: the rows
-    of docs/BENCHMARKS.md, printed and written to DIR/fleet.md and DIR/fleet.json."""
+    of docs/BENCHMARKS.md (and the closed loop by phase), printed and written to DIR/fleet.md and DIR/fleet.json."""
     import json
 
     import click
@@ -550,6 +647,10 @@ def main(argv: list[str] | None = None) -> None:
 
         summaries = [run_fleet_bench(n, out, count, seed, repeats, log, loop) for n in robots]
         table = format_fleet_table(summaries)
+        phases = loop_phase_columns(summaries)
+        if phases:
+            table += "\nThe closed loop by phase (median wall time, median inner iterations, converged):\n\n"
+            table += format_loop_phase_table(phases)
         out.mkdir(parents=True, exist_ok=True)
         (out / "fleet.md").write_text(table, encoding="utf-8")
         (out / "fleet.json").write_text(json.dumps(summaries, indent=1, default=str), encoding="utf-8")
