@@ -6,13 +6,12 @@
 
 mod common;
 
-use atrgen_runtime::constraints::{BallInf, Rectangle};
+use atrgen_runtime::constraints::Rectangle;
 use atrgen_runtime::{
-    AlmSets, Dimensions, ExitStatus, Optimizer, ProblemFunctions, Settings, SolverError,
-    SolverStatus,
+    Dimensions, ExitStatus, Optimizer, ProblemFunctions, Settings, SolverError, SolverStatus,
 };
 use common::ROLLOUT_STAGES as N;
-use common::{identity_f1, max_abs_diff, projection_cost, rollout, rollout_adjoint, Fns};
+use common::{max_abs_diff, projection_onto_a_box, rollout, rollout_adjoint};
 
 /// Tracking p[0] with the rollout of tests/common (x_{k+1} = x_k + 0.1 sin u_k): nonquadratic,
 /// inputs in [-1, 1], so consecutive targets are a small MPC-like sequence.
@@ -141,31 +140,10 @@ fn the_first_continued_solve_and_one_after_an_error_are_plain_solves() {
     );
 }
 
-/// Projection of p onto [-1, 1]² with the box as ALM constraints: a p outside it takes several
-/// outer iterations.
-fn projection() -> Optimizer<Fns> {
-    let u_set = Rectangle::new(Some(vec![-10.0; 2]), Some(vec![10.0; 2])).unwrap();
-    let sets = AlmSets {
-        c: Box::new(Rectangle::new(Some(vec![-1.0; 2]), Some(vec![1.0; 2])).unwrap()),
-        y: Box::new(BallInf::new(None, 1e6).unwrap()),
-    };
-    let s = Settings {
-        tolerance: 1e-9,
-        initial_tolerance: 1e-9,
-        initial_penalty: 1.0,
-        penalty_update_factor: 5.0,
-        max_outer_iterations: 50,
-        delta_tolerance: 1e-9,
-        ..Settings::default()
-    };
-    let fns = Fns::new(2, 2, 2, 0, projection_cost, identity_f1);
-    Optimizer::new(fns, Box::new(u_set), Some(sets), s).unwrap()
-}
-
 #[test]
 fn no_continuation_after_several_outer_iterations_or_from_another_penalty() {
     // Its last L and pairs belong to ψ at the raised penalty, not to the next problem's start.
-    let mut opt = projection();
+    let mut opt = projection_onto_a_box(false);
     let mut u = [0.0, 0.0];
     let first = opt.solve(&[2.5, -0.4], &mut u, None, None).unwrap();
     assert_eq!(first.exit_status, ExitStatus::Converged);
@@ -173,7 +151,7 @@ fn no_continuation_after_several_outer_iterations_or_from_another_penalty() {
     let y: Vec<f64> = opt.multipliers().to_vec();
     let (u_start, p_next) = (u, [2.4, -0.35]);
 
-    let mut fresh = projection();
+    let mut fresh = projection_onto_a_box(false);
     let mut u_ref = u_start;
     let expected = fresh.solve(&p_next, &mut u_ref, Some(&y), None).unwrap();
     let evaluations = opt.problem().evaluations;
@@ -190,11 +168,11 @@ fn no_continuation_after_several_outer_iterations_or_from_another_penalty() {
     assert!(max_abs_diff(&u, &[1.0, -0.35]) < 1e-8, "{u:?}");
 
     // Converged in one outer iteration at c = 1, but the next solve starts at c = 3.
-    let mut opt = projection();
+    let mut opt = projection_onto_a_box(false);
     let mut u = [0.0, 0.0];
     let inside = opt.solve(&[0.5, 0.2], &mut u, None, None).unwrap();
     assert_eq!(inside.num_outer_iterations, 1);
-    let mut fresh = projection();
+    let mut fresh = projection_onto_a_box(false);
     let mut u_ref = u;
     let expected = fresh
         .solve(&[0.6, 0.1], &mut u_ref, None, Some(3.0))

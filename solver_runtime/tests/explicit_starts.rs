@@ -6,31 +6,9 @@
 
 mod common;
 
-use atrgen_runtime::constraints::{BallInf, Rectangle};
-use atrgen_runtime::{AlmSets, ExitStatus, Optimizer, Settings};
-use common::{identity_f1, projection_cost, Fns};
-
-/// Projection of p onto the box [-1, 1]², the box as ALM constraints F1 = u ∈ C, with
-/// per-constraint penalties (`exact_penalty`, C and Y boxes) or one shared c.
-fn projection_onto_a_box(exact_penalty: bool) -> Optimizer<Fns> {
-    let u_set = Rectangle::new(Some(vec![-10.0; 2]), Some(vec![10.0; 2])).unwrap();
-    let sets = AlmSets {
-        c: Box::new(Rectangle::new(Some(vec![-1.0; 2]), Some(vec![1.0; 2])).unwrap()),
-        y: Box::new(BallInf::new(None, 1e6).unwrap()),
-    };
-    let s = Settings {
-        tolerance: 1e-9,
-        initial_tolerance: 1e-9,
-        initial_penalty: 1.0,
-        penalty_update_factor: 5.0,
-        max_outer_iterations: 50,
-        delta_tolerance: 1e-9,
-        exact_penalty,
-        ..Settings::default()
-    };
-    let fns = Fns::new(2, 2, 2, 0, projection_cost, identity_f1);
-    Optimizer::new(fns, Box::new(u_set), Some(sets), s).unwrap()
-}
+use atrgen_runtime::constraints::Rectangle;
+use atrgen_runtime::{ExitStatus, Optimizer, Settings};
+use common::{projection_onto_a_box, Fns};
 
 #[test]
 fn a_solve_with_explicit_starts_does_not_depend_on_the_solves_before_it() {

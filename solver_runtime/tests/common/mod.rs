@@ -1,7 +1,8 @@
 //! Problems given as plain functions, for the integration tests.
 #![allow(dead_code)]
 
-use atrgen_runtime::{Dimensions, ProblemFunctions, SolverError};
+use atrgen_runtime::constraints::{BallInf, Rectangle};
+use atrgen_runtime::{AlmSets, Dimensions, Optimizer, ProblemFunctions, Settings, SolverError};
 
 /// f and grad = ∇f + J1ᵀ w1 + J2ᵀ w2, as in `ProblemFunctions::cost_gradient`.
 pub type CostFn = fn(&[f64], &[f64], &[f64], &[f64], &mut [f64]) -> f64;
@@ -90,6 +91,29 @@ pub fn projection_cost(u: &[f64], p: &[f64], w1: &[f64], _: &[f64], g: &mut [f64
 /// F1(u) = u.
 pub fn identity_f1(u: &[f64], _: &[f64], f1: &mut [f64], _: &mut [f64]) {
     f1.copy_from_slice(u);
+}
+
+/// Projection of p onto the box [-1, 1]², the box as ALM constraints F1 = u ∈ C (a p outside it
+/// takes several outer iterations), with per-constraint penalties (`exact_penalty`, C and Y
+/// boxes) or one shared c.
+pub fn projection_onto_a_box(exact_penalty: bool) -> Optimizer<Fns> {
+    let u_set = Rectangle::new(Some(vec![-10.0; 2]), Some(vec![10.0; 2])).unwrap();
+    let sets = AlmSets {
+        c: Box::new(Rectangle::new(Some(vec![-1.0; 2]), Some(vec![1.0; 2])).unwrap()),
+        y: Box::new(BallInf::new(None, 1e6).unwrap()),
+    };
+    let s = Settings {
+        tolerance: 1e-9,
+        initial_tolerance: 1e-9,
+        initial_penalty: 1.0,
+        penalty_update_factor: 5.0,
+        max_outer_iterations: 50,
+        delta_tolerance: 1e-9,
+        exact_penalty,
+        ..Settings::default()
+    };
+    let fns = Fns::new(2, 2, 2, 0, projection_cost, identity_f1);
+    Optimizer::new(fns, Box::new(u_set), Some(sets), s).unwrap()
 }
 
 /// Stages of [`rollout`], the small problem of the fused-evaluation tests (fused.rs, fused_alm.rs).
