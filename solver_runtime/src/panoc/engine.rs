@@ -21,11 +21,11 @@ const MAX_LIPSCHITZ_BACKTRACKS: usize = 80;
 const MAX_LINE_SEARCH: usize = 10;
 /// A continued solve keeps this many of the previous solve's newest L-BFGS pairs. The older ones
 /// describe ψ further from the new solution; keeping 2, 5, 10 or all 30 gave the same iterations
-/// on the fleet's closed loop and 5 the fewest on case 2 after 2 (docs/BENCHMARKS.md).
+/// on the fleet's closed loop, and 2 or 5 the fewest instructions on case 2 (docs/BENCHMARKS.md).
 const CONTINUED_PAIRS: usize = 5;
 /// ... and only where the new start's ‖R‖∞ is within this many tolerances: where the problem
 /// barely moved (robots waiting at an obstacle: one iteration instead of four). Where it moved
-/// (sensor noise, a moving reference) the old pairs cost iterations: +9 % on case 3, +13 % of the
+/// (sensor noise, a moving reference) the old pairs cost iterations: +9 % on case 3, +19 % of the
 /// instructions on the case-2 replay, which 10 (or 100) tolerances avoid (docs/BENCHMARKS.md).
 const CONTINUED_PAIRS_NEAR: f64 = 10.0;
 
