@@ -7,60 +7,33 @@
 mod common;
 
 use atrgen_runtime::constraints::Rectangle;
-use atrgen_runtime::{
-    Dimensions, ExitStatus, Optimizer, ProblemFunctions, Settings, SolverError, SolverStatus,
-};
+use atrgen_runtime::{ExitStatus, Optimizer, Settings, SolverStatus};
 use common::ROLLOUT_STAGES as N;
-use common::{max_abs_diff, projection_onto_a_box, rollout, rollout_adjoint};
+use common::{max_abs_diff, projection_onto_a_box, rollout, rollout_adjoint, Fns};
 
 /// Tracking p[0] with the rollout of tests/common (x_{k+1} = x_k + 0.1 sin u_k): nonquadratic,
 /// inputs in [-1, 1], so consecutive targets are a small MPC-like sequence.
-struct Tracking {
-    evaluations: usize,
+fn tracking_cost(u: &[f64], p: &[f64], _: &[f64], _: &[f64], g: &mut [f64]) -> f64 {
+    let mut x = [0.0; N + 1];
+    let f = rollout(u, p, &mut x);
+    rollout_adjoint(u, p, &x, &[0.0; N], g);
+    f
 }
 
-impl ProblemFunctions for Tracking {
-    fn dimensions(&self) -> Dimensions {
-        Dimensions {
-            n_u: N,
-            n_p: 1,
-            n_f1: 0,
-            n_f2: 0,
-        }
-    }
-    fn constraints(
-        &mut self,
-        _: &[f64],
-        _: &[f64],
-        _: &mut [f64],
-        _: &mut [f64],
-    ) -> Result<(), SolverError> {
-        Ok(())
-    }
-    fn cost_gradient(
-        &mut self,
-        u: &[f64],
-        p: &[f64],
-        _: &[f64],
-        _: &[f64],
-        g: &mut [f64],
-    ) -> Result<f64, SolverError> {
-        self.evaluations += 1;
-        let mut x = [0.0; N + 1];
-        let f = rollout(u, p, &mut x);
-        rollout_adjoint(u, p, &x, &[0.0; N], g);
-        Ok(f)
-    }
-}
-
-fn tracking() -> Optimizer<Tracking> {
+fn tracking() -> Optimizer<Fns> {
     let u_set = Rectangle::new(Some(vec![-1.0; N]), Some(vec![1.0; N])).unwrap();
     let s = Settings {
         tolerance: 1e-9,
         initial_tolerance: 1e-9,
         ..Settings::default()
     };
-    Optimizer::new(Tracking { evaluations: 0 }, Box::new(u_set), None, s).unwrap()
+    Optimizer::new(
+        Fns::unconstrained(N, 1, tracking_cost),
+        Box::new(u_set),
+        None,
+        s,
+    )
+    .unwrap()
 }
 
 /// Targets that drift, stand still (as robots waiting), jump, and drift again.

@@ -67,11 +67,14 @@ impl ProblemFunctions for TwoCalls {
     }
 }
 
-/// One rollout per evaluation, the weights computed from F1 as the trait documents.
+/// One rollout per evaluation, the weights computed from F1 as the trait documents; with
+/// `value_alone`, ψ's value alone too (`cost_constraints`: one rollout, no adjoint).
 #[derive(Default)]
 struct Fused {
     inner: TwoCalls,
     fused_calls: usize,
+    value_alone: bool,
+    value_calls: usize,
 }
 
 impl ProblemFunctions for Fused {
@@ -125,49 +128,6 @@ impl ProblemFunctions for Fused {
         rollout_adjoint(u, p, &x, &w1, g);
         Ok(Some(f))
     }
-}
-
-/// [`Fused`] that also gives ψ's value alone (`cost_constraints`): one rollout, no adjoint.
-#[derive(Default)]
-struct ValueToo {
-    fused: Fused,
-    value_calls: usize,
-}
-
-impl ProblemFunctions for ValueToo {
-    fn dimensions(&self) -> Dimensions {
-        self.fused.dimensions()
-    }
-    fn constraints(
-        &mut self,
-        u: &[f64],
-        p: &[f64],
-        f1: &mut [f64],
-        f2: &mut [f64],
-    ) -> Result<(), SolverError> {
-        self.fused.constraints(u, p, f1, f2)
-    }
-    fn cost_gradient(
-        &mut self,
-        u: &[f64],
-        p: &[f64],
-        w1: &[f64],
-        w2: &[f64],
-        g: &mut [f64],
-    ) -> Result<f64, SolverError> {
-        self.fused.cost_gradient(u, p, w1, w2, g)
-    }
-    fn augmented_cost_gradient(
-        &mut self,
-        u: &[f64],
-        p: &[f64],
-        weights: AugmentedWeights<'_>,
-        f1: &mut [f64],
-        f2: &mut [f64],
-        g: &mut [f64],
-    ) -> Result<Option<f64>, SolverError> {
-        self.fused.augmented_cost_gradient(u, p, weights, f1, f2, g)
-    }
     fn cost_constraints(
         &mut self,
         u: &[f64],
@@ -175,6 +135,9 @@ impl ProblemFunctions for ValueToo {
         f1: &mut [f64],
         _: &mut [f64],
     ) -> Result<Option<f64>, SolverError> {
+        if !self.value_alone {
+            return Ok(None);
+        }
         self.value_calls += 1;
         let mut x = [0.0; N + 1];
         let f = rollout(u, p, &mut x);
@@ -204,7 +167,11 @@ fn check_same_solves(settings: Settings) {
     let mut two = Optimizer::new(TwoCalls::default(), u_a, alm_a, settings).unwrap();
     let mut fused = Optimizer::new(Fused::default(), u_b, alm_b, settings).unwrap();
     let (u_c, alm_c) = sets();
-    let mut value_too = Optimizer::new(ValueToo::default(), u_c, alm_c, settings).unwrap();
+    let value_alone = Fused {
+        value_alone: true,
+        ..Fused::default()
+    };
+    let mut value_too = Optimizer::new(value_alone, u_c, alm_c, settings).unwrap();
     let (mut u_two, mut u_fused, mut u_value) = ([0.3; N], [0.3; N], [0.3; N]);
     let mut warm: Option<(Vec<f64>, f64)> = None;
     // p far outside the ring pulls the states out of C: the band binds at every stage.
@@ -255,12 +222,12 @@ fn check_same_solves(settings: Settings) {
     let v = value_too.problem();
     assert!(v.value_calls > 0, "no value-only evaluation");
     assert!(
-        v.fused.fused_calls < f.fused_calls,
+        v.fused_calls < f.fused_calls,
         "fused calls with value-only evaluations {} vs without {}",
-        v.fused.fused_calls,
+        v.fused_calls,
         f.fused_calls
     );
-    assert!(v.fused.fused_calls + v.value_calls >= f.fused_calls);
+    assert!(v.fused_calls + v.value_calls >= f.fused_calls);
 }
 
 #[test]
