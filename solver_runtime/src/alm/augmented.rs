@@ -139,14 +139,8 @@ impl<P: ProblemFunctions> Oracle for AugmentedCost<'_, P> {
         let Some(f) = self.problem.cost_constraints(u, self.p, self.f1, self.f2)? else {
             return Ok(None);
         };
-        let (dist_sq, f2_sq) = if self.f1.is_empty() {
-            let f2_sq = scale_penalty_weights(self.c, self.f2);
-            check_terms(0.0, f2_sq)?;
-            self.last_terms = (0.0, f2_sq);
-            (0.0, f2_sq)
-        } else {
-            self.terms_from_values()?
-        };
+        // Without F1 (no C) this is the penalty form's c·F2 and ‖F2‖² alone.
+        let (dist_sq, f2_sq) = self.terms_from_values()?;
         Ok(Some((f + 0.5 * self.c * (dist_sq + f2_sq), f)))
     }
 
