@@ -4,3 +4,4 @@
 
 pub(crate) mod cache;
 pub(crate) mod engine;
+pub(crate) mod riccati;
