@@ -5,3 +5,4 @@
 pub(crate) mod cache;
 pub(crate) mod engine;
 pub(crate) mod riccati;
+mod riccati_sized;

@@ -20,8 +20,7 @@
 //! With H_FF = L Lᵀ, M = L⁻¹ H_Fx and m = L⁻¹ h_F the corrections are Mᵀ M and Mᵀ m.
 //! Every matrix is row-major; stage 0 needs only its feedforward term, since Δx_0 = 0.
 
-// The PANOC direction that uses it lands next; nothing calls it yet.
-#![allow(dead_code)]
+use super::riccati_sized;
 
 /// A reduced Hessian block H_FF was not positive definite (or the data were not finite), so the
 /// Gauss–Newton direction does not exist; the caller takes another step.
@@ -30,7 +29,7 @@ pub(crate) struct NotPositiveDefinite;
 
 /// Cholesky pivots at or below this fraction of the block's largest diagonal entry count as
 /// zero: the block is singular to working precision.
-const PIVOT_RELATIVE_TOLERANCE: f64 = 1e-12;
+pub(super) const PIVOT_RELATIVE_TOLERANCE: f64 = 1e-12;
 
 /// Workspace of the recursion for `stages` stages of `nx` states and `nu` inputs.
 #[derive(Debug)]
@@ -105,8 +104,49 @@ impl Riccati {
 
     /// Writes the minimiser into the free entries of `step`, whose fixed entries (given on
     /// entry) are left as they are. On `Err` the free entries are unspecified.
+    ///
+    /// The formations' sizes (nx = 3n, nu = 2n for n = 1..8 unicycles) run a copy of the
+    /// recursion compiled for them (`riccati_sized`, 5–9× fewer instructions); others this one.
     #[allow(clippy::too_many_arguments)] // the six stage matrices, the free set and the step
     pub(crate) fn solve(
+        &mut self,
+        a: &[f64],
+        b: &[f64],
+        q: &[f64],
+        r: &[f64],
+        s: &[f64],
+        g: &[f64],
+        fixed: &[bool],
+        step: &mut [f64],
+    ) -> Result<(), NotPositiveDefinite> {
+        macro_rules! sized {
+            ($(($nx:literal, $nu:literal)),*) => {
+                match (self.nx, self.nu) {
+                    $(($nx, $nu) => {
+                        return riccati_sized::solve::<$nx, $nu>(
+                            a, b, q, r, s, g, fixed, step, &mut self.gains, &mut self.offsets,
+                        )
+                    })*
+                    _ => {}
+                }
+            };
+        }
+        sized!(
+            (3, 2),
+            (6, 4),
+            (9, 6),
+            (12, 8),
+            (15, 10),
+            (18, 12),
+            (21, 14),
+            (24, 16)
+        );
+        self.solve_general(a, b, q, r, s, g, fixed, step)
+    }
+
+    /// The recursion for any sizes.
+    #[allow(clippy::too_many_arguments)]
+    fn solve_general(
         &mut self,
         a: &[f64],
         b: &[f64],
@@ -524,20 +564,36 @@ mod tests {
             }
         }
 
+        /// The minimiser by `solve`; where it takes the compiled-size recursion, the general
+        /// one must agree with it (both Err, or steps within 1e-11 relative).
         fn riccati(&self) -> Result<Vec<f64>, NotPositiveDefinite> {
             let mut solver = Riccati::new(self.n, self.nx, self.nu);
-            let mut step = self.step.clone();
-            solver.solve(
-                &self.a,
-                &self.b,
-                &self.q,
-                &self.r,
-                &self.s,
-                &self.g,
-                &self.fixed,
-                &mut step,
-            )?;
-            Ok(step)
+            let run = |solver: &mut Riccati, general: bool| {
+                let mut step = self.step.clone();
+                let (a, b, q, r, s, g, f) = (
+                    &self.a,
+                    &self.b,
+                    &self.q,
+                    &self.r,
+                    &self.s,
+                    &self.g,
+                    &self.fixed,
+                );
+                let result = if general {
+                    solver.solve_general(a, b, q, r, s, g, f, &mut step)
+                } else {
+                    solver.solve(a, b, q, r, s, g, f, &mut step)
+                };
+                result.map(|()| step)
+            };
+            let chosen = run(&mut solver, false);
+            let general = run(&mut solver, true);
+            match (&chosen, &general) {
+                (Ok(x), Ok(y)) => assert_close(x, y, 1e-11),
+                (Err(_), Err(_)) => {}
+                _ => panic!("the two recursions disagree: {chosen:?} against {general:?}"),
+            }
+            chosen
         }
 
         /// States Δx_1..Δx_N of the rollout of `u` from Δx_0 = 0.
@@ -758,7 +814,19 @@ mod tests {
 
     #[test]
     fn other_sizes_match_the_dense_solve() {
-        for (n, nx, nu) in [(1, 1, 1), (4, 3, 5), (10, 3, 5), (3, 1, 2), (2, 5, 1)] {
+        // (3, 2), (9, 6), (12, 8) and (24, 16) run the compiled-size recursion too.
+        let sizes = [
+            (1, 1, 1),
+            (4, 3, 5),
+            (10, 3, 5),
+            (3, 1, 2),
+            (2, 5, 1),
+            (5, 3, 2),
+            (6, 9, 6),
+            (4, 12, 8),
+            (2, 24, 16),
+        ];
+        for (n, nx, nu) in sizes {
             for (seed, fraction) in [(40, 0.0), (41, 0.3), (42, 0.3), (43, 0.6)] {
                 let problem = Problem::random(seed, n, nx, nu, fraction);
                 if problem.fixed.iter().all(|&f| f) {
