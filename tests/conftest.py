@@ -52,6 +52,21 @@ def atr_formation_crate(tmp_path_factory: pytest.TempPathFactory, require_cargo:
 
 
 @pytest.fixture(scope="session")
+def atr_formation_gauss_newton_crate(tmp_path_factory: pytest.TempPathFactory, require_cargo: str) -> Path:
+    """The two-ATR crate with `[solver] gauss_newton = true` (PANOC along the Gauss–Newton direction)."""
+    from atrgen.build import build_spec
+    from atrgen.formation import FormationConfig, formation_solver_settings
+    from atrgen.problems import formation_spec
+    from atrgen.settings import BuildSettings
+
+    spec = formation_spec(FormationConfig(solver=formation_solver_settings(gauss_newton=True)))
+    out = tmp_path_factory.mktemp("crates") / "atr_gauss_newton"
+    result = build_spec(spec, BuildSettings(name="atr_gauss_newton", out_dir=out))
+    assert result.binary is not None and result.binary.is_file()
+    return out
+
+
+@pytest.fixture(scope="session")
 def atr_formation_python(atr_formation_crate: Path) -> Path:
     """`atr_formation_crate` with its Python extension built too (`atrgen build --python`), once per session."""
     from atrgen.build import build_spec

@@ -61,12 +61,14 @@ def test_band_violation_is_the_distance_outside_the_band() -> None:
 
 
 @pytest.mark.cargo
-def test_default_solver_holds_the_band_against_ipopt(references, atr_formation_crate) -> None:
+@pytest.mark.parametrize("crate", ["atr_formation_crate", "atr_formation_gauss_newton_crate"])
+def test_solver_holds_the_band_against_ipopt(references, crate: str, request: pytest.FixtureRequest) -> None:
+    """The default solver (L-BFGS directions) and the same problem with `gauss_newton = true`."""
     from atrgen.client import SolverServer
 
     insts, refs, ref = references
     failures, times, edge_stages, other_basin = [], [], [], []
-    with SolverServer(atr_formation_crate) as server, server.client() as client:
+    with SolverServer(request.getfixturevalue(crate)) as server, server.client() as client:
         for inst, rs in zip(insts, refs, strict=True):
             u0 = np.tile(inst.p[6 + 6 * 11 :][:4], 10)  # a cold start: the reference inputs
             r = client.solve(inst.p, initial_guess=u0, initial_y=np.zeros(10), initial_penalty=1000.0)

@@ -58,7 +58,7 @@ use atrgen_runtime::Settings;
 use std::io::BufRead;
 use std::time::Duration;
 
-// One JSON-free line per case: 12 values in SolverSettings field order (ints as integers, bools as words).
+// One JSON-free line per case: 13 values in SolverSettings field order (ints as integers, bools as words).
 fn main() {
     for line in std::io::stdin().lock().lines() {
         let line = line.expect("stdin");
@@ -83,6 +83,7 @@ fn main() {
                     max_duration: d,
                     lbfgs_memory: n(10),
                     exact_penalty: v[11].parse::<bool>().expect("bool"),
+                    gauss_newton: v[12].parse::<bool>().expect("bool"),
                 };
                 match s.validate() {
                     Ok(()) => "ok".to_string(),

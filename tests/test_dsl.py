@@ -237,6 +237,7 @@ def test_sets_render_rust_and_report_dimensions() -> None:
         ("max_duration", 1e-12, r"max_duration: got 1e-12, expected a number in \[1e-09, 1000000000.0\]"),
         ("lbfgs_memory", 0, r"lbfgs_memory: got 0, expected an integer in \[1, 1000\]"),
         ("lbfgs_memory", True, r"lbfgs_memory: got True"),
+        ("gauss_newton", 1, r"gauss_newton: got 1, expected true or false"),
     ],
 )
 def test_solver_settings_ranges(field: str, value: object, match: str) -> None:

@@ -15,6 +15,8 @@ helpers are prefixed `NAME__` and the generated code keeps no mutable state):
   `NAME_alm_psi_grad(u, p, y, c1, c2, soft) -> (f, F1, F2, grad)` with grad = ∇f + J_F1ᵀ w1 + c2 J_F2ᵀ F2,
   w1 = c1 ∘ (t − Π_C t), t = F1 + y / c1, projected onto Y when soft = 1 (the exact penalty): the weights
   the runtime computes from F1, so F1, F2 and ∇ψ again share one rollout.
+- only with `SolverSettings.gauss_newton`: `NAME_stage_model(u, p) -> (A, B, Q, R, S, J1, J2, F1, F2)`, the
+  stage-wise model of the Gauss–Newton direction (`atrgen.stage_model`).
 
 Common subexpressions are eliminated (`cse`), and the output is byte-for-byte deterministic.
 """
@@ -33,6 +35,7 @@ from atrgen import __version__
 from atrgen.constraints import BallInf, Constraint, Rectangle
 from atrgen.errors import CodegenError
 from atrgen.problem import Problem
+from atrgen.stage_model import build_stage_model
 
 __all__ = [
     "WorkSizes",
@@ -79,6 +82,8 @@ class GeneratedC:
     psi_grad_work: WorkSizes | None = None
     #: Buffer sizes of `NAME_alm_psi_grad`, None when it is not generated (no F1, or C or Y not a box).
     alm_psi_grad_work: WorkSizes | None = None
+    #: Buffer sizes of `NAME_stage_model`, None when it is not generated (no `gauss_newton`).
+    stage_model_work: WorkSizes | None = None
 
 
 def build_functions(problem: Problem, name: str) -> tuple[ca.Function, ca.Function, ca.Function]:
@@ -203,11 +208,13 @@ def _work(header: str, fn_name: str) -> WorkSizes:
     return WorkSizes(sizes["ARG"], sizes["RES"], sizes["IW"], sizes["W"])
 
 
-def generate_c(problem: Problem, name: str) -> GeneratedC:
-    """Generate `NAME_functions.c` / `.h` for `problem` (in memory; `render` writes them)."""
+def generate_c(problem: Problem, name: str, stage_model: bool = False) -> GeneratedC:
+    """Generate `NAME_functions.c` / `.h` for `problem` (in memory; `render` writes them); with `stage_model`
+    also `NAME_stage_model` (the caller checked `gauss_newton_unavailable`)."""
     cost_grad, constraints, cost_constraints = build_functions(problem, name)
     psi_grad = build_psi_grad(problem, name)
     alm_psi_grad = build_alm_psi_grad(problem, name)
+    model = build_stage_model(problem, name) if stage_model else None
     c_name = f"{name}_functions.c"
     h_name = f"{name}_functions.h"
     opts = {
@@ -231,6 +238,8 @@ def generate_c(problem: Problem, name: str) -> GeneratedC:
             gen.add(psi_grad)
         if alm_psi_grad is not None:
             gen.add(alm_psi_grad)
+        if model is not None:
+            gen.add(model)
         with tempfile.TemporaryDirectory(prefix="atrgen-cg-") as tmp:
             gen.generate(tmp + "/")
             c_src = (Path(tmp) / c_name).read_text(encoding="utf-8")
@@ -249,6 +258,7 @@ def generate_c(problem: Problem, name: str) -> GeneratedC:
         cost_constraints_work=_work(h_src, cost_constraints.name()),
         psi_grad_work=None if psi_grad is None else _work(h_src, psi_grad.name()),
         alm_psi_grad_work=None if alm_psi_grad is None else _work(h_src, alm_psi_grad.name()),
+        stage_model_work=None if model is None else _work(h_src, model.name()),
     )
 
 

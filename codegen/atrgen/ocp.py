@@ -21,6 +21,7 @@ import numpy as np
 from atrgen.constraints import CartesianProduct, Constraint, NoConstraints, Rectangle
 from atrgen.errors import ConfigError
 from atrgen.problem import Problem
+from atrgen.stage_model import StageRows, stage_structure
 
 __all__ = [
     "OptimalControlProblem",
@@ -358,15 +359,22 @@ class OptimalControlProblem:
         f2_rows: list[Any] = []
         f1_rows: list[Any] = []
         c_parts: list[tuple[int, Constraint]] = []
+        # The same rows in one stage's own symbols, for the stage model (Gauss–Newton direction).
+        x_sym, u_sym = ca.SX.sym("x", nx), ca.SX.sym("u_stage", nu)
+        f1_stage_rows: list[StageRows] = []
+        f2_stage_rows: list[StageRows] = []
         for k, pc in enumerate(self.path_constraints):
             for i in pc.stages:
                 ui = us[i] if i < n else None
                 expr = _column_any(f"path constraint {k} at stage {i}", pc.fn(xs[i], ui, params, i))
+                local = StageRows(i, _column_any("", pc.fn(x_sym, u_sym if i < n else None, params, i)))
                 if pc.c_set is None:
                     f2_rows.append(expr)
+                    f2_stage_rows.append(local)
                 else:
                     pc.c_set.check_dimension(expr.numel(), f"C of path constraint {k}")
                     f1_rows.append(expr)
+                    f1_stage_rows.append(local)
                     c_parts.append((expr.numel(), pc.c_set))
         if f2_rows:
             prob = prob.with_penalty_constraints(ca.vertcat(*f2_rows))
@@ -380,7 +388,24 @@ class OptimalControlProblem:
                     ends.append(total)
                 c_set = CartesianProduct(tuple(ends), tuple(s for _, s in c_parts))
             prob = prob.with_aug_lagrangian_constraints(ca.vertcat(*f1_rows), c_set)
-        return prob
+        stages = stage_structure(
+            nx,
+            nu,
+            self.step_function(),
+            float(self.ts),
+            xs,
+            us,
+            p,
+            self.stage_cost,
+            self.terminal_cost,
+            f1_stage_rows,
+            f2_stage_rows,
+            prob.f1_expr(),
+            prob.f2_expr(),
+            x_sym,
+            u_sym,
+        )
+        return replace(prob, stages=stages)
 
 
 def _column_any(name: str, e: Any) -> ca.SX:

@@ -6,12 +6,16 @@ can be shared and specialised without surprises.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
+from typing import TYPE_CHECKING
 
 import casadi as ca
 
 from atrgen.constraints import Constraint, NoConstraints
 from atrgen.errors import ConfigError
+
+if TYPE_CHECKING:
+    from atrgen.stage_model import StageStructure
 
 __all__ = ["Problem", "Dimensions"]
 
@@ -104,6 +108,9 @@ class Problem:
     c_set: Constraint | None = None
     y_set: Constraint | None = None
     f2: ca.SX | ca.MX | None = None
+    #: The stages of the optimal-control problem this was lowered from (`OptimalControlProblem.to_problem`),
+    #: for the Gauss–Newton direction; None for a problem written directly.
+    stages: StageStructure | None = field(default=None, compare=False, repr=False)
 
     def __post_init__(self) -> None:
         u = _check_symbol("u", self.u)

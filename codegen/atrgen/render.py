@@ -28,6 +28,7 @@ from atrgen.cross import cargo_config
 from atrgen.errors import CodegenError, ConfigError
 from atrgen.problem import Problem
 from atrgen.settings import BuildSettings, SolverSettings
+from atrgen.stage_model import gauss_newton_unavailable
 
 __all__ = [
     "RenderedCrate",
@@ -240,6 +241,8 @@ def _context(
         "cost_constraints_work": gen.cost_constraints_work,
         "psi_grad_work": gen.psi_grad_work,
         "alm_psi_grad_work": gen.alm_psi_grad_work,
+        "stage_model_work": gen.stage_model_work,
+        "stages": problem.stages if gen.stage_model_work else None,
         "bins": bins,
     }
 
@@ -278,7 +281,9 @@ def render_crate(
     if not isinstance(problem, Problem):
         raise ConfigError(f"problem: got {type(problem).__name__}, expected an atrgen Problem")
     solver = solver or SolverSettings()
-    gen = generate_c(problem, build.name)
+    if solver.gauss_newton and (why := gauss_newton_unavailable(problem)) is not None:
+        raise ConfigError(f"SolverSettings.gauss_newton: got true, expected false for this problem: {why}")
+    gen = generate_c(problem, build.name, stage_model=solver.gauss_newton)
     templates = template_files()
     runtime = runtime_files()
     bins = sorted(rel[len("src/bin/") : -len(".rs.jinja")] for rel, _ in templates if rel.startswith("src/bin/"))

@@ -66,6 +66,9 @@ class SolverSettings:
     lbfgs_memory: int = 10
     # Y is the weight of an exact penalty on F1 ∈ C (a soft constraint); see the runtime's Settings.
     exact_penalty: bool = False
+    # PANOC's direction: L-BFGS (false) or the Gauss–Newton model solved over the stages (true), which needs a
+    # problem lowered from an OptimalControlProblem with a box U (the crate then has NAME_stage_model).
+    gauss_newton: bool = False
 
     def __post_init__(self) -> None:
         inf = math.inf
@@ -95,6 +98,8 @@ class SolverSettings:
         _int_in("lbfgs_memory", self.lbfgs_memory, 1, 1000)
         if not isinstance(self.exact_penalty, bool):
             raise ConfigError(f"SolverSettings.exact_penalty: got {self.exact_penalty!r}, expected true or false")
+        if not isinstance(self.gauss_newton, bool):
+            raise ConfigError(f"SolverSettings.gauss_newton: got {self.gauss_newton!r}, expected true or false")
         for f in fields(self):
             v = getattr(self, f.name)
             if f.type == "float" and isinstance(v, int):

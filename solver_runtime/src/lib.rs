@@ -58,6 +58,8 @@ pub use alm::{AlmSets, Optimizer};
 pub use constraints::Constraint;
 pub use error::{check_len, SolverError};
 pub use panoc::engine::PanocIterate;
-pub use problem::{scale_penalty_weights, AugmentedWeights, Dimensions, ProblemFunctions};
+pub use problem::{
+    scale_penalty_weights, AugmentedWeights, Dimensions, ProblemFunctions, StageLayout, StageModel,
+};
 pub use settings::Settings;
 pub use status::{ExitStatus, SolverStatus};

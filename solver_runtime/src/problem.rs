@@ -29,6 +29,77 @@ pub struct AugmentedWeights<'a> {
     pub soft: bool,
 }
 
+/// How a single-shooting problem's decision vector and constraint rows map to the stages of
+/// its horizon: u = (u_0, …, u_{N−1}), x_0 fixed by p, x_{k+1} = step(x_k, u_k, p), and each
+/// F1 / F2 row a function of one stage's (x_k, u_k). With it the optimizer can solve the
+/// Gauss–Newton model of ψ by a Riccati recursion (`Settings::gauss_newton`).
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct StageLayout {
+    /// N, the number of stages (n_u = N · nu).
+    pub stages: usize,
+    /// States per stage.
+    pub nx: usize,
+    /// Inputs per stage.
+    pub nu: usize,
+    /// The stage (0..=N) of every F1 row, in row order.
+    pub f1_stages: Vec<usize>,
+    /// The stage (0..=N) of every F2 row, in row order.
+    pub f2_stages: Vec<usize>,
+}
+
+/// The stage-wise model of a problem at a point u, as [`ProblemFunctions::stage_model`] writes
+/// it. Every matrix is row-major; the lengths follow from the [`StageLayout`].
+#[derive(Clone, Debug)]
+pub struct StageModel {
+    /// A_k = ∂x_{k+1}/∂x_k (nx × nx), k = 0..N−1.
+    pub a: Vec<f64>,
+    /// B_k = ∂x_{k+1}/∂u_k (nx × nu), k = 0..N−1.
+    pub b: Vec<f64>,
+    /// ∇²_xx of the cost terms of x_k (nx × nx), k = 1..N (the stage costs, then the terminal one).
+    pub q: Vec<f64>,
+    /// ∇²_uu of the stage cost k (nu × nu), k = 0..N−1.
+    pub r: Vec<f64>,
+    /// ∇²_ux of the stage cost k (nu × nx), k = 0..N−1.
+    pub s: Vec<f64>,
+    /// Each F1 row's gradient with respect to its stage's (x, u) (n_f1 × (nx + nu)).
+    pub j1: Vec<f64>,
+    /// Each F2 row's gradient with respect to its stage's (x, u) (n_f2 × (nx + nu)).
+    pub j2: Vec<f64>,
+    /// F1(u, p) and F2(u, p).
+    pub f1: Vec<f64>,
+    /// See `f1`.
+    pub f2: Vec<f64>,
+}
+
+impl StageModel {
+    /// Zeroed buffers for `layout`.
+    pub fn new(layout: &StageLayout) -> Self {
+        let (n, nx, nu) = (layout.stages, layout.nx, layout.nu);
+        let z = |len: usize| vec![0.0; len];
+        StageModel {
+            a: z(n * nx * nx),
+            b: z(n * nx * nu),
+            q: z(n * nx * nx),
+            r: z(n * nu * nu),
+            s: z(n * nu * nx),
+            j1: z(layout.f1_stages.len() * (nx + nu)),
+            j2: z(layout.f2_stages.len() * (nx + nu)),
+            f1: z(layout.f1_stages.len()),
+            f2: z(layout.f2_stages.len()),
+        }
+    }
+
+    /// The number of f64 held.
+    pub fn floats(&self) -> usize {
+        [
+            &self.a, &self.b, &self.q, &self.r, &self.s, &self.j1, &self.j2, &self.f1, &self.f2,
+        ]
+        .iter()
+        .map(|v| v.len())
+        .sum()
+    }
+}
+
 /// `min f(u,p)  s.t.  u ∈ U,  F1(u,p) ∈ C,  F2(u,p) = 0`.
 ///
 /// For a problem with F1 (n_f1 > 0) the optimizer calls
@@ -117,6 +188,23 @@ pub trait ProblemFunctions {
     ) -> Result<Option<f64>, SolverError> {
         let _ = (u, p, weights, f1, f2, grad);
         Ok(None)
+    }
+    /// The stage structure, for the Gauss–Newton direction; `None` (the default) when the
+    /// problem has none. Called once, by [`Optimizer::new`](crate::Optimizer::new).
+    fn stage_layout(&self) -> Option<StageLayout> {
+        None
+    }
+    /// Writes the stage-wise model at u into `model` (buffers from [`StageModel::new`] for
+    /// [`stage_layout`](Self::stage_layout)) and returns `true`; the default returns `false`
+    /// (not provided). A generated solver provides both when built with `gauss_newton`.
+    fn stage_model(
+        &mut self,
+        u: &[f64],
+        p: &[f64],
+        model: &mut StageModel,
+    ) -> Result<bool, SolverError> {
+        let _ = (u, p, model);
+        Ok(false)
     }
 }
 

@@ -37,6 +37,11 @@ pub struct Settings {
     /// hard one; where it is not, the least violation in that weighted sense is found and the solve
     /// converges instead of raising the penalty forever. `false`: Y only bounds the multipliers.
     pub exact_penalty: bool,
+    /// Take PANOC's steps along the Gauss–Newton direction of ψ instead of L-BFGS: the
+    /// quadratic model of the stage costs and of the active constraint terms through the
+    /// linearised dynamics, solved by a Riccati recursion over the stages with the inputs at
+    /// the bounds of U fixed. Needs a problem with a [`crate::StageLayout`] and a box U.
+    pub gauss_newton: bool,
 }
 
 impl Default for Settings {
@@ -54,6 +59,7 @@ impl Default for Settings {
             max_duration: Duration::from_secs(5),
             lbfgs_memory: 10,
             exact_penalty: false,
+            gauss_newton: false,
         }
     }
 }

@@ -207,3 +207,34 @@ fn solve_allocates_nothing() {
     assert_eq!(v.len(), 8);
     assert!(count >= 1);
 }
+
+#[test]
+fn gauss_newton_solves_allocate_nothing() {
+    use common::staged::{DoubleIntegrator, P_MAX, STAGES};
+    let u_set = Rectangle::new(Some(vec![-5.0; STAGES]), Some(vec![5.0; STAGES])).unwrap();
+    let sets = AlmSets {
+        c: Box::new(Rectangle::new(None, Some(vec![P_MAX; STAGES])).unwrap()),
+        y: Box::new(BallInf::new(None, 1e6).unwrap()),
+    };
+    let settings = Settings {
+        gauss_newton: true,
+        max_outer_iterations: 30,
+        ..Settings::default()
+    };
+    let mut opt = Optimizer::new(
+        DoubleIntegrator::new(true),
+        Box::new(u_set),
+        Some(sets),
+        settings,
+    )
+    .unwrap();
+    // the position and speed limits bind, so the model's rows and several outer iterations run
+    let p = [0.0, 0.6, 1.0, 1.0];
+    let mut u = [0.0; STAGES];
+    let (count, status) = allocations(|| opt.solve(&p, &mut u, None, None));
+    let status = status.unwrap();
+    assert!(status.num_outer_iterations > 1, "{status:?}");
+    assert_eq!(count, 0, "allocations during a Gauss–Newton solve");
+    let (count, _) = allocations(|| opt.solve_continued(&p, &mut u, None, None));
+    assert_eq!(count, 0, "allocations during a continued Gauss–Newton solve");
+}

@@ -5,6 +5,7 @@
 
 use crate::constraints::Constraint;
 use crate::panoc::engine::Oracle;
+use crate::panoc::gauss_newton::GaussNewton;
 use crate::problem::{scale_penalty_weights, AugmentedWeights};
 use crate::{ProblemFunctions, SolverError};
 
@@ -59,6 +60,8 @@ pub(crate) struct AugmentedCost<'a, P> {
     /// (dist²_C(t), ‖F2‖²) of the last successful evaluation, whose weights are still in
     /// `w1` and `f2`: the outer loop reuses them when the inner solution was that point.
     pub(crate) last_terms: (f64, f64),
+    /// The Gauss–Newton direction's buffers (`Settings::gauss_newton`), else None (L-BFGS).
+    pub(crate) gauss_newton: Option<&'a mut GaussNewton>,
 }
 
 impl<P: ProblemFunctions> AugmentedCost<'_, P> {
@@ -73,6 +76,20 @@ impl<P: ProblemFunctions> AugmentedCost<'_, P> {
         }
         self.problem.constraints(u, self.p, self.f1, self.f2)?;
         self.terms_from_values()
+    }
+
+    /// The problem's stage model at u, with its rows' weights; false if it gives none or the
+    /// model is incomplete there (`gauss_newton_weights`).
+    fn fill_model(&mut self, gn: &mut GaussNewton, u: &[f64]) -> Result<bool, SolverError> {
+        if !self.problem.stage_model(u, self.p, &mut gn.model)? {
+            return Ok(false);
+        }
+        if !self.gauss_newton_weights(&gn.model.f1, &mut gn.t, &mut gn.w, &mut gn.weights1) {
+            return Ok(false);
+        }
+        // F2's term c/2 ‖F2‖²: every row weighs c (an inactive max(0, ·) row has ∇F2 = 0).
+        gn.weights2.fill(self.c);
+        Ok(true)
     }
 
     /// `penalty_terms` once F1 and F2 at u are in `f1` and `f2`.
@@ -121,6 +138,54 @@ impl<P: ProblemFunctions> AugmentedCost<'_, P> {
     }
 }
 
+impl<P> AugmentedCost<'_, P> {
+    /// The weight of every F1 row in the Gauss–Newton model, from F1 at the model's point
+    /// (`f1`): c_k where the row's penalty term c_k/2 · dist²(t, C) is curved (t = F1 + y/c_k
+    /// outside C), 0 where it is flat (t in C). C and Y are boxes (checked by `Optimizer::new`).
+    ///
+    /// Returns false where the model would miss curvature: with the exact penalty, a row whose
+    /// weight c_k·s Y clips has the term σ·F1, linear in F1 but with σ up to the penalty weight
+    /// (1e5 on the band) times F1's own curvature, which Gauss–Newton drops. There the
+    /// direction is L-BFGS's, which learns that curvature (on the binding instances the model
+    /// without it led one unreachable start in 240 to another local solution, 0.9 mm above
+    /// the least violation).
+    fn gauss_newton_weights(
+        &self,
+        f1: &[f64],
+        t: &mut [f64],
+        w: &mut [f64],
+        weights: &mut [f64],
+    ) -> bool {
+        let Some(set_c) = self.set_c else {
+            weights.fill(0.0);
+            return true;
+        };
+        for (((ti, &fi), &yi), &ci) in t.iter_mut().zip(f1).zip(self.y).zip(self.c1_all) {
+            *ti = fi + yi / ci;
+        }
+        w.copy_from_slice(t);
+        set_c.project(w);
+        for (((wi, &ti), &ci), omega) in w
+            .iter_mut()
+            .zip(t.iter())
+            .zip(self.c1_all)
+            .zip(weights.iter_mut())
+        {
+            let s = ti - *wi;
+            *omega = if s == 0.0 { 0.0 } else { ci };
+            *wi = ci * s;
+        }
+        if let Some(set_y) = self.soft_y {
+            t.copy_from_slice(w);
+            set_y.project(w);
+            if w != t {
+                return false;
+            }
+        }
+        true
+    }
+}
+
 fn check_terms(dist_sq: f64, f2_sq: f64) -> Result<(), SolverError> {
     if dist_sq.is_finite() && f2_sq.is_finite() {
         Ok(())
@@ -132,6 +197,28 @@ fn check_terms(dist_sq: f64, f2_sq: f64) -> Result<(), SolverError> {
 }
 
 impl<P: ProblemFunctions> Oracle for AugmentedCost<'_, P> {
+    fn has_newton_direction(&self) -> bool {
+        self.gauss_newton.is_some()
+    }
+
+    fn newton_direction(
+        &mut self,
+        u: &[f64],
+        grad: &[f64],
+        u_bar: &[f64],
+        gamma: f64,
+        d: &mut [f64],
+    ) -> Result<bool, SolverError> {
+        let Some(gn) = self.gauss_newton.take() else {
+            return Ok(false);
+        };
+        let found = self
+            .fill_model(gn, u)
+            .map(|provided| provided && gn.direction(u, grad, u_bar, gamma, d));
+        self.gauss_newton = Some(gn);
+        found
+    }
+
     fn value(&mut self, u: &[f64]) -> Result<Option<(f64, f64)>, SolverError> {
         // The same f, F1 and F2 as the gradient evaluations, and ψ from them by the same
         // arithmetic (`terms_from_values`, `scale_penalty_weights`), so ψ(ū) does not depend on

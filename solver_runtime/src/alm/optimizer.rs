@@ -4,8 +4,10 @@ use super::augmented::{AlmCache, AugmentedCost};
 use crate::constraints::Constraint;
 use crate::panoc::cache::PanocCache;
 use crate::panoc::engine::{minimise, InnerStart, InnerStatus, PanocIterate};
+use crate::panoc::gauss_newton::GaussNewton;
 use crate::{
     check_len, Dimensions, ExitStatus, ProblemFunctions, Settings, SolverError, SolverStatus,
+    StageLayout,
 };
 use std::time::Instant;
 
@@ -36,6 +38,58 @@ pub struct Optimizer<P: ProblemFunctions> {
     /// The penalty at which the last solve converged in its first outer iteration (its step and
     /// curvature pairs are then still in `panoc`), for [`Optimizer::solve_continued`].
     continuable_at: Option<f64>,
+    /// The Gauss–Newton direction's buffers when `Settings::gauss_newton`.
+    gauss_newton: Option<GaussNewton>,
+}
+
+fn gauss_newton_unavailable(expected: &'static str) -> SolverError {
+    SolverError::InvalidSettings {
+        field: "gauss_newton",
+        value: 1.0,
+        expected,
+    }
+}
+
+/// The problem's stage layout, checked against its dimensions and sets, for `Settings::gauss_newton`.
+fn checked_stage_layout<P: ProblemFunctions>(
+    problem: &P,
+    dims: Dimensions,
+    u_set: &dyn Constraint,
+    alm_sets: Option<&AlmSets>,
+) -> Result<StageLayout, SolverError> {
+    let layout = problem.stage_layout().ok_or_else(|| {
+        gauss_newton_unavailable(
+            "false for a problem without a stage layout (ProblemFunctions::stage_layout)",
+        )
+    })?;
+    if layout.nx == 0 || layout.nu == 0 || layout.stages * layout.nu != dims.n_u {
+        return Err(gauss_newton_unavailable(
+            "false, or a stage layout with nx, nu >= 1 and stages * nu = n_u",
+        ));
+    }
+    if layout.f1_stages.len() != dims.n_f1
+        || layout.f2_stages.len() != dims.n_f2
+        || layout
+            .f1_stages
+            .iter()
+            .chain(&layout.f2_stages)
+            .any(|&k| k > layout.stages)
+    {
+        return Err(gauss_newton_unavailable(
+            "false, or a stage layout with a stage in 0..=stages for every F1 and F2 row",
+        ));
+    }
+    // The direction fixes the inputs the projection puts on a bound, and weighs each F1 row by
+    // its own penalty term: both need boxes.
+    if !u_set.is_separable() {
+        return Err(gauss_newton_unavailable(
+            "false unless U is a box (Rectangle, BallInf, NoConstraints)",
+        ));
+    }
+    if alm_sets.is_some_and(|a| !(a.c.is_separable() && a.y.is_separable())) {
+        return Err(gauss_newton_unavailable("false unless C and Y are boxes"));
+    }
+    Ok(layout)
 }
 
 fn check_set_dim(what: &'static str, set: &dyn Constraint, n: usize) -> Result<(), SolverError> {
@@ -106,7 +160,14 @@ impl<P: ProblemFunctions> Optimizer<P> {
                 }
             }
         }
+        let gauss_newton = if settings.gauss_newton {
+            let layout = checked_stage_layout(&problem, dims, u_set.as_ref(), alm_sets.as_ref())?;
+            Some(GaussNewton::new(layout))
+        } else {
+            None
+        };
         Ok(Optimizer {
+            gauss_newton,
             panoc: PanocCache::new(dims.n_u, settings.lbfgs_memory),
             alm: AlmCache::new(dims.n_f1, dims.n_f2),
             problem,
@@ -239,6 +300,7 @@ impl<P: ProblemFunctions> Optimizer<P> {
             panoc,
             alm,
             continuable_at: continuable_next,
+            gauss_newton,
             ..
         } = self;
         let set_c = alm_sets.as_ref().map(|a| a.c.as_ref());
@@ -310,6 +372,7 @@ impl<P: ProblemFunctions> Optimizer<P> {
                 y: &alm.y,
                 f2: &mut alm.f2,
                 last_terms: (0.0, 0.0),
+                gauss_newton: gauss_newton.as_mut(),
             };
             let inner = minimise(
                 panoc,
@@ -441,7 +504,9 @@ impl<P: ProblemFunctions> Optimizer<P> {
 
     /// Size of the cache in `f64`s: (13 + 2m)·n_u + 2m + 5·n_f1 + n_f2, m the L-BFGS memory.
     pub fn cache_size_floats(&self) -> usize {
-        self.panoc.floats() + self.alm.floats()
+        self.panoc.floats()
+            + self.alm.floats()
+            + self.gauss_newton.as_ref().map_or(0, |g| g.floats())
     }
 
     /// The problem's dimensions.

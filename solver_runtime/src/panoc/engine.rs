@@ -36,6 +36,24 @@ pub(crate) trait Oracle {
     /// (ψ(u), f(u)) where the gradient is not needed: `Some` if the problem computes the value
     /// alone (cheaper), `None` if it cannot, and [`eval`](Self::eval) is to be used.
     fn value(&mut self, u: &[f64]) -> Result<Option<(f64, f64)>, SolverError>;
+    /// Whether the oracle gives Newton-type directions ([`newton_direction`](Self::newton_direction))
+    /// instead of PANOC's L-BFGS ones.
+    fn has_newton_direction(&self) -> bool {
+        false
+    }
+    /// Writes into `d` a direction for the trial step u − d at u (∇ψ(u) = `grad`, ū the
+    /// forward-backward point for γ), or returns false when there is none at this point.
+    fn newton_direction(
+        &mut self,
+        u: &[f64],
+        grad: &[f64],
+        u_bar: &[f64],
+        gamma: f64,
+        d: &mut [f64],
+    ) -> Result<bool, SolverError> {
+        let _ = (u, grad, u_bar, gamma, d);
+        Ok(false)
+    }
 }
 
 /// How an inner solve ended.
@@ -244,7 +262,10 @@ pub(crate) fn minimise<O: Oracle, F: FnMut(&PanocIterate<'_>)>(
     {
         c.lbfgs.reset();
     }
-    let mut on_probation = start == InnerStart::Continue && !c.lbfgs.is_empty();
+    // Newton-type directions where the oracle has one at the iterate, L-BFGS's elsewhere (its
+    // pairs are kept up to date either way).
+    let newton = oracle.has_newton_direction();
+    let mut on_probation = start == InnerStart::Continue && !c.lbfgs.is_empty() && !newton;
 
     let mut best = (f64::INFINITY, f64::INFINITY, f64::NAN); // (criterion, ‖R‖∞, f)
     let mut k = 0;
@@ -259,7 +280,7 @@ pub(crate) fn minimise<O: Oracle, F: FnMut(&PanocIterate<'_>)>(
         let (grad_dot_r, psi_bar, f_bar, have_grad_bar) = loop {
             let grad_dot_r = dot(&c.grad, &c.r);
             let near_convergence = c.r.iter().all(|ri| ri.abs() <= tolerance);
-            let falls_back = c.lbfgs.is_empty() && (k == 0 || backtracks > 0);
+            let falls_back = !newton && c.lbfgs.is_empty() && (k == 0 || backtracks > 0);
             let evaluated = if near_convergence || falls_back {
                 eval_checked(oracle, &c.u_bar, &mut c.grad_bar).map(|(psi, f)| (psi, f, true))
             } else {
@@ -366,12 +387,21 @@ pub(crate) fn minimise<O: Oracle, F: FnMut(&PanocIterate<'_>)>(
         c.u_prev.copy_from_slice(&c.u);
         c.r_prev.copy_from_slice(&c.r);
 
-        // Line search u⁺ = u − (1 − τ)γR − τ H R, halving τ; τ = 0 gives u⁺ = ū, which always
-        // satisfies the decrease once L is valid.
+        // Line search u⁺ = u − (1 − τ)γR − τ d (d = H R by L-BFGS, or the Newton-type
+        // direction), halving τ; τ = 0 gives u⁺ = ū, which always satisfies the decrease once
+        // L is valid.
         let mut accepted = false;
-        if !c.lbfgs.is_empty() {
-            c.d.copy_from_slice(&c.r);
-            c.lbfgs.apply(&mut c.d);
+        let have_direction =
+            if newton && oracle.newton_direction(&c.u, &c.grad, &c.u_bar, gamma, &mut c.d)? {
+                true
+            } else if c.lbfgs.is_empty() {
+                false
+            } else {
+                c.d.copy_from_slice(&c.r);
+                c.lbfgs.apply(&mut c.d);
+                true
+            };
+        if have_direction {
             let mut tau = 1.0;
             let trials = if on_probation { 1 } else { MAX_LINE_SEARCH };
             for _ in 0..trials {

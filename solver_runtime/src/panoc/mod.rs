@@ -4,5 +4,6 @@
 
 pub(crate) mod cache;
 pub(crate) mod engine;
+pub(crate) mod gauss_newton;
 pub(crate) mod riccati;
 mod riccati_sized;

@@ -1,6 +1,8 @@
 //! Problems given as plain functions, for the integration tests.
 #![allow(dead_code)]
 
+pub mod staged;
+
 use atrgen_runtime::constraints::{BallInf, Rectangle};
 use atrgen_runtime::{AlmSets, Dimensions, Optimizer, ProblemFunctions, Settings, SolverError};
 

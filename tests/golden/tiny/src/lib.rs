@@ -52,6 +52,7 @@ pub fn default_settings() -> Settings {
         max_duration: std::time::Duration::from_secs_f64(5.0_f64),
         lbfgs_memory: 10_usize,
         exact_penalty: false,
+        gauss_newton: false,
     }
 }
 

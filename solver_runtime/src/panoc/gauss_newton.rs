@@ -1,0 +1,174 @@
+//! The Gauss–Newton direction of a staged single-shooting problem (`Settings::gauss_newton`).
+//!
+//! ψ(u) = f(u) + (penalty terms of F1 and F2), and u ↦ x(u) is the rollout. Linearising the
+//! dynamics and each constraint row around u and keeping the exact Hessians of the stage costs
+//! gives the model ½ Δuᵀ H Δu + ∇ψ(u)ᵀ Δu with H = Jᵀ W J (J the sensitivity of (x, u) to u, W
+//! the stage costs' Hessians plus ω_i ∇F_i ∇F_iᵀ for every row whose penalty term is active).
+//! Minimising it with the inputs that the forward-backward step puts on a bound of U fixed
+//! there (as structured PANOC does, Pas et al., alpaqa) is an LQR problem over the stages,
+//! solved by a Riccati recursion in O(N) instead of a dense n_u × n_u factorisation.
+//! Where L-BFGS needs many iterations to learn the curvature of ψ (a band that binds at
+//! penalty 1e3–1e8), this model has it from the first step.
+
+use super::riccati::Riccati;
+use crate::problem::{StageLayout, StageModel};
+
+/// Buffers of the direction, allocated once for a layout.
+#[derive(Debug)]
+pub(crate) struct GaussNewton {
+    pub(crate) layout: StageLayout,
+    /// The problem's model at the current iterate (`ProblemFunctions::stage_model`).
+    pub(crate) model: StageModel,
+    /// The weight ω_i of every F1 / F2 row in the model (0 where its penalty term is flat).
+    pub(crate) weights1: Vec<f64>,
+    pub(crate) weights2: Vec<f64>,
+    /// n_f1 scratch vectors for deriving `weights1`.
+    pub(crate) t: Vec<f64>,
+    pub(crate) w: Vec<f64>,
+    /// The stage blocks with the constraint rows added: Q_1..Q_N, R_k, S_k.
+    q: Vec<f64>,
+    r: Vec<f64>,
+    s: Vec<f64>,
+    fixed: Vec<bool>,
+    step: Vec<f64>,
+    riccati: Riccati,
+}
+
+impl GaussNewton {
+    pub(crate) fn new(layout: StageLayout) -> Self {
+        let model = StageModel::new(&layout);
+        let (n, nx, nu) = (layout.stages, layout.nx, layout.nu);
+        let (n1, n2) = (layout.f1_stages.len(), layout.f2_stages.len());
+        GaussNewton {
+            weights1: vec![0.0; n1],
+            weights2: vec![0.0; n2],
+            t: vec![0.0; n1],
+            w: vec![0.0; n1],
+            q: vec![0.0; model.q.len()],
+            r: vec![0.0; model.r.len()],
+            s: vec![0.0; model.s.len()],
+            fixed: vec![false; n * nu],
+            step: vec![0.0; n * nu],
+            riccati: Riccati::new(n, nx, nu),
+            model,
+            layout,
+        }
+    }
+
+    /// The number of f64 held (the fixed-input flags counted as one each).
+    pub(crate) fn floats(&self) -> usize {
+        self.model.floats()
+            + self.weights1.len() * 3
+            + self.weights2.len()
+            + self.q.len()
+            + self.r.len()
+            + self.s.len()
+            + self.fixed.len()
+            + self.step.len()
+            + self.riccati.floats()
+    }
+
+    /// Writes into `d` the direction for PANOC's trial step u − d, from the model in `model`
+    /// and the row weights in `weights1` / `weights2`, at u with gradient `grad`, whose
+    /// forward-backward point for the step γ is `u_bar`. Returns false where the model is
+    /// not positive definite on the free inputs (no direction; PANOC then takes ū).
+    pub(crate) fn direction(
+        &mut self,
+        u: &[f64],
+        grad: &[f64],
+        u_bar: &[f64],
+        gamma: f64,
+        d: &mut [f64],
+    ) -> bool {
+        self.assemble();
+        // An input is fixed where the projection moved it: there the step goes to ū, on the
+        // bound. ū_i equals u_i − γ g_i bit for bit where the projection left it alone (the
+        // same expression, and a box projection returns interior values unchanged).
+        for ((((fixed, step), &ui), &gi), &bi) in self
+            .fixed
+            .iter_mut()
+            .zip(self.step.iter_mut())
+            .zip(u)
+            .zip(grad)
+            .zip(u_bar)
+        {
+            *fixed = bi != ui - gamma * gi;
+            *step = bi - ui;
+        }
+        let m = &self.model;
+        if self
+            .riccati
+            .solve(
+                &m.a,
+                &m.b,
+                &self.q,
+                &self.r,
+                &self.s,
+                grad,
+                &self.fixed,
+                &mut self.step,
+            )
+            .is_err()
+        {
+            return false;
+        }
+        for (di, &si) in d.iter_mut().zip(&self.step) {
+            *di = -si;
+        }
+        d.iter().all(|v| v.is_finite())
+    }
+
+    /// Q, R and S of the model: the cost Hessians plus ω_i ∇F_i ∇F_iᵀ of every weighted row,
+    /// split into its stage's (x, x), (u, u) and (u, x) blocks. x_0 is fixed, so a row's
+    /// state part at stage 0 drops out; a row at stage N has no input part.
+    fn assemble(&mut self) {
+        let (n, nx, nu) = (self.layout.stages, self.layout.nx, self.layout.nu);
+        let m = &self.model;
+        self.q.copy_from_slice(&m.q);
+        self.r.copy_from_slice(&m.r);
+        self.s.copy_from_slice(&m.s);
+        let rows1 = self
+            .layout
+            .f1_stages
+            .iter()
+            .zip(&self.weights1)
+            .zip(m.j1.chunks_exact(nx + nu));
+        let rows2 = self
+            .layout
+            .f2_stages
+            .iter()
+            .zip(&self.weights2)
+            .zip(m.j2.chunks_exact(nx + nu));
+        for ((&k, &omega), row) in rows1.chain(rows2) {
+            if omega == 0.0 {
+                continue;
+            }
+            let (jx, ju) = row.split_at(nx);
+            if k >= 1 {
+                let q = &mut self.q[(k - 1) * nx * nx..k * nx * nx];
+                for (a, &ja) in jx.iter().enumerate() {
+                    let wa = omega * ja;
+                    for (qab, &jb) in q[a * nx..(a + 1) * nx].iter_mut().zip(jx) {
+                        *qab += wa * jb;
+                    }
+                }
+            }
+            if k < n {
+                let r = &mut self.r[k * nu * nu..(k + 1) * nu * nu];
+                let s = &mut self.s[k * nu * nx..(k + 1) * nu * nx];
+                for (a, &ja) in ju.iter().enumerate() {
+                    let wa = omega * ja;
+                    if wa == 0.0 {
+                        continue;
+                    }
+                    for (rab, &jb) in r[a * nu..(a + 1) * nu].iter_mut().zip(ju) {
+                        *rab += wa * jb;
+                    }
+                    for (sab, &jb) in s[a * nx..(a + 1) * nx].iter_mut().zip(jx) {
+                        *sab += wa * jb;
+                    }
+                }
+            }
+        }
+    }
+}

@@ -1,0 +1,226 @@
+//! `Settings::gauss_newton`: PANOC along the Gauss–Newton direction of a staged problem, against
+//! the closed-form linear-quadratic solution, PANOC's L-BFGS solutions and the KKT conditions.
+// Dense reference algebra reads best with indices.
+#![allow(clippy::needless_range_loop)]
+
+mod common;
+
+use atrgen_runtime::constraints::{Ball2, BallInf, Rectangle};
+use atrgen_runtime::{AlmSets, ExitStatus, Optimizer, Settings, SolverError};
+use common::staged::{DoubleIntegrator, P_MAX, Q, RHO, STAGES, V_MAX};
+
+const P: [f64; 4] = [0.0, 0.2, 1.0, 0.0]; // x_0 = (0, 0.2), x_ref = (1, 0)
+
+fn settings(gauss_newton: bool) -> Settings {
+    Settings {
+        gauss_newton,
+        tolerance: 1e-9,
+        initial_tolerance: 1e-9,
+        delta_tolerance: 1e-7,
+        max_outer_iterations: 40,
+        penalty_update_factor: 5.0,
+        initial_penalty: 10.0,
+        ..Settings::default()
+    }
+}
+
+fn optimizer(gauss_newton: bool, limits: bool, bound: f64) -> Optimizer<DoubleIntegrator> {
+    let u_set =
+        Box::new(Rectangle::new(Some(vec![-bound; STAGES]), Some(vec![bound; STAGES])).unwrap());
+    let alm = limits.then(|| AlmSets {
+        c: Box::new(Rectangle::new(None, Some(vec![P_MAX; STAGES])).unwrap()),
+        y: Box::new(BallInf::new(None, 1e6).unwrap()),
+    });
+    Optimizer::new(
+        DoubleIntegrator::new(limits),
+        u_set,
+        alm,
+        settings(gauss_newton),
+    )
+    .unwrap()
+}
+
+/// Solves the n × n system m x = b by Gaussian elimination with partial pivoting.
+fn dense_solve(mut m: Vec<Vec<f64>>, mut b: Vec<f64>) -> Vec<f64> {
+    let n = b.len();
+    for col in 0..n {
+        let piv = (col..n)
+            .max_by(|&i, &j| m[i][col].abs().total_cmp(&m[j][col].abs()))
+            .unwrap();
+        m.swap(col, piv);
+        b.swap(col, piv);
+        for row in col + 1..n {
+            let f = m[row][col] / m[col][col];
+            for k in col..n {
+                m[row][k] -= f * m[col][k];
+            }
+            b[row] -= f * b[col];
+        }
+    }
+    let mut x = vec![0.0; n];
+    for i in (0..n).rev() {
+        let s: f64 = (i + 1..n).map(|k| m[i][k] * x[k]).sum();
+        x[i] = (b[i] - s) / m[i][i];
+    }
+    x
+}
+
+/// The unconstrained minimiser: the cost is ½‖W(x_free + J u − x_ref)‖² + ½ρ‖u‖², x linear in u.
+fn linear_quadratic_solution() -> Vec<f64> {
+    let free = DoubleIntegrator::rollout(&[0.0; STAGES], &P);
+    let columns: Vec<[[f64; 2]; STAGES]> = (0..STAGES)
+        .map(|j| {
+            let mut e = [0.0; STAGES];
+            e[j] = 1.0;
+            DoubleIntegrator::rollout(&e, &[0.0, 0.0])
+        })
+        .collect();
+    let mut h = vec![vec![0.0; STAGES]; STAGES];
+    let mut g = vec![0.0; STAGES];
+    for i in 0..STAGES {
+        for j in 0..STAGES {
+            for k in 0..STAGES {
+                for s in 0..2 {
+                    h[i][j] += columns[i][k][s] * Q[s] * columns[j][k][s];
+                }
+            }
+        }
+        h[i][i] += RHO;
+        for k in 0..STAGES {
+            for s in 0..2 {
+                g[i] -= columns[i][k][s] * Q[s] * (free[k][s] - P[2 + s]);
+            }
+        }
+    }
+    dense_solve(h, g)
+}
+
+#[test]
+fn newton_steps_solve_a_linear_quadratic_problem_in_one_iteration() {
+    let mut opt = optimizer(true, false, 100.0);
+    let mut u = [0.0; STAGES];
+    let status = opt.solve(&P, &mut u, None, None).unwrap();
+    assert_eq!(status.exit_status, ExitStatus::Converged);
+    // The model is ψ's exact Hessian: the first step lands on the minimiser.
+    assert_eq!(status.num_inner_iterations, 1, "{status:?}");
+    let reference = linear_quadratic_solution();
+    for (a, b) in u.iter().zip(&reference) {
+        assert!((a - b).abs() < 1e-9, "{u:?} against {reference:?}");
+    }
+}
+
+#[test]
+fn with_inputs_on_their_bounds_the_solution_is_the_lbfgs_one_in_fewer_iterations() {
+    let bound = 0.5;
+    let mut u_gn = [0.0; STAGES];
+    let mut u_lbfgs = [0.0; STAGES];
+    let gn = optimizer(true, false, bound)
+        .solve(&P, &mut u_gn, None, None)
+        .unwrap();
+    let lbfgs = optimizer(false, false, bound)
+        .solve(&P, &mut u_lbfgs, None, None)
+        .unwrap();
+    assert_eq!(gn.exit_status, ExitStatus::Converged);
+    assert_eq!(lbfgs.exit_status, ExitStatus::Converged);
+    assert!(
+        u_gn.iter()
+            .filter(|v| (v.abs() - bound).abs() < 1e-12)
+            .count()
+            >= 2,
+        "the test wants inputs on the bound: {u_gn:?}"
+    );
+    for (a, b) in u_gn.iter().zip(&u_lbfgs) {
+        assert!((a - b).abs() < 1e-7, "{u_gn:?} against {u_lbfgs:?}");
+    }
+    assert!(
+        gn.num_inner_iterations < lbfgs.num_inner_iterations,
+        "Gauss–Newton {} iterations, L-BFGS {}",
+        gn.num_inner_iterations,
+        lbfgs.num_inner_iterations
+    );
+    // KKT of the box: the gradient vanishes on the free inputs and points outwards at the bounds.
+    let mut problem = DoubleIntegrator::new(false);
+    let mut grad = [0.0; STAGES];
+    atrgen_runtime::ProblemFunctions::cost_gradient(&mut problem, &u_gn, &P, &[], &[], &mut grad)
+        .unwrap();
+    for (&ui, &gi) in u_gn.iter().zip(&grad) {
+        if ui >= bound {
+            assert!(gi <= 1e-8, "u {ui} grad {gi}");
+        } else if ui <= -bound {
+            assert!(gi >= -1e-8, "u {ui} grad {gi}");
+        } else {
+            assert!(gi.abs() <= 1e-8, "u {ui} grad {gi}");
+        }
+    }
+}
+
+#[test]
+fn alm_and_penalty_rows_weigh_in_where_active() {
+    let mut u_gn = [0.0; STAGES];
+    let mut u_lbfgs = [0.0; STAGES];
+    let p = [0.0, 0.6, 1.0, 1.0]; // the reference pulls past both limits
+    let gn = optimizer(true, true, 5.0)
+        .solve(&p, &mut u_gn, None, None)
+        .unwrap();
+    let lbfgs = optimizer(false, true, 5.0)
+        .solve(&p, &mut u_lbfgs, None, None)
+        .unwrap();
+    assert_eq!(gn.exit_status, ExitStatus::Converged, "{gn:?}");
+    assert_eq!(lbfgs.exit_status, ExitStatus::Converged, "{lbfgs:?}");
+    for (a, b) in u_gn.iter().zip(&u_lbfgs) {
+        assert!((a - b).abs() < 1e-5, "{u_gn:?} against {u_lbfgs:?}");
+    }
+    let xs = DoubleIntegrator::rollout(&u_gn, &p);
+    assert!(
+        xs.iter().any(|x| x[0] > P_MAX - 1e-3),
+        "the position limit binds: {xs:?}"
+    );
+    for x in xs {
+        assert!(x[0] <= P_MAX + 1e-6, "{xs:?}");
+        assert!(x[1] <= V_MAX + 1e-3, "{xs:?}");
+    }
+    assert!(
+        gn.num_inner_iterations < lbfgs.num_inner_iterations,
+        "Gauss–Newton {} iterations, L-BFGS {}",
+        gn.num_inner_iterations,
+        lbfgs.num_inner_iterations
+    );
+}
+
+fn invalid_field(result: Result<Optimizer<DoubleIntegrator>, SolverError>) -> &'static str {
+    match result {
+        Err(SolverError::InvalidSettings { field, .. }) => field,
+        Err(e) => panic!("unexpected error {e}"),
+        Ok(_) => panic!("accepted"),
+    }
+}
+
+#[test]
+fn gauss_newton_needs_a_stage_layout_and_a_box() {
+    let unstaged = DoubleIntegrator {
+        staged: false,
+        ..DoubleIntegrator::new(false)
+    };
+    let u_box =
+        || Box::new(Rectangle::new(Some(vec![-1.0; STAGES]), Some(vec![1.0; STAGES])).unwrap());
+    assert_eq!(
+        invalid_field(Optimizer::new(unstaged, u_box(), None, settings(true))),
+        "gauss_newton"
+    );
+    let ball = Box::new(Ball2::new(None, 1.0).unwrap());
+    assert_eq!(
+        invalid_field(Optimizer::new(
+            DoubleIntegrator::new(false),
+            ball,
+            None,
+            settings(true)
+        )),
+        "gauss_newton"
+    );
+    // Without the setting neither matters.
+    let unstaged = DoubleIntegrator {
+        staged: false,
+        ..DoubleIntegrator::new(false)
+    };
+    assert!(Optimizer::new(unstaged, u_box(), None, settings(false)).is_ok());
+}
