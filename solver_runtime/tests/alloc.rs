@@ -210,8 +210,8 @@ fn solve_allocates_nothing() {
 
 #[test]
 fn gauss_newton_solves_allocate_nothing() {
-    use common::staged::{DoubleIntegrator, P_MAX, STAGES};
-    let u_set = Rectangle::new(Some(vec![-5.0; STAGES]), Some(vec![5.0; STAGES])).unwrap();
+    use common::staged::{DoubleIntegrator, N_U, P_MAX, STAGES};
+    let u_set = Rectangle::new(Some(vec![-5.0; N_U]), Some(vec![5.0; N_U])).unwrap();
     let sets = AlmSets {
         c: Box::new(Rectangle::new(None, Some(vec![P_MAX; STAGES])).unwrap()),
         y: Box::new(BallInf::new(None, 1e6).unwrap()),
@@ -229,12 +229,15 @@ fn gauss_newton_solves_allocate_nothing() {
     )
     .unwrap();
     // the position and speed limits bind, so the model's rows and several outer iterations run
-    let p = [0.0, 0.6, 1.0, 1.0];
-    let mut u = [0.0; STAGES];
+    let p = [0.0, 0.6, 0.0, 1.0, 1.0, 0.0];
+    let mut u = [0.0; N_U];
     let (count, status) = allocations(|| opt.solve(&p, &mut u, None, None));
     let status = status.unwrap();
     assert!(status.num_outer_iterations > 1, "{status:?}");
     assert_eq!(count, 0, "allocations during a Gauss–Newton solve");
     let (count, _) = allocations(|| opt.solve_continued(&p, &mut u, None, None));
-    assert_eq!(count, 0, "allocations during a continued Gauss–Newton solve");
+    assert_eq!(
+        count, 0,
+        "allocations during a continued Gauss–Newton solve"
+    );
 }

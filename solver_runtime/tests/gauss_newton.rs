@@ -7,9 +7,9 @@ mod common;
 
 use atrgen_runtime::constraints::{Ball2, BallInf, Rectangle};
 use atrgen_runtime::{AlmSets, ExitStatus, Optimizer, Settings, SolverError};
-use common::staged::{DoubleIntegrator, P_MAX, Q, RHO, STAGES, V_MAX};
+use common::staged::{DoubleIntegrator, NX, N_U, P_MAX, Q, RHO, STAGES, V_MAX};
 
-const P: [f64; 4] = [0.0, 0.2, 1.0, 0.0]; // x_0 = (0, 0.2), x_ref = (1, 0)
+const P: [f64; 6] = [0.0, 0.2, 0.1, 1.0, 0.0, 0.3]; // x_0 = (0, 0.2, 0.1), x_ref = (1, 0, 0.3)
 
 fn settings(gauss_newton: bool) -> Settings {
     Settings {
@@ -25,8 +25,7 @@ fn settings(gauss_newton: bool) -> Settings {
 }
 
 fn optimizer(gauss_newton: bool, limits: bool, bound: f64) -> Optimizer<DoubleIntegrator> {
-    let u_set =
-        Box::new(Rectangle::new(Some(vec![-bound; STAGES]), Some(vec![bound; STAGES])).unwrap());
+    let u_set = Box::new(Rectangle::new(Some(vec![-bound; N_U]), Some(vec![bound; N_U])).unwrap());
     let alm = limits.then(|| AlmSets {
         c: Box::new(Rectangle::new(None, Some(vec![P_MAX; STAGES])).unwrap()),
         y: Box::new(BallInf::new(None, 1e6).unwrap()),
@@ -67,28 +66,28 @@ fn dense_solve(mut m: Vec<Vec<f64>>, mut b: Vec<f64>) -> Vec<f64> {
 
 /// The unconstrained minimiser: the cost is ½‖W(x_free + J u − x_ref)‖² + ½ρ‖u‖², x linear in u.
 fn linear_quadratic_solution() -> Vec<f64> {
-    let free = DoubleIntegrator::rollout(&[0.0; STAGES], &P);
-    let columns: Vec<[[f64; 2]; STAGES]> = (0..STAGES)
+    let free = DoubleIntegrator::rollout(&[0.0; N_U], &P);
+    let columns: Vec<_> = (0..N_U)
         .map(|j| {
-            let mut e = [0.0; STAGES];
+            let mut e = [0.0; N_U];
             e[j] = 1.0;
-            DoubleIntegrator::rollout(&e, &[0.0, 0.0])
+            DoubleIntegrator::rollout(&e, &[0.0; 6])
         })
         .collect();
-    let mut h = vec![vec![0.0; STAGES]; STAGES];
-    let mut g = vec![0.0; STAGES];
-    for i in 0..STAGES {
-        for j in 0..STAGES {
+    let mut h = vec![vec![0.0; N_U]; N_U];
+    let mut g = vec![0.0; N_U];
+    for i in 0..N_U {
+        for j in 0..N_U {
             for k in 0..STAGES {
-                for s in 0..2 {
+                for s in 0..NX {
                     h[i][j] += columns[i][k][s] * Q[s] * columns[j][k][s];
                 }
             }
         }
         h[i][i] += RHO;
         for k in 0..STAGES {
-            for s in 0..2 {
-                g[i] -= columns[i][k][s] * Q[s] * (free[k][s] - P[2 + s]);
+            for s in 0..NX {
+                g[i] -= columns[i][k][s] * Q[s] * (free[k][s] - P[NX + s]);
             }
         }
     }
@@ -98,7 +97,7 @@ fn linear_quadratic_solution() -> Vec<f64> {
 #[test]
 fn newton_steps_solve_a_linear_quadratic_problem_in_one_iteration() {
     let mut opt = optimizer(true, false, 100.0);
-    let mut u = [0.0; STAGES];
+    let mut u = [0.0; N_U];
     let status = opt.solve(&P, &mut u, None, None).unwrap();
     assert_eq!(status.exit_status, ExitStatus::Converged);
     // The model is ψ's exact Hessian: the first step lands on the minimiser.
@@ -112,8 +111,8 @@ fn newton_steps_solve_a_linear_quadratic_problem_in_one_iteration() {
 #[test]
 fn with_inputs_on_their_bounds_the_solution_is_the_lbfgs_one_in_fewer_iterations() {
     let bound = 0.5;
-    let mut u_gn = [0.0; STAGES];
-    let mut u_lbfgs = [0.0; STAGES];
+    let mut u_gn = [0.0; N_U];
+    let mut u_lbfgs = [0.0; N_U];
     let gn = optimizer(true, false, bound)
         .solve(&P, &mut u_gn, None, None)
         .unwrap();
@@ -140,7 +139,7 @@ fn with_inputs_on_their_bounds_the_solution_is_the_lbfgs_one_in_fewer_iterations
     );
     // KKT of the box: the gradient vanishes on the free inputs and points outwards at the bounds.
     let mut problem = DoubleIntegrator::new(false);
-    let mut grad = [0.0; STAGES];
+    let mut grad = [0.0; N_U];
     atrgen_runtime::ProblemFunctions::cost_gradient(&mut problem, &u_gn, &P, &[], &[], &mut grad)
         .unwrap();
     for (&ui, &gi) in u_gn.iter().zip(&grad) {
@@ -156,9 +155,9 @@ fn with_inputs_on_their_bounds_the_solution_is_the_lbfgs_one_in_fewer_iterations
 
 #[test]
 fn alm_and_penalty_rows_weigh_in_where_active() {
-    let mut u_gn = [0.0; STAGES];
-    let mut u_lbfgs = [0.0; STAGES];
-    let p = [0.0, 0.6, 1.0, 1.0]; // the reference pulls past both limits
+    let mut u_gn = [0.0; N_U];
+    let mut u_lbfgs = [0.0; N_U];
+    let p = [0.0, 0.6, 0.0, 1.0, 1.0, 0.0]; // the reference pulls past both limits
     let gn = optimizer(true, true, 5.0)
         .solve(&p, &mut u_gn, None, None)
         .unwrap();
@@ -201,8 +200,7 @@ fn gauss_newton_needs_a_stage_layout_and_a_box() {
         staged: false,
         ..DoubleIntegrator::new(false)
     };
-    let u_box =
-        || Box::new(Rectangle::new(Some(vec![-1.0; STAGES]), Some(vec![1.0; STAGES])).unwrap());
+    let u_box = || Box::new(Rectangle::new(Some(vec![-1.0; N_U]), Some(vec![1.0; N_U])).unwrap());
     assert_eq!(
         invalid_field(Optimizer::new(unstaged, u_box(), None, settings(true))),
         "gauss_newton"
@@ -223,4 +221,35 @@ fn gauss_newton_needs_a_stage_layout_and_a_box() {
         ..DoubleIntegrator::new(false)
     };
     assert!(Optimizer::new(unstaged, u_box(), None, settings(false)).is_ok());
+}
+
+#[test]
+fn a_continued_solve_reuses_the_factorization_and_an_explicit_one_does_not() {
+    // Linear dynamics, quadratic cost: the kept factorization is exact for any x_0 and x_ref,
+    // so a continued solve at a new parameter needs no new model and still lands on the
+    // minimiser in one step.
+    let mut opt = optimizer(true, false, 100.0);
+    let mut u = [0.0; N_U];
+    opt.solve(&P, &mut u, None, None).unwrap();
+    let models = opt.problem().models;
+    assert!(models >= 1);
+    let p2 = [0.05, 0.25, 0.0, 1.0, 0.0, -0.2];
+    let status = opt.solve_continued(&p2, &mut u, None, None).unwrap();
+    assert_eq!(status.exit_status, ExitStatus::Converged);
+    assert_eq!(
+        opt.problem().models,
+        models,
+        "a continued solve made a new model"
+    );
+    let mut fresh = optimizer(true, false, 100.0);
+    let mut u_fresh = [0.0; N_U];
+    fresh.solve(&p2, &mut u_fresh, None, None).unwrap();
+    for (a, b) in u.iter().zip(&u_fresh) {
+        assert!((a - b).abs() < 1e-9, "{u:?} against {u_fresh:?}");
+    }
+    // `solve` depends on its arguments only: from a start that needs a step it makes its own
+    // model instead of reusing the kept factorization.
+    let mut u0 = [0.0; N_U];
+    opt.solve(&P, &mut u0, None, None).unwrap();
+    assert_eq!(opt.problem().models, models + 1);
 }

@@ -139,6 +139,25 @@ impl<P: ProblemFunctions> AugmentedCost<'_, P> {
 }
 
 impl<P> AugmentedCost<'_, P> {
+    /// For the Gauss–Newton direction's reuse test: the rows' weights at the point just
+    /// evaluated (`f1` holds s = t − Π_C t, `w1` the weights, clipped to Y with the exact penalty).
+    fn note_weights(&mut self) {
+        let Some(gn) = self.gauss_newton.as_deref_mut() else {
+            return;
+        };
+        let mut complete = true;
+        let rows = gn
+            .noted_weights1
+            .iter_mut()
+            .zip(self.f1.iter())
+            .zip(self.w1.iter());
+        for (((omega, &s), &w), &c) in rows.zip(self.c1_all) {
+            *omega = if s == 0.0 { 0.0 } else { c };
+            complete &= self.soft_y.is_none() || w == c * s;
+        }
+        gn.noted_complete = complete;
+    }
+
     /// The weight of every F1 row in the Gauss–Newton model, from F1 at the model's point
     /// (`f1`): c_k where the row's penalty term c_k/2 · dist²(t, C) is curved (t = F1 + y/c_k
     /// outside C), 0 where it is flat (t in C). C and Y are boxes (checked by `Optimizer::new`).
@@ -212,11 +231,21 @@ impl<P: ProblemFunctions> Oracle for AugmentedCost<'_, P> {
         let Some(gn) = self.gauss_newton.take() else {
             return Ok(false);
         };
-        let found = self
-            .fill_model(gn, u)
-            .map(|provided| provided && gn.direction(u, grad, u_bar, gamma, d));
+        gn.fix_inputs(u, grad, u_bar, gamma);
+        let found = if gn.direction_reusing(grad, self.c, d) {
+            Ok(true)
+        } else {
+            self.fill_model(gn, u)
+                .map(|provided| provided && gn.direction(grad, self.c, d))
+        };
         self.gauss_newton = Some(gn);
         found
+    }
+
+    fn newton_step_taken(&mut self, whole: bool) {
+        if let Some(gn) = self.gauss_newton.as_deref_mut() {
+            gn.step_taken(whole);
+        }
     }
 
     fn value(&mut self, u: &[f64]) -> Result<Option<(f64, f64)>, SolverError> {
@@ -255,10 +284,12 @@ impl<P: ProblemFunctions> Oracle for AugmentedCost<'_, P> {
                 .augmented_cost_gradient(u, self.p, weights, self.f1, self.f2, grad)?;
             if let Some(f) = fused {
                 let (dist_sq, f2_sq) = self.terms_from_values()?;
+                self.note_weights();
                 return Ok((f + 0.5 * self.c * (dist_sq + f2_sq), f));
             }
         }
         let (dist_sq, f2_sq) = self.penalty_terms(u)?;
+        self.note_weights();
         let f = self
             .problem
             .cost_gradient(u, self.p, self.w1, self.f2, grad)?;

@@ -303,6 +303,10 @@ impl<P: ProblemFunctions> Optimizer<P> {
             gauss_newton,
             ..
         } = self;
+        // Only a continued solve may start from an earlier solve's Gauss–Newton factorization.
+        if let Some(gn) = gauss_newton.as_mut().filter(|_| !continue_first) {
+            gn.forget();
+        }
         let set_c = alm_sets.as_ref().map(|a| a.c.as_ref());
         let set_y = alm_sets.as_ref().map(|a| a.y.as_ref());
         let soft_y = set_y.filter(|_| s.exact_penalty);

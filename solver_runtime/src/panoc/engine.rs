@@ -54,6 +54,11 @@ pub(crate) trait Oracle {
         let _ = (u, grad, u_bar, gamma, d);
         Ok(false)
     }
+    /// After the line search of an iteration whose direction was asked for: whether the
+    /// Newton-type direction was taken whole (τ = 1).
+    fn newton_step_taken(&mut self, whole: bool) {
+        let _ = whole;
+    }
 }
 
 /// How an inner solve ended.
@@ -391,16 +396,18 @@ pub(crate) fn minimise<O: Oracle, F: FnMut(&PanocIterate<'_>)>(
         // direction), halving τ; τ = 0 gives u⁺ = ū, which always satisfies the decrease once
         // L is valid.
         let mut accepted = false;
-        let have_direction =
-            if newton && oracle.newton_direction(&c.u, &c.grad, &c.u_bar, gamma, &mut c.d)? {
-                true
-            } else if c.lbfgs.is_empty() {
-                false
-            } else {
-                c.d.copy_from_slice(&c.r);
-                c.lbfgs.apply(&mut c.d);
-                true
-            };
+        let newton_step =
+            newton && oracle.newton_direction(&c.u, &c.grad, &c.u_bar, gamma, &mut c.d)?;
+        let mut whole = false;
+        let have_direction = if newton_step {
+            true
+        } else if c.lbfgs.is_empty() {
+            false
+        } else {
+            c.d.copy_from_slice(&c.r);
+            c.lbfgs.apply(&mut c.d);
+            true
+        };
         if have_direction {
             let mut tau = 1.0;
             let trials = if on_probation { 1 } else { MAX_LINE_SEARCH };
@@ -425,6 +432,7 @@ pub(crate) fn minimise<O: Oracle, F: FnMut(&PanocIterate<'_>)>(
                             psi = psi_t;
                             r_sq = rt_sq;
                             accepted = true;
+                            whole = tau == 1.0;
                             break;
                         }
                     }
@@ -434,6 +442,9 @@ pub(crate) fn minimise<O: Oracle, F: FnMut(&PanocIterate<'_>)>(
                 }
                 tau *= 0.5;
             }
+        }
+        if newton {
+            oracle.newton_step_taken(newton_step && whole);
         }
         if on_probation && !accepted {
             c.lbfgs.reset();

@@ -32,6 +32,14 @@ pub(crate) struct GaussNewton {
     fixed: Vec<bool>,
     step: Vec<f64>,
     riccati: Riccati,
+    /// The rows' weights and completeness at the last gradient evaluation (noted by the oracle),
+    /// the weights the kept factorization was made with, and whether its last direction was
+    /// taken whole (τ = 1): the conditions for reusing it (`direction_reusing`).
+    pub(crate) noted_weights1: Vec<f64>,
+    pub(crate) noted_complete: bool,
+    factored_weights1: Vec<f64>,
+    factored_c2: f64,
+    last_step_whole: bool,
 }
 
 impl GaussNewton {
@@ -50,6 +58,11 @@ impl GaussNewton {
             fixed: vec![false; n * nu],
             step: vec![0.0; n * nu],
             riccati: Riccati::new(n, nx, nu),
+            noted_weights1: vec![0.0; n1],
+            noted_complete: false,
+            factored_weights1: vec![0.0; n1],
+            factored_c2: f64::NAN,
+            last_step_whole: false,
             model,
             layout,
         }
@@ -58,7 +71,7 @@ impl GaussNewton {
     /// The number of f64 held (the fixed-input flags counted as one each).
     pub(crate) fn floats(&self) -> usize {
         self.model.floats()
-            + self.weights1.len() * 3
+            + self.weights1.len() * 5
             + self.weights2.len()
             + self.q.len()
             + self.r.len()
@@ -68,22 +81,11 @@ impl GaussNewton {
             + self.riccati.floats()
     }
 
-    /// Writes into `d` the direction for PANOC's trial step u − d, from the model in `model`
-    /// and the row weights in `weights1` / `weights2`, at u with gradient `grad`, whose
-    /// forward-backward point for the step γ is `u_bar`. Returns false where the model is
-    /// not positive definite on the free inputs (no direction; PANOC then takes ū).
-    pub(crate) fn direction(
-        &mut self,
-        u: &[f64],
-        grad: &[f64],
-        u_bar: &[f64],
-        gamma: f64,
-        d: &mut [f64],
-    ) -> bool {
-        self.assemble();
-        // An input is fixed where the projection moved it: there the step goes to ū, on the
-        // bound. ū_i equals u_i − γ g_i bit for bit where the projection left it alone (the
-        // same expression, and a box projection returns interior values unchanged).
+    /// Sets the fixed inputs for u with gradient `grad`, whose forward-backward point for the
+    /// step γ is `u_bar`: an input is fixed where the projection moved it, and its step goes to
+    /// ū, on the bound. ū_i equals u_i − γ g_i bit for bit where the projection left it alone
+    /// (the same expression, and a box projection returns interior values unchanged).
+    pub(crate) fn fix_inputs(&mut self, u: &[f64], grad: &[f64], u_bar: &[f64], gamma: f64) {
         for ((((fixed, step), &ui), &gi), &bi) in self
             .fixed
             .iter_mut()
@@ -95,6 +97,34 @@ impl GaussNewton {
             *fixed = bi != ui - gamma * gi;
             *step = bi - ui;
         }
+    }
+
+    /// With the inputs fixed (`fix_inputs`), writes into `d` the direction for PANOC's trial
+    /// step u − d from the kept factorization of an earlier model and returns true, if that
+    /// may be reused: its last direction was taken whole, the fixed set and the rows' weights
+    /// at u (`noted_*`) are the ones it was made with, and `c2` the same. The matrices are
+    /// then those of an earlier point, the gradient the current one: a quasi-Newton step at a
+    /// twentieth of the recursion's cost (a warm MPC step needs one such step).
+    pub(crate) fn direction_reusing(&mut self, grad: &[f64], c2: f64, d: &mut [f64]) -> bool {
+        if !(self.last_step_whole
+            && self.noted_complete
+            && self.factored_c2 == c2
+            && self.noted_weights1 == self.factored_weights1)
+        {
+            return false;
+        }
+        let m = &self.model;
+        let reused = self
+            .riccati
+            .solve_frozen(&m.a, &m.b, grad, &self.fixed, &mut self.step);
+        matches!(reused, Some(Ok(()))) && self.negated_step_into(d)
+    }
+
+    /// With the inputs fixed and the model in `model`, its rows' weights in `weights1` /
+    /// `weights2` (all `c2`), writes into `d` the direction for the trial step u − d. Returns
+    /// false where the model is not positive definite on the free inputs (no direction).
+    pub(crate) fn direction(&mut self, grad: &[f64], c2: f64, d: &mut [f64]) -> bool {
+        self.assemble();
         let m = &self.model;
         if self
             .riccati
@@ -112,10 +142,28 @@ impl GaussNewton {
         {
             return false;
         }
+        self.factored_weights1.copy_from_slice(&self.weights1);
+        self.factored_c2 = c2;
+        self.negated_step_into(d)
+    }
+
+    fn negated_step_into(&self, d: &mut [f64]) -> bool {
         for (di, &si) in d.iter_mut().zip(&self.step) {
             *di = -si;
         }
         d.iter().all(|v| v.is_finite())
+    }
+
+    /// Whether PANOC took the last direction whole (τ = 1); false also when it took another.
+    pub(crate) fn step_taken(&mut self, whole: bool) {
+        self.last_step_whole = whole;
+    }
+
+    /// Forgets the kept factorization: the next direction is made from a fresh model (a new
+    /// solve must not depend on an earlier one, except a continued one).
+    pub(crate) fn forget(&mut self) {
+        self.riccati.forget();
+        self.last_step_whole = false;
     }
 
     /// Q, R and S of the model: the cost Hessians plus ω_i ∇F_i ∇F_iᵀ of every weighted row,

@@ -64,6 +64,29 @@ pub(crate) struct Riccati {
     fixed_values: Vec<f64>,
     /// Indices of the free inputs of the current stage.
     free: Vec<usize>,
+    /// What the compiled-size recursion keeps for `solve_frozen`: each stage's factors, whether
+    /// they are valid, and the fixed set they are for.
+    factors: Vec<f64>,
+    factored: bool,
+    factored_fixed: Vec<bool>,
+}
+
+/// `riccati_sized::$f::<NX, NU>(args)` for the formations' sizes (nx = 3n, nu = 2n, n = 1..8),
+/// `None` for any other.
+macro_rules! formation_sizes {
+    ($nx:expr, $nu:expr, $f:ident($($arg:expr),*)) => {
+        match ($nx, $nu) {
+            (3, 2) => Some(riccati_sized::$f::<3, 2>($($arg),*)),
+            (6, 4) => Some(riccati_sized::$f::<6, 4>($($arg),*)),
+            (9, 6) => Some(riccati_sized::$f::<9, 6>($($arg),*)),
+            (12, 8) => Some(riccati_sized::$f::<12, 8>($($arg),*)),
+            (15, 10) => Some(riccati_sized::$f::<15, 10>($($arg),*)),
+            (18, 12) => Some(riccati_sized::$f::<18, 12>($($arg),*)),
+            (21, 14) => Some(riccati_sized::$f::<21, 14>($($arg),*)),
+            (24, 16) => Some(riccati_sized::$f::<24, 16>($($arg),*)),
+            _ => None,
+        }
+    };
 }
 
 impl Riccati {
@@ -93,13 +116,22 @@ impl Riccati {
             offsets: vec![0.0; stages * nu],
             fixed_values: vec![0.0; nu],
             free: vec![0; nu],
+            factors: vec![0.0; stages * (2 * nu * nu + 2 * nu * nx)],
+            factored: false,
+            factored_fixed: vec![false; stages * nu],
         }
     }
 
     /// Floats held by the buffers (the `nu` free-input indices come on top).
     pub(crate) fn floats(&self) -> usize {
         let (nx, nu) = (self.nx, self.nu);
-        3 * nx * nx + 4 * nx + 3 * nu * nx + nu * nu + 2 * nu + self.stages * nu * (nx + 1)
+        3 * nx * nx
+            + 4 * nx
+            + 3 * nu * nx
+            + nu * nu
+            + 2 * nu
+            + self.stages * nu * (nx + 1)
+            + self.factors.len()
     }
 
     /// Writes the minimiser into the free entries of `step`, whose fixed entries (given on
@@ -119,29 +151,68 @@ impl Riccati {
         fixed: &[bool],
         step: &mut [f64],
     ) -> Result<(), NotPositiveDefinite> {
-        macro_rules! sized {
-            ($(($nx:literal, $nu:literal)),*) => {
-                match (self.nx, self.nu) {
-                    $(($nx, $nu) => {
-                        return riccati_sized::solve::<$nx, $nu>(
-                            a, b, q, r, s, g, fixed, step, &mut self.gains, &mut self.offsets,
-                        )
-                    })*
-                    _ => {}
-                }
-            };
-        }
-        sized!(
-            (3, 2),
-            (6, 4),
-            (9, 6),
-            (12, 8),
-            (15, 10),
-            (18, 12),
-            (21, 14),
-            (24, 16)
+        self.factored = false;
+        let sized = formation_sizes!(
+            self.nx,
+            self.nu,
+            solve(
+                a,
+                b,
+                q,
+                r,
+                s,
+                g,
+                fixed,
+                step,
+                &mut self.gains,
+                &mut self.offsets,
+                &mut self.factors
+            )
         );
+        if let Some(result) = sized {
+            if result.is_ok() {
+                self.factored = true;
+                self.factored_fixed.copy_from_slice(fixed);
+            }
+            return result;
+        }
         self.solve_general(a, b, q, r, s, g, fixed, step)
+    }
+
+    /// The minimiser for a new gradient `g` and fixed values with the matrices of the last
+    /// successful [`solve`](Self::solve), whose A and B are passed again (the caller kept them):
+    /// `None` where there are none to reuse (no such solve since [`forget`](Self::forget), another
+    /// fixed set, or sizes the general recursion serves).
+    pub(crate) fn solve_frozen(
+        &mut self,
+        a: &[f64],
+        b: &[f64],
+        g: &[f64],
+        fixed: &[bool],
+        step: &mut [f64],
+    ) -> Option<Result<(), NotPositiveDefinite>> {
+        if !self.factored || self.factored_fixed != fixed {
+            return None;
+        }
+        formation_sizes!(
+            self.nx,
+            self.nu,
+            solve_frozen(
+                a,
+                b,
+                g,
+                fixed,
+                step,
+                &self.gains,
+                &mut self.offsets,
+                &self.factors
+            )
+        )
+    }
+
+    /// Drops the kept matrices: the next direction is computed afresh.
+    pub(crate) fn forget(&mut self) {
+        self.factored = false;
     }
 
     /// The recursion for any sizes.
@@ -937,7 +1008,52 @@ mod tests {
         assert_eq!(solve(&mut solver, &first), once);
         assert_eq!(
             solver.floats(),
-            3 * 36 + 4 * 6 + 3 * 24 + 16 + 2 * 4 + 10 * 4 * 7
+            3 * 36 + 4 * 6 + 3 * 24 + 16 + 2 * 4 + 10 * 4 * 7 + 10 * (2 * 16 + 2 * 24)
         );
+    }
+
+    #[test]
+    fn a_frozen_solve_with_the_same_matrices_is_the_full_one() {
+        // Same A, B, Q, R, S and fixed set, a new gradient and new fixed values: the kept
+        // factorization gives the minimiser of the new problem exactly (to rounding).
+        let first = Problem::random(71, 10, 6, 4, 0.3);
+        let mut second = Problem::random(72, 10, 6, 4, 0.3);
+        second.a.clone_from(&first.a);
+        second.b.clone_from(&first.b);
+        second.q.clone_from(&first.q);
+        second.r.clone_from(&first.r);
+        second.s.clone_from(&first.s);
+        second.fixed.clone_from(&first.fixed);
+        let mut solver = Riccati::new(10, 6, 4);
+        let mut step = first.step.clone();
+        let p = &first;
+        solver
+            .solve(&p.a, &p.b, &p.q, &p.r, &p.s, &p.g, &p.fixed, &mut step)
+            .unwrap();
+        let mut frozen = second.step.clone();
+        solver
+            .solve_frozen(&second.a, &second.b, &second.g, &second.fixed, &mut frozen)
+            .expect("kept")
+            .unwrap();
+        assert_close(&frozen, &second.dense(), 1e-10);
+        // another fixed set, or after `forget`, or at sizes without a compiled recursion: none kept
+        let mut other = second.fixed.clone();
+        other[3] = !other[3];
+        assert!(solver
+            .solve_frozen(&second.a, &second.b, &second.g, &other, &mut frozen)
+            .is_none());
+        solver.forget();
+        assert!(solver
+            .solve_frozen(&second.a, &second.b, &second.g, &second.fixed, &mut frozen)
+            .is_none());
+        let q = Problem::random(73, 4, 3, 5, 0.3);
+        let mut general = Riccati::new(4, 3, 5);
+        let mut step = q.step.clone();
+        general
+            .solve(&q.a, &q.b, &q.q, &q.r, &q.s, &q.g, &q.fixed, &mut step)
+            .unwrap();
+        assert!(general
+            .solve_frozen(&q.a, &q.b, &q.g, &q.fixed, &mut step)
+            .is_none());
     }
 }

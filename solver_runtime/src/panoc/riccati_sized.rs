@@ -112,6 +112,7 @@ pub(super) fn solve<const NX: usize, const NU: usize>(
     step: &mut [f64],
     gains: &mut [f64],
     offsets: &mut [f64],
+    factors: &mut [f64],
 ) -> Result<(), NotPositiveDefinite> {
     let n = g.len() / NU;
     if n == 0 {
@@ -144,6 +145,12 @@ pub(super) fn solve<const NX: usize, const NU: usize>(
                 h[i] += b_m[i] * p_m;
             }
         }
+        let stored = &mut factors[k * factor_len::<NX, NU>()..(k + 1) * factor_len::<NX, NU>()];
+        let (l_out, rest) = stored.split_at_mut(NU * NU);
+        let (h_uu_out, rest) = rest.split_at_mut(NU * NU);
+        let (h_ux_out, h_ux_orig_out) = rest.split_at_mut(NU * NX);
+        store(h_uu_out, &h_uu);
+        store(h_ux_orig_out, &h_ux);
         // Fixed inputs: Δu_i = d_i, moved into the free inputs' linear term and into p_k.
         let fixed_k = &fixed[k * NU..(k + 1) * NU];
         let mut p_fixed = [0.0; NX];
@@ -173,6 +180,8 @@ pub(super) fn solve<const NX: usize, const NU: usize>(
             }
         }
         let l = cholesky(&h_uu)?;
+        store(l_out, &l);
+        store(h_ux_out, &h_ux);
         let (gain, offset) = solve_negated(&l, &h_ux, &h);
         for (dst, row) in gains[k * NU * NX..(k + 1) * NU * NX]
             .chunks_exact_mut(NX)
@@ -215,16 +224,26 @@ pub(super) fn solve<const NX: usize, const NU: usize>(
         p_mat = next;
         p_vec = next_vec;
     }
-    // Forward: Δu_k = K_k Δx_k + κ_k, Δx_{k+1} = A_k Δx_k + B_k Δu_k, from Δx_0 = 0.
+    forward::<NX, NU>(a, b, fixed, step, gains, offsets)
+}
+
+/// Δu_k = K_k Δx_k + κ_k, Δx_{k+1} = A_k Δx_k + B_k Δu_k from Δx_0 = 0, into the free entries.
+fn forward<const NX: usize, const NU: usize>(
+    a: &[f64],
+    b: &[f64],
+    fixed: &[bool],
+    step: &mut [f64],
+    gains: &[f64],
+    offsets: &[f64],
+) -> Result<(), NotPositiveDefinite> {
+    let n = offsets.len() / NU;
     let mut dx = [0.0; NX];
     for k in 0..n {
         let gain: Mat<NU, NX> = load(&gains[k * NU * NX..(k + 1) * NU * NX]);
         let mut du = [0.0; NU];
         du.copy_from_slice(&offsets[k * NU..(k + 1) * NU]);
-        for i in 0..NU {
-            for c in 0..NX {
-                du[i] += gain[i][c] * dx[c];
-            }
+        for (du_i, gain_i) in du.iter_mut().zip(&gain) {
+            *du_i += gain_i.iter().zip(&dx).map(|(g, x)| g * x).sum::<f64>();
         }
         for i in 0..NU {
             if !fixed[k * NU + i] {
@@ -248,4 +267,83 @@ pub(super) fn solve<const NX: usize, const NU: usize>(
     } else {
         Err(NotPositiveDefinite)
     }
+}
+
+/// Floats [`solve`] keeps per stage for [`solve_frozen`]: L, H_uu and H_ux as given, H_ux with
+/// the fixed inputs' rows zeroed.
+pub(super) const fn factor_len<const NX: usize, const NU: usize>() -> usize {
+    2 * NU * NU + 2 * NU * NX
+}
+
+fn store<const R: usize, const C: usize>(out: &mut [f64], m: &Mat<R, C>) {
+    for (chunk, row) in out.chunks_exact_mut(C).zip(m) {
+        chunk.copy_from_slice(row);
+    }
+}
+
+/// The minimiser for a new gradient `g` and new fixed values, with the matrices of the last
+/// [`solve`] (its factors, gains and A, B), for the same fixed set: the vector half of the
+/// recursion only, O(N (nx² + nu nx)) instead of O(N nx³). Exact where the model's matrices
+/// have not changed (a linear-quadratic problem); a quasi-Newton direction elsewhere.
+#[allow(clippy::too_many_arguments)] // A, B, the gradient, the free set, the step and the kept matrices
+#[allow(clippy::needless_range_loop)] // index loops over fixed-size arrays unroll best
+pub(super) fn solve_frozen<const NX: usize, const NU: usize>(
+    a: &[f64],
+    b: &[f64],
+    g: &[f64],
+    fixed: &[bool],
+    step: &mut [f64],
+    gains: &[f64],
+    offsets: &mut [f64],
+    factors: &[f64],
+) -> Result<(), NotPositiveDefinite> {
+    let n = g.len() / NU;
+    let mut p_vec = [0.0; NX];
+    for k in (0..n).rev() {
+        let stored = &factors[k * factor_len::<NX, NU>()..(k + 1) * factor_len::<NX, NU>()];
+        let l: Mat<NU, NU> = load(&stored[..NU * NU]);
+        let h_uu: Mat<NU, NU> = load(&stored[NU * NU..2 * NU * NU]);
+        let h_ux: Mat<NU, NX> = load(&stored[2 * NU * NU..2 * NU * NU + NU * NX]);
+        let h_ux_given: Mat<NU, NX> = load(&stored[2 * NU * NU + NU * NX..]);
+        let bk: Mat<NX, NU> = load(&b[k * NX * NU..(k + 1) * NX * NU]);
+        let mut h = [0.0; NU];
+        h.copy_from_slice(&g[k * NU..(k + 1) * NU]);
+        for (b_m, &p_m) in bk.iter().zip(&p_vec) {
+            for (hi, &bmi) in h.iter_mut().zip(b_m) {
+                *hi += bmi * p_m;
+            }
+        }
+        let fixed_k = &fixed[k * NU..(k + 1) * NU];
+        let mut p_next = [0.0; NX];
+        for i in 0..NU {
+            if fixed_k[i] {
+                let d = step[k * NU + i];
+                for j in 0..NU {
+                    if !fixed_k[j] {
+                        h[j] += h_uu[j][i] * d;
+                    }
+                }
+                axpy(&mut p_next, d, &h_ux_given[i]);
+            }
+        }
+        for i in 0..NU {
+            if fixed_k[i] {
+                h[i] = -step[k * NU + i];
+            }
+        }
+        let (_, offset) = solve_negated(&l, &[[0.0; NX]; NU], &h);
+        offsets[k * NU..(k + 1) * NU].copy_from_slice(&offset);
+        if k == 0 {
+            break;
+        }
+        let ak: Mat<NX, NX> = load(&a[k * NX * NX..(k + 1) * NX * NX]);
+        for (a_m, &p_m) in ak.iter().zip(&p_vec) {
+            axpy(&mut p_next, p_m, a_m);
+        }
+        for (h_j, &offset_j) in h_ux.iter().zip(&offset) {
+            axpy(&mut p_next, offset_j, h_j);
+        }
+        p_vec = p_next;
+    }
+    forward::<NX, NU>(a, b, fixed, step, gains, offsets)
 }

@@ -1,8 +1,10 @@
 //! A staged problem with a stage model, for the Gauss–Newton direction: a double integrator
-//! x = (position, velocity), u = acceleration, over N stages of h = 0.1 s,
+//! (position, velocity; input acceleration) beside a heading integrator (heading; input turn
+//! rate), x = (p, v, θ), u = (a, ω), over N stages of h = 0.1 s — the sizes of one unicycle
+//! (nx = 3, nu = 2), so the runtime takes its compiled-size recursion —
 //!
 //! ```text
-//! min ½ Σ_{k=1..N} (x_k − x_ref)ᵀ Q (x_k − x_ref) + ½ ρ Σ_k u_k²
+//! min ½ Σ_{k=1..N} (x_k − x_ref)ᵀ Q (x_k − x_ref) + ½ ρ Σ_k ‖u_k‖²
 //! ```
 //!
 //! with p = (x_0, x_ref), optionally a position limit x_k,0 ≤ P_MAX as an F1 row (ALM) and a
@@ -10,16 +12,23 @@
 //! dynamics and a quadratic cost: the Gauss–Newton model is ψ's exact Hessian where no row
 //! is active, so the direction is Newton's.
 
+// Small dense matrices read best with indices.
+#![allow(clippy::needless_range_loop)]
+
 use atrgen_runtime::{Dimensions, ProblemFunctions, SolverError, StageLayout, StageModel};
 
 pub const STAGES: usize = 6;
+pub const NX: usize = 3;
+pub const NU: usize = 2;
+pub const N_U: usize = STAGES * NU;
+pub const N_P: usize = 2 * NX;
 const H: f64 = 0.1;
-pub const Q: [f64; 2] = [10.0, 1.0];
+pub const Q: [f64; NX] = [10.0, 1.0, 2.0];
 pub const RHO: f64 = 0.5;
 pub const P_MAX: f64 = 0.3;
 pub const V_MAX: f64 = 0.8;
-const A: [[f64; 2]; 2] = [[1.0, H], [0.0, 1.0]];
-const B: [f64; 2] = [0.5 * H * H, H];
+const A: [[f64; NX]; NX] = [[1.0, H, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]];
+const B: [[f64; NU]; NX] = [[0.5 * H * H, 0.0], [H, 0.0], [0.0, H]];
 
 pub struct DoubleIntegrator {
     /// With the position row (F1) and the speed row (F2).
@@ -27,6 +36,8 @@ pub struct DoubleIntegrator {
     /// Gives the stage layout (false: a problem without one).
     pub staged: bool,
     pub evaluations: usize,
+    /// Calls of `stage_model`.
+    pub models: usize,
 }
 
 impl DoubleIntegrator {
@@ -35,18 +46,21 @@ impl DoubleIntegrator {
             limits,
             staged: true,
             evaluations: 0,
+            models: 0,
         }
     }
 
     /// x_1 .. x_N for inputs u from p's x_0.
-    pub fn rollout(u: &[f64], p: &[f64]) -> [[f64; 2]; STAGES] {
-        let mut x = [p[0], p[1]];
-        let mut xs = [[0.0; 2]; STAGES];
-        for (k, &uk) in u.iter().enumerate() {
-            x = [
-                A[0][0] * x[0] + A[0][1] * x[1] + B[0] * uk,
-                A[1][0] * x[0] + A[1][1] * x[1] + B[1] * uk,
-            ];
+    pub fn rollout(u: &[f64], p: &[f64]) -> [[f64; NX]; STAGES] {
+        let mut x = [p[0], p[1], p[2]];
+        let mut xs = [[0.0; NX]; STAGES];
+        for (k, uk) in u.chunks_exact(NU).enumerate() {
+            let mut next = [0.0; NX];
+            for (i, n) in next.iter_mut().enumerate() {
+                *n = (0..NX).map(|j| A[i][j] * x[j]).sum::<f64>()
+                    + (0..NU).map(|j| B[i][j] * uk[j]).sum::<f64>();
+            }
+            x = next;
             xs[k] = x;
         }
         xs
@@ -57,8 +71,8 @@ impl ProblemFunctions for DoubleIntegrator {
     fn dimensions(&self) -> Dimensions {
         let rows = if self.limits { STAGES } else { 0 };
         Dimensions {
-            n_u: STAGES,
-            n_p: 4,
+            n_u: N_U,
+            n_p: N_P,
             n_f1: rows,
             n_f2: rows,
         }
@@ -92,22 +106,30 @@ impl ProblemFunctions for DoubleIntegrator {
         let xs = Self::rollout(u, p);
         let mut f = 0.0;
         // Adjoint sweep: λ_k = ∂(cost + w·F)/∂x_k + Aᵀ λ_{k+1}, ∂/∂u_k = ρ u_k + Bᵀ λ_{k+1}.
-        let mut lambda = [0.0; 2];
+        let mut lambda = [0.0; NX];
         for k in (0..STAGES).rev() {
-            let e = [xs[k][0] - p[2], xs[k][1] - p[3]];
-            f += 0.5 * (Q[0] * e[0] * e[0] + Q[1] * e[1] * e[1]) + 0.5 * RHO * u[k] * u[k];
-            let mut dx = [Q[0] * e[0], Q[1] * e[1]];
+            let mut dx = [0.0; NX];
+            for i in 0..NX {
+                let e = xs[k][i] - p[NX + i];
+                f += 0.5 * Q[i] * e * e;
+                dx[i] = Q[i] * e;
+            }
             if self.limits {
                 dx[0] += w1[k];
                 if xs[k][1] > V_MAX {
                     dx[1] += w2[k];
                 }
             }
-            lambda = [
-                dx[0] + A[0][0] * lambda[0] + A[1][0] * lambda[1],
-                dx[1] + A[0][1] * lambda[0] + A[1][1] * lambda[1],
-            ];
-            grad[k] = RHO * u[k] + B[0] * lambda[0] + B[1] * lambda[1];
+            let mut next = [0.0; NX];
+            for (i, n) in next.iter_mut().enumerate() {
+                *n = dx[i] + (0..NX).map(|j| A[j][i] * lambda[j]).sum::<f64>();
+            }
+            lambda = next;
+            for j in 0..NU {
+                let uj = u[k * NU + j];
+                f += 0.5 * RHO * uj * uj;
+                grad[k * NU + j] = RHO * uj + (0..NX).map(|i| B[i][j] * lambda[i]).sum::<f64>();
+            }
         }
         Ok(f)
     }
@@ -120,8 +142,8 @@ impl ProblemFunctions for DoubleIntegrator {
         };
         self.staged.then(|| StageLayout {
             stages: STAGES,
-            nx: 2,
-            nu: 1,
+            nx: NX,
+            nu: NU,
             f1_stages: rows.clone(),
             f2_stages: rows,
         })
@@ -133,19 +155,32 @@ impl ProblemFunctions for DoubleIntegrator {
         p: &[f64],
         model: &mut StageModel,
     ) -> Result<bool, SolverError> {
+        self.models += 1;
         for k in 0..STAGES {
-            model.a[4 * k..4 * k + 4].copy_from_slice(&[A[0][0], A[0][1], A[1][0], A[1][1]]);
-            model.b[2 * k..2 * k + 2].copy_from_slice(&B);
-            model.q[4 * k..4 * k + 4].copy_from_slice(&[Q[0], 0.0, 0.0, Q[1]]);
-            model.r[k] = RHO;
-            model.s[2 * k..2 * k + 2].fill(0.0);
+            for i in 0..NX {
+                for j in 0..NX {
+                    model.a[k * NX * NX + i * NX + j] = A[i][j];
+                    model.q[k * NX * NX + i * NX + j] = if i == j { Q[i] } else { 0.0 };
+                }
+                for j in 0..NU {
+                    model.b[k * NX * NU + i * NU + j] = B[i][j];
+                }
+            }
+            for i in 0..NU {
+                for j in 0..NU {
+                    model.r[k * NU * NU + i * NU + j] = if i == j { RHO } else { 0.0 };
+                }
+            }
+            model.s[k * NU * NX..(k + 1) * NU * NX].fill(0.0);
         }
         if self.limits {
             let xs = Self::rollout(u, p);
+            let nz = NX + NU;
             for (k, x) in xs.iter().enumerate() {
-                model.j1[3 * k..3 * k + 3].copy_from_slice(&[1.0, 0.0, 0.0]);
-                let active = if x[1] > V_MAX { 1.0 } else { 0.0 };
-                model.j2[3 * k..3 * k + 3].copy_from_slice(&[0.0, active, 0.0]);
+                model.j1[nz * k..nz * (k + 1)].fill(0.0);
+                model.j1[nz * k] = 1.0;
+                model.j2[nz * k..nz * (k + 1)].fill(0.0);
+                model.j2[nz * k + 1] = if x[1] > V_MAX { 1.0 } else { 0.0 };
                 model.f1[k] = x[0];
                 model.f2[k] = (x[1] - V_MAX).max(0.0);
             }
