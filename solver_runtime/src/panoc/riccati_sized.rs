@@ -239,10 +239,12 @@ fn forward<const NX: usize, const NU: usize>(
     let n = offsets.len() / NU;
     let mut dx = [0.0; NX];
     for k in 0..n {
-        let gain: Mat<NU, NX> = load(&gains[k * NU * NX..(k + 1) * NU * NX]);
         let mut du = [0.0; NU];
         du.copy_from_slice(&offsets[k * NU..(k + 1) * NU]);
-        for (du_i, gain_i) in du.iter_mut().zip(&gain) {
+        for (du_i, gain_i) in du
+            .iter_mut()
+            .zip(gains[k * NU * NX..(k + 1) * NU * NX].chunks_exact(NX))
+        {
             *du_i += gain_i.iter().zip(&dx).map(|(g, x)| g * x).sum::<f64>();
         }
         for i in 0..NU {
@@ -253,10 +255,11 @@ fn forward<const NX: usize, const NU: usize>(
         if k + 1 == n {
             break;
         }
-        let ak: Mat<NX, NX> = load(&a[k * NX * NX..(k + 1) * NX * NX]);
-        let bk: Mat<NX, NU> = load(&b[k * NX * NU..(k + 1) * NX * NU]);
+        let rows = a[k * NX * NX..(k + 1) * NX * NX]
+            .chunks_exact(NX)
+            .zip(b[k * NX * NU..(k + 1) * NX * NU].chunks_exact(NU));
         let mut next = [0.0; NX];
-        for ((next_i, a_i), b_i) in next.iter_mut().zip(&ak).zip(&bk) {
+        for (next_i, (a_i, b_i)) in next.iter_mut().zip(rows) {
             *next_i = a_i.iter().zip(&dx).map(|(a, x)| a * x).sum::<f64>()
                 + b_i.iter().zip(&du).map(|(b, u)| b * u).sum::<f64>();
         }
@@ -299,16 +302,19 @@ pub(super) fn solve_frozen<const NX: usize, const NU: usize>(
 ) -> Result<(), NotPositiveDefinite> {
     let n = g.len() / NU;
     let mut p_vec = [0.0; NX];
+    // The kept matrices are read in place (rows as slices): copying them into arrays first
+    // cost more than the products.
     for k in (0..n).rev() {
         let stored = &factors[k * factor_len::<NX, NU>()..(k + 1) * factor_len::<NX, NU>()];
-        let l: Mat<NU, NU> = load(&stored[..NU * NU]);
-        let h_uu: Mat<NU, NU> = load(&stored[NU * NU..2 * NU * NU]);
-        let h_ux: Mat<NU, NX> = load(&stored[2 * NU * NU..2 * NU * NU + NU * NX]);
-        let h_ux_given: Mat<NU, NX> = load(&stored[2 * NU * NU + NU * NX..]);
-        let bk: Mat<NX, NU> = load(&b[k * NX * NU..(k + 1) * NX * NU]);
+        let (l, rest) = stored.split_at(NU * NU);
+        let (h_uu, rest) = rest.split_at(NU * NU);
+        let (h_ux, h_ux_given) = rest.split_at(NU * NX);
         let mut h = [0.0; NU];
         h.copy_from_slice(&g[k * NU..(k + 1) * NU]);
-        for (b_m, &p_m) in bk.iter().zip(&p_vec) {
+        for (b_m, &p_m) in b[k * NX * NU..(k + 1) * NX * NU]
+            .chunks_exact(NU)
+            .zip(&p_vec)
+        {
             for (hi, &bmi) in h.iter_mut().zip(b_m) {
                 *hi += bmi * p_m;
             }
@@ -320,10 +326,12 @@ pub(super) fn solve_frozen<const NX: usize, const NU: usize>(
                 let d = step[k * NU + i];
                 for j in 0..NU {
                     if !fixed_k[j] {
-                        h[j] += h_uu[j][i] * d;
+                        h[j] += h_uu[j * NU + i] * d;
                     }
                 }
-                axpy(&mut p_next, d, &h_ux_given[i]);
+                for (pn, &hv) in p_next.iter_mut().zip(&h_ux_given[i * NX..(i + 1) * NX]) {
+                    *pn += d * hv;
+                }
             }
         }
         for i in 0..NU {
@@ -331,17 +339,34 @@ pub(super) fn solve_frozen<const NX: usize, const NU: usize>(
                 h[i] = -step[k * NU + i];
             }
         }
-        let (_, offset) = solve_negated(&l, &[[0.0; NX]; NU], &h);
-        offsets[k * NU..(k + 1) * NU].copy_from_slice(&offset);
+        // κ = −(L Lᵀ)⁻¹ h
+        for i in 0..NU {
+            let v = h[i] - (0..i).map(|j| l[i * NU + j] * h[j]).sum::<f64>();
+            h[i] = v / l[i * NU + i];
+        }
+        for i in (0..NU).rev() {
+            let v = h[i] - (i + 1..NU).map(|j| l[j * NU + i] * h[j]).sum::<f64>();
+            h[i] = v / l[i * NU + i];
+        }
+        let offset = &mut offsets[k * NU..(k + 1) * NU];
+        for (o, &hi) in offset.iter_mut().zip(&h) {
+            *o = -hi;
+        }
         if k == 0 {
             break;
         }
-        let ak: Mat<NX, NX> = load(&a[k * NX * NX..(k + 1) * NX * NX]);
-        for (a_m, &p_m) in ak.iter().zip(&p_vec) {
-            axpy(&mut p_next, p_m, a_m);
+        for (a_m, &p_m) in a[k * NX * NX..(k + 1) * NX * NX]
+            .chunks_exact(NX)
+            .zip(&p_vec)
+        {
+            for (pn, &am) in p_next.iter_mut().zip(a_m) {
+                *pn += p_m * am;
+            }
         }
-        for (h_j, &offset_j) in h_ux.iter().zip(&offset) {
-            axpy(&mut p_next, offset_j, h_j);
+        for (h_j, &o) in h_ux.chunks_exact(NX).zip(offset.iter()) {
+            for (pn, &hv) in p_next.iter_mut().zip(h_j) {
+                *pn += o * hv;
+            }
         }
         p_vec = p_next;
     }
