@@ -232,7 +232,11 @@ impl<P: ProblemFunctions> Oracle for AugmentedCost<'_, P> {
             return Ok(false);
         };
         gn.fix_inputs(u, grad, u_bar, gamma);
-        let found = if gn.direction_reusing(grad, self.c, d) {
+        let found = if !gn.noted_complete {
+            // A row at its exact-penalty bound at u (noted when ∇ψ(u) was evaluated): the model
+            // would be incomplete, so it is not computed at all (L-BFGS's direction instead).
+            Ok(false)
+        } else if gn.direction_reusing(grad, self.c, d) {
             Ok(true)
         } else {
             self.fill_model(gn, u)
