@@ -1,4 +1,4 @@
-"""`atrgen bench --workload binding`: the distance band active, atrgen (ALM and penalty) against OpEn.
+"""`atrgen bench --workload binding`: the distance band active, atrgen (ALM, Gauss–Newton, penalty) vs OpEn.
 
 The workload (`atrgen.bench.binding.binding_workload`) has two parts, replayed separately, and a third is the
 case-2 replay of `atrgen bench` (warm, every solver at tolerance 1e-5) for the same peers:
@@ -10,10 +10,11 @@ case-2 replay of `atrgen bench` (warm, every solver at tolerance 1e-5) for the s
   previous penalty for the penalty form), Optimization Engine from the previous solution.
 
 Peers, each with its best settings for this workload (docs/BENCHMARKS.md, "Binding band"): atrgen's default
-(ALM on d² with the exact penalty), atrgen's penalty form with the ALM default's tolerances and schedule, and
-Optimization Engine on the penalty form with the candidate settings in `OPEN_CANDIDATES`, the one with the
-most solves within the targets being its "best". All run in-process (each crate's replay program), in
-interleaved passes, each solve's time being its median over the passes.
+(ALM on d² with the exact penalty, L-BFGS directions), the same with `gauss_newton = true` (PANOC's direction
+from the stages' Gauss–Newton model, by a Riccati recursion), atrgen's penalty form with the ALM default's
+tolerances and schedule, and Optimization Engine on the penalty form with the candidate settings in
+`OPEN_CANDIDATES`, the one with the most solves within the targets being its "best". All run in-process (each
+crate's replay program), in interleaved passes, each solve's time being its median over the passes.
 
 The reference is IPOPT with the hard band, or the least violation first where it cannot satisfy it
 (`IpoptReference`), from the same start (instances: u = 0; closed loop: IPOPT's previous answer). A solve is
@@ -46,6 +47,8 @@ from atrgen.errors import AtrgenError
 Log = Callable[[str], None]
 
 PENALTY_CRATE = CRATE_NAME + "_penalty"
+#: atrgen's default with `[solver] gauss_newton = true`, built under its own name.
+GAUSS_NEWTON_CRATE = CRATE_NAME + "_gauss_newton"
 #: The third part: the recorded case-2 closed loop (`atrgen bench`'s workload), warm, at tolerance 1e-5.
 CASE2 = "case-2 replay"
 #: Optimization Engine's candidate settings (atrgen's SolverSettings names, over OpEn's defaults).
@@ -209,9 +212,14 @@ def run_binding_bench(
     refs[CASE2] = chained_references(ipopt, case2, out_dir, log)
 
     peers: list[PeerRun] = []
-    log("building atrgen's default (ALM band) and its penalty form ...")
+    log("building atrgen's default (ALM band), the same with Gauss–Newton directions, and its penalty form ...")
     alm = build_atrgen(crates_dir / "bench" / CRATE_NAME, log, python=False)
     peers.append(PeerRun("atrgen ALM (default)", "atrgen", alm["bench_binary"]))
+    gn_cfg = FormationConfig(solver=formation_solver_settings(gauss_newton=True))
+    gn = build_atrgen(
+        crates_dir / "bench" / GAUSS_NEWTON_CRATE, log, python=False, config=gn_cfg, name=GAUSS_NEWTON_CRATE
+    )
+    peers.append(PeerRun("atrgen ALM, Gauss–Newton", "atrgen", gn["bench_binary"]))
     pen_cfg = FormationConfig(distance_constraint="penalty", solver=formation_solver_settings(**PENALTY_SETTINGS))
     pen = build_atrgen(crates_dir / "bench" / PENALTY_CRATE, log, python=False, config=pen_cfg, name=PENALTY_CRATE)
     peers.append(PeerRun("atrgen penalty", "atrgen", pen["bench_binary"]))

@@ -30,8 +30,9 @@ __all__ = ["bench_group"]
     default="case2",
     show_default=True,
     help="case2: the recorded case-2 closed loop; binding: starts a few mm off the formation and the "
-    "thesis-start closed loop, where the distance band is active (atrgen ALM and penalty against OpEn, "
-    "in-process, judged against IPOPT with the issue-14 targets; --quick: every 5th instance, 100 steps).",
+    "thesis-start closed loop, where the distance band is active (atrgen ALM, ALM with Gauss–Newton and "
+    "penalty against OpEn, in-process, judged against IPOPT with the issue-14 targets; --quick: every 5th "
+    "instance, 100 steps).",
 )
 @click.pass_context
 def bench_group(ctx: click.Context, out_dir: Path, crates_dir: Path, quick: bool, no_open: bool, workload: str) -> None:
