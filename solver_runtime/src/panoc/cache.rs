@@ -21,7 +21,7 @@ pub(crate) struct PanocCache {
     /// Previous iterate and residual, for the L-BFGS pair.
     pub(crate) u_prev: Vec<f64>,
     pub(crate) r_prev: Vec<f64>,
-    /// L-BFGS direction H R.
+    /// The direction d of the line search: L-BFGS's H R, or the Newton-type one.
     pub(crate) d: Vec<f64>,
     /// Line-search candidate and its gradient, forward-backward point and residual.
     pub(crate) u_trial: Vec<f64>,
