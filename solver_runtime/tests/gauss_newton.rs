@@ -253,3 +253,54 @@ fn a_continued_solve_reuses_the_factorization_and_an_explicit_one_does_not() {
     opt.solve(&P, &mut u0, None, None).unwrap();
     assert_eq!(opt.problem().models, models + 1);
 }
+
+#[test]
+fn a_penalty_only_problem_takes_newton_steps_too() {
+    // F2 alone (the speed limit as a penalty): ψ's fused penalty evaluation notes the weights
+    // as the ALM one does, so the model is used there as well.
+    let problem = |_: ()| DoubleIntegrator {
+        speed_only: true,
+        ..DoubleIntegrator::new(true)
+    };
+    let u_box = || Box::new(Rectangle::new(Some(vec![-5.0; N_U]), Some(vec![5.0; N_U])).unwrap());
+    let p = [0.0, 0.6, 0.0, 1.0, 1.0, 0.0];
+    let mut u_gn = [0.0; N_U];
+    let mut u_lbfgs = [0.0; N_U];
+    // The penalty form leaves a violation ~ λ/c: looser tolerances than the ALM tests'.
+    let loose = |gauss_newton| Settings {
+        tolerance: 1e-6,
+        initial_tolerance: 1e-6,
+        delta_tolerance: 1e-5,
+        ..settings(gauss_newton)
+    };
+    let gn = Optimizer::new(problem(()), u_box(), None, loose(true))
+        .unwrap()
+        .solve(&p, &mut u_gn, None, None)
+        .unwrap();
+    let lbfgs = Optimizer::new(problem(()), u_box(), None, loose(false))
+        .unwrap()
+        .solve(&p, &mut u_lbfgs, None, None)
+        .unwrap();
+    // At penalty 7.8e5 ψ is so ill-conditioned that L-BFGS does not certify the inner tolerance
+    // within 40 × 500 iterations, though it reaches the same cost; the model has the penalty's
+    // curvature and converges in about ten.
+    assert_eq!(gn.exit_status, ExitStatus::Converged, "{gn:?}");
+    assert!(
+        (gn.cost - lbfgs.cost).abs() <= 1e-8 * gn.cost,
+        "{gn:?} against {lbfgs:?}"
+    );
+    for (a, b) in u_gn.iter().zip(&u_lbfgs) {
+        assert!((a - b).abs() < 1e-5, "{u_gn:?} against {u_lbfgs:?}");
+    }
+    let xs = DoubleIntegrator::rollout(&u_gn, &p);
+    assert!(
+        xs.iter().any(|x| x[1] > V_MAX - 1e-2),
+        "the speed limit binds: {xs:?}"
+    );
+    assert!(
+        gn.num_inner_iterations < lbfgs.num_inner_iterations,
+        "Gauss–Newton {} iterations, L-BFGS {}",
+        gn.num_inner_iterations,
+        lbfgs.num_inner_iterations
+    );
+}

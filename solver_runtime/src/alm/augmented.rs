@@ -272,6 +272,7 @@ impl<P: ProblemFunctions> Oracle for AugmentedCost<'_, P> {
                 .penalty_cost_gradient(u, self.p, self.c, self.f2, grad)?;
             check_terms(0.0, f2_sq)?;
             self.last_terms = (0.0, f2_sq);
+            self.note_weights();
             return Ok((f + 0.5 * self.c * f2_sq, f));
         }
         if !self.f1.is_empty() {

@@ -33,6 +33,8 @@ const B: [[f64; NU]; NX] = [[0.5 * H * H, 0.0], [H, 0.0], [0.0, H]];
 pub struct DoubleIntegrator {
     /// With the position row (F1) and the speed row (F2).
     pub limits: bool,
+    /// Without the position row: a penalty-only problem (F2 alone), when `limits`.
+    pub speed_only: bool,
     /// Gives the stage layout (false: a problem without one).
     pub staged: bool,
     pub evaluations: usize,
@@ -44,6 +46,7 @@ impl DoubleIntegrator {
     pub fn new(limits: bool) -> Self {
         DoubleIntegrator {
             limits,
+            speed_only: false,
             staged: true,
             evaluations: 0,
             models: 0,
@@ -73,7 +76,7 @@ impl ProblemFunctions for DoubleIntegrator {
         Dimensions {
             n_u: N_U,
             n_p: N_P,
-            n_f1: rows,
+            n_f1: if self.speed_only { 0 } else { rows },
             n_f2: rows,
         }
     }
@@ -87,7 +90,9 @@ impl ProblemFunctions for DoubleIntegrator {
     ) -> Result<(), SolverError> {
         if self.limits {
             for (k, x) in Self::rollout(u, p).iter().enumerate() {
-                f1[k] = x[0];
+                if !self.speed_only {
+                    f1[k] = x[0];
+                }
                 f2[k] = (x[1] - V_MAX).max(0.0);
             }
         }
@@ -115,7 +120,9 @@ impl ProblemFunctions for DoubleIntegrator {
                 dx[i] = Q[i] * e;
             }
             if self.limits {
-                dx[0] += w1[k];
+                if !self.speed_only {
+                    dx[0] += w1[k];
+                }
                 if xs[k][1] > V_MAX {
                     dx[1] += w2[k];
                 }
@@ -144,7 +151,11 @@ impl ProblemFunctions for DoubleIntegrator {
             stages: STAGES,
             nx: NX,
             nu: NU,
-            f1_stages: rows.clone(),
+            f1_stages: if self.speed_only {
+                Vec::new()
+            } else {
+                rows.clone()
+            },
             f2_stages: rows,
         })
     }
@@ -177,11 +188,13 @@ impl ProblemFunctions for DoubleIntegrator {
             let xs = Self::rollout(u, p);
             let nz = NX + NU;
             for (k, x) in xs.iter().enumerate() {
-                model.j1[nz * k..nz * (k + 1)].fill(0.0);
-                model.j1[nz * k] = 1.0;
+                if !self.speed_only {
+                    model.j1[nz * k..nz * (k + 1)].fill(0.0);
+                    model.j1[nz * k] = 1.0;
+                    model.f1[k] = x[0];
+                }
                 model.j2[nz * k..nz * (k + 1)].fill(0.0);
                 model.j2[nz * k + 1] = if x[1] > V_MAX { 1.0 } else { 0.0 };
-                model.f1[k] = x[0];
                 model.f2[k] = (x[1] - V_MAX).max(0.0);
             }
         }
