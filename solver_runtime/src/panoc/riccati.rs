@@ -138,7 +138,8 @@ impl Riccati {
     /// entry) are left as they are. On `Err` the free entries are unspecified.
     ///
     /// The formations' sizes (nx = 3n, nu = 2n for n = 1..8 unicycles) run a copy of the
-    /// recursion compiled for them (`riccati_sized`, 5–9× fewer instructions); others this one.
+    /// recursion compiled for them (`riccati_sized`: 44 k instead of 131 k instructions at two
+    /// robots, N = 10); other sizes this one.
     #[allow(clippy::too_many_arguments)] // the six stage matrices, the free set and the step
     pub(crate) fn solve(
         &mut self,
