@@ -127,6 +127,11 @@ class Constraint(ABC):
         """How many leading entries of the parameter p the set reads (0: none; see RateLimitedBox)."""
         return 0
 
+    def is_separable(self) -> bool:
+        """Whether the set is a product of intervals, its projection acting on each entry alone (the runtime's
+        `Constraint::is_separable`: per-constraint penalties, the Gauss–Newton direction); False unless known."""
+        return False
+
     def check_dimension(self, n: int, what: str) -> None:
         """Raise ConfigError unless the set can hold vectors of length `n`."""
         d = self.dimension()
@@ -144,6 +149,9 @@ class NoConstraints(Constraint):
     def is_convex(self) -> bool:
         return True
 
+    def is_separable(self) -> bool:
+        return True
+
     def render_rust(self) -> str:
         return f"Box::new({_RT}::NoConstraints::new())"
 
@@ -159,6 +167,9 @@ class Zero(Constraint):
         return True
 
     def is_bounded(self) -> bool:
+        return True
+
+    def is_separable(self) -> bool:
         return True
 
     def render_rust(self) -> str:
@@ -196,6 +207,9 @@ class Rectangle(Constraint):
         return len(self.xmin) if self.xmin is not None else len(self.xmax)  # type: ignore[arg-type]
 
     def is_convex(self) -> bool:
+        return True
+
+    def is_separable(self) -> bool:
         return True
 
     def is_bounded(self) -> bool:
@@ -305,6 +319,9 @@ class BallInf(_RadiusCenterSet):
     """Infinity-norm ball {x : ||x - center||_inf <= radius}."""
 
     _rust_type: ClassVar[str] = "BallInf"
+
+    def is_separable(self) -> bool:
+        return True
 
 
 @dataclass(frozen=True)
@@ -514,6 +531,9 @@ class CartesianProduct(Constraint):
 
     def parameter_length(self) -> int:
         return max(s.parameter_length() for s in self.sets)
+
+    def is_separable(self) -> bool:
+        return all(s.is_separable() for s in self.sets)
 
     def render_rust(self) -> str:
         parts = "".join(f".add({end}, {s.render_rust()})?" for end, s in zip(self.segments, self.sets, strict=True))

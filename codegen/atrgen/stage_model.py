@@ -21,8 +21,6 @@ from typing import TYPE_CHECKING, Any
 
 import casadi as ca
 
-from atrgen.constraints import BallInf, NoConstraints, Rectangle
-
 if TYPE_CHECKING:
     from atrgen.problem import Problem
 
@@ -157,13 +155,14 @@ def gauss_newton_unavailable(problem: Problem) -> str | None:
     st = problem.stages
     if st is None:
         return "the problem has no stage structure (it was not lowered from an OptimalControlProblem)"
-    if not isinstance(problem.u_set, (Rectangle, NoConstraints)):
-        return f"U is a {type(problem.u_set).__name__}; the direction needs a box (Rectangle) or no constraints"
-    boxes = (Rectangle, BallInf)
+    if not problem.u_set.is_separable():
+        return f"U is a {type(problem.u_set).__name__}; the direction needs a box (a product of intervals)"
     if problem.n_f1 and not (
-        isinstance(problem.c_set, boxes) and (problem.y_set is None or isinstance(problem.y_set, boxes))
+        problem.c_set is not None
+        and problem.c_set.is_separable()
+        and (problem.y_set is None or problem.y_set.is_separable())
     ):
-        return "C and Y must be boxes (Rectangle, BallInf) for the direction's per-row weights"
+        return "C and Y must be boxes (products of intervals) for the direction's per-row weights"
     if not (_same(problem.f1, st.f1) and _same(problem.f2, st.f2)):
         return "F1 or F2 was replaced after lowering, so their stages are unknown"
     return None
