@@ -220,3 +220,90 @@ impl GaussNewton {
         }
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Two stages of one unicycle's sizes (the compiled recursion), identity dynamics and
+    /// weights, one F1 row at stage 1, its model made once (`direction`), its step taken whole.
+    fn factored() -> (GaussNewton, Vec<f64>) {
+        let layout = StageLayout {
+            stages: 2,
+            nx: 3,
+            nu: 2,
+            f1_stages: vec![1],
+            f2_stages: vec![],
+        };
+        let mut gn = GaussNewton::new(layout);
+        for k in 0..2 {
+            for i in 0..3 {
+                gn.model.a[k * 9 + i * 4] = 1.0;
+                gn.model.q[k * 9 + i * 4] = 1.0;
+            }
+            gn.model.b[k * 6] = 1.0;
+            gn.model.b[k * 6 + 5] = 1.0;
+            gn.model.r[k * 4] = 1.0;
+            gn.model.r[k * 4 + 3] = 1.0;
+        }
+        gn.model.j1[..5].copy_from_slice(&[1.0, 0.0, 0.0, 0.0, 0.0]);
+        gn.weights1[0] = 10.0;
+        let (u, grad) = ([0.0; 4], [1.0, -1.0, 0.5, 0.25]);
+        let u_bar: Vec<f64> = grad.iter().map(|g| -0.1 * g).collect();
+        gn.fix_inputs(&u, &grad, &u_bar, 0.1);
+        let mut d = vec![0.0; 4];
+        assert!(gn.direction(&grad, 5.0, &mut d));
+        gn.step_taken(true);
+        gn.noted_complete = true;
+        gn.noted_weights1.copy_from_slice(&gn.weights1.clone());
+        (gn, d)
+    }
+
+    #[test]
+    fn the_factorization_is_reused_only_while_nothing_it_depends_on_changed() {
+        let grad = [1.0, -1.0, 0.5, 0.25];
+        let mut d = vec![0.0; 4];
+        // Unchanged: reused, and for the same gradient the same direction as the fresh one.
+        let (mut gn, fresh) = factored();
+        assert!(gn.direction_reusing(&grad, 5.0, &mut d));
+        for (a, b) in d.iter().zip(&fresh) {
+            assert!(
+                (a - b).abs() <= 1e-14 * b.abs().max(1.0),
+                "{d:?} against {fresh:?}"
+            );
+        }
+        // Each condition alone refuses it.
+        let (mut gn, _) = factored();
+        gn.step_taken(false);
+        assert!(
+            !gn.direction_reusing(&grad, 5.0, &mut d),
+            "after a step not taken whole"
+        );
+        let (mut gn, _) = factored();
+        assert!(
+            !gn.direction_reusing(&grad, 50.0, &mut d),
+            "at another penalty"
+        );
+        let (mut gn, _) = factored();
+        gn.noted_weights1[0] = 0.0;
+        assert!(
+            !gn.direction_reusing(&grad, 5.0, &mut d),
+            "with a row no longer active"
+        );
+        let (mut gn, _) = factored();
+        gn.noted_complete = false;
+        assert!(
+            !gn.direction_reusing(&grad, 5.0, &mut d),
+            "where the model is incomplete"
+        );
+        let (mut gn, _) = factored();
+        gn.fixed[1] = true;
+        assert!(
+            !gn.direction_reusing(&grad, 5.0, &mut d),
+            "with another fixed set"
+        );
+        let (mut gn, _) = factored();
+        gn.forget();
+        assert!(!gn.direction_reusing(&grad, 5.0, &mut d), "after forget");
+    }
+}
