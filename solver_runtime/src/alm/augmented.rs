@@ -232,7 +232,7 @@ impl<P: ProblemFunctions> Oracle for AugmentedCost<'_, P> {
             return Ok(false);
         };
         gn.fix_inputs(u, grad, u_bar, gamma);
-        let found = if !gn.noted_complete {
+        let found = if gn.resting() || !gn.noted_complete {
             // A row at its exact-penalty bound at u (noted when ∇ψ(u) was evaluated): the model
             // would be incomplete, so it is not computed at all (L-BFGS's direction instead).
             Ok(false)
@@ -246,9 +246,9 @@ impl<P: ProblemFunctions> Oracle for AugmentedCost<'_, P> {
         found
     }
 
-    fn newton_step_taken(&mut self, whole: bool) {
+    fn newton_step_taken(&mut self, newton: bool, whole: bool) {
         if let Some(gn) = self.gauss_newton.as_deref_mut() {
-            gn.step_taken(whole);
+            gn.step_taken(newton, whole);
         }
     }
 

@@ -54,10 +54,10 @@ pub(crate) trait Oracle {
         let _ = (u, grad, u_bar, gamma, d);
         Ok(false)
     }
-    /// After the line search of an iteration whose direction was asked for: whether the
-    /// Newton-type direction was taken whole (τ = 1).
-    fn newton_step_taken(&mut self, whole: bool) {
-        let _ = whole;
+    /// After the line search of an iteration whose direction was asked for: whether it was
+    /// the Newton-type one, and whether it was taken whole (τ = 1).
+    fn newton_step_taken(&mut self, newton: bool, whole: bool) {
+        let _ = (newton, whole);
     }
 }
 
@@ -444,7 +444,7 @@ pub(crate) fn minimise<O: Oracle, F: FnMut(&PanocIterate<'_>)>(
             }
         }
         if newton {
-            oracle.newton_step_taken(newton_step && whole);
+            oracle.newton_step_taken(newton_step, whole);
         }
         if on_probation && !accepted {
             c.lbfgs.reset();

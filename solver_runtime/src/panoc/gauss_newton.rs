@@ -40,6 +40,9 @@ pub(crate) struct GaussNewton {
     factored_weights1: Vec<f64>,
     factored_c2: f64,
     last_step_whole: bool,
+    /// The last Newton-type direction was cut short by the line search: the next iteration
+    /// takes L-BFGS's instead.
+    rest_next: bool,
 }
 
 impl GaussNewton {
@@ -63,6 +66,7 @@ impl GaussNewton {
             factored_weights1: vec![0.0; n1],
             factored_c2: f64::NAN,
             last_step_whole: false,
+            rest_next: false,
             model,
             layout,
         }
@@ -154,9 +158,15 @@ impl GaussNewton {
         d.iter().all(|v| v.is_finite())
     }
 
-    /// Whether PANOC took the last direction whole (τ = 1); false also when it took another.
-    pub(crate) fn step_taken(&mut self, whole: bool) {
-        self.last_step_whole = whole;
+    /// Whether the last direction was this one (`newton`) and PANOC took it whole (τ = 1).
+    pub(crate) fn step_taken(&mut self, newton: bool, whole: bool) {
+        self.last_step_whole = newton && whole;
+        self.rest_next = newton && !whole;
+    }
+
+    /// Whether this iteration should take L-BFGS's direction (the last Newton one was cut short).
+    pub(crate) fn resting(&mut self) -> bool {
+        std::mem::take(&mut self.rest_next)
     }
 
     /// Forgets the kept factorization: the next direction is made from a fresh model (a new
@@ -253,7 +263,7 @@ mod tests {
         gn.fix_inputs(&u, &grad, &u_bar, 0.1);
         let mut d = vec![0.0; 4];
         assert!(gn.direction(&grad, 5.0, &mut d));
-        gn.step_taken(true);
+        gn.step_taken(true, true);
         gn.noted_complete = true;
         gn.noted_weights1.copy_from_slice(&gn.weights1.clone());
         (gn, d)
@@ -274,7 +284,7 @@ mod tests {
         }
         // Each condition alone refuses it.
         let (mut gn, _) = factored();
-        gn.step_taken(false);
+        gn.step_taken(true, false);
         assert!(
             !gn.direction_reusing(&grad, 5.0, &mut d),
             "after a step not taken whole"
