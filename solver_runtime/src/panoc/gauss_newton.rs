@@ -107,8 +107,9 @@ impl GaussNewton {
     /// step u − d from the kept factorization of an earlier model and returns true, if that
     /// may be reused: its last direction was taken whole, the fixed set and the rows' weights
     /// at u (`noted_*`) are the ones it was made with, and `c2` the same. The matrices are
-    /// then those of an earlier point, the gradient the current one: a quasi-Newton step at a
-    /// twentieth of the recursion's cost (a warm MPC step needs one such step).
+    /// then those of an earlier point, the gradient the current one: a quasi-Newton step at
+    /// about a seventh of the recursion's cost (6 k against 44 k instructions at two robots;
+    /// a warm MPC step needs one such step).
     pub(crate) fn direction_reusing(&mut self, grad: &[f64], c2: f64, d: &mut [f64]) -> bool {
         if !(self.last_step_whole
             && self.noted_complete
