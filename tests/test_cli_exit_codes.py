@@ -149,3 +149,28 @@ def test_a_bad_solver_settings_return_names_what_it_got(tmp_path: Path) -> None:
     assert result.exit_code == 2, result.output
     assert "solver_settings() in" in result.output and "failed: RuntimeError: no settings today" in result.output
     assert "Traceback" not in result.output
+
+
+def test_ctrl_c_inside_a_native_callback_exits_130_and_other_system_errors_propagate() -> None:
+    """A KeyboardInterrupt raised inside a C callback into Python (numpy's __array__ on a CasADi DM) reaches the
+    CLI as a SystemError caused by it: still Ctrl-C (exit 130, "interrupted"). A SystemError of its own is not."""
+    from atrgen.cli import EXIT_INTERRUPTED, AtrgenGroup
+
+    group = AtrgenGroup()
+
+    @group.command()
+    def converting() -> None:
+        try:
+            raise KeyboardInterrupt
+        except KeyboardInterrupt as err:
+            raise SystemError("<function DM.__array__> returned a result with an exception set") from err
+
+    @group.command()
+    def broken() -> None:
+        raise SystemError("something else")
+
+    interrupted = CliRunner().invoke(group, ["converting"])
+    assert interrupted.exit_code == EXIT_INTERRUPTED, interrupted.output
+    assert "interrupted" in interrupted.output
+    other = CliRunner().invoke(group, ["broken"])
+    assert isinstance(other.exception, SystemError) and other.exit_code == 1

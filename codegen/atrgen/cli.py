@@ -35,6 +35,13 @@ class AtrgenGroup(click.Group):
         except KeyboardInterrupt:
             click.echo("\ninterrupted", err=True)
             raise click.exceptions.Exit(EXIT_INTERRUPTED) from None
+        except SystemError as err:
+            # Ctrl-C landing inside a C callback into Python (numpy's __array__ on a CasADi matrix) comes out
+            # as "returned a result with an exception set", the KeyboardInterrupt as its cause.
+            if isinstance(err.__cause__, KeyboardInterrupt):
+                click.echo("\ninterrupted", err=True)
+                raise click.exceptions.Exit(EXIT_INTERRUPTED) from None
+            raise
 
     def _subcommand_context(self, ctx: click.Context) -> click.Context:
         """A context for the failing subcommand, so the usage line printed is its own, not the group's."""

@@ -217,9 +217,10 @@ class IpoptController:
         t0 = time.perf_counter()
         with sigint_after_call():  # IPOPT would swallow Ctrl-C
             sol = self._solver(x0=guess, p=p, lbx=self._lbx, ubx=self._ubx, lbg=self._lbg, ubg=self._ubg)
+            # Converted while Ctrl-C is held too: one landing in DM.__array__ would surface as a SystemError.
+            u = np.asarray(sol["x"], dtype=float).reshape(-1)
         elapsed_ms = 1e3 * (time.perf_counter() - t0)
         stats = self._solver.stats()
-        u = np.asarray(sol["x"], dtype=float).reshape(-1)
         self._previous = u
         info = {
             "exit_status": CONVERGED if stats.get("success", False) else str(stats.get("return_status", "unknown")),
