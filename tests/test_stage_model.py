@@ -152,6 +152,8 @@ def test_problems_without_a_usable_stage_structure_say_why() -> None:
 def test_the_stage_model_is_generated_only_when_asked_for() -> None:
     prob = formation_problem()
     plain = render_crate(prob, BuildSettings(name="t", out_dir=Path("unused")))
+    # The Jacobians and Hessians are the costly part of lowering; a crate without the direction never derives them.
+    assert prob.stages is not None and "matrices" not in vars(prob.stages)
     gn = render_crate(prob, BuildSettings(name="t", out_dir=Path("unused")), SolverSettings(gauss_newton=True))
     c_name = "c/t_functions.c"
     assert "t_stage_model" not in plain.files[c_name].decode()

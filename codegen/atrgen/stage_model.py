@@ -16,7 +16,8 @@ runtime adds the active rows' terms and solves the model by a Riccati recursion.
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+from functools import cached_property
 from typing import TYPE_CHECKING, Any
 
 import casadi as ca
@@ -24,7 +25,14 @@ import casadi as ca
 if TYPE_CHECKING:
     from atrgen.problem import Problem
 
-__all__ = ["StageStructure", "StageRows", "stage_structure", "gauss_newton_unavailable", "build_stage_model"]
+__all__ = [
+    "StageStructure",
+    "StageMatrices",
+    "StageRows",
+    "stage_structure",
+    "gauss_newton_unavailable",
+    "build_stage_model",
+]
 
 
 @dataclass(frozen=True)
@@ -36,13 +44,9 @@ class StageRows:
 
 
 @dataclass(frozen=True)
-class StageStructure:
-    """What `OptimalControlProblem.to_problem()` knows of the stages of the problem it lowered."""
+class StageMatrices:
+    """The outputs of `NAME_stage_model` except F1 and F2, as expressions of (u, p)."""
 
-    horizon: int
-    nx: int
-    nu: int
-    #: The outputs of `NAME_stage_model` except F1 and F2, as expressions of (u, p).
     a: ca.SX
     b: ca.SX
     q: ca.SX
@@ -50,12 +54,28 @@ class StageStructure:
     s: ca.SX
     j1: ca.SX
     j2: ca.SX
+
+
+@dataclass(frozen=True)
+class StageStructure:
+    """What `OptimalControlProblem.to_problem()` knows of the stages of the problem it lowered."""
+
+    horizon: int
+    nx: int
+    nu: int
     f1_stages: tuple[int, ...]
     f2_stages: tuple[int, ...]
     #: The F1 and F2 the rows above describe: a later `with_*_constraints` that replaces them makes the
     #: structure stale, which `gauss_newton_unavailable` detects.
     f1: ca.SX
     f2: ca.SX
+    #: Derives `matrices`; only a crate built with the Gauss–Newton direction needs them, and the Jacobians and
+    #: Hessians cost more than the rest of the lowering, so they wait until asked for.
+    derive: Callable[[], StageMatrices] = field(compare=False, repr=False)
+
+    @cached_property
+    def matrices(self) -> StageMatrices:
+        return self.derive()
 
 
 def _row_major(m: ca.SX) -> ca.SX:
@@ -79,12 +99,47 @@ def stage_structure(
     x_sym: ca.SX,
     u_sym: ca.SX,
 ) -> StageStructure:
-    """The model's expressions along the rollout `xs` (x_0 .. x_N) for inputs `us`.
+    """The stages of the problem along the rollout `xs` (x_0 .. x_N) for inputs `us`; the model's matrices are
+    derived when `matrices` is first read.
 
     `step` is a fresh discrete step (one that carries nothing from an earlier call); the stage functions and
     rows are written in the symbols `x_sym` (nx) and `u_sym` (nu) and evaluated at every stage's (x_k, u_k);
     `f1` and `f2` are the lowered problem's rows they describe.
     """
+    n = len(us)
+
+    def stages(rows: Sequence[StageRows]) -> tuple[int, ...]:
+        return tuple(part.stage for part in rows for _ in range(part.rows.numel()))
+
+    return StageStructure(
+        horizon=n,
+        nx=nx,
+        nu=nu,
+        f1_stages=stages(f1_rows),
+        f2_stages=stages(f2_rows),
+        f1=f1,
+        f2=f2,
+        derive=lambda: _stage_matrices(
+            nx, nu, step, ts, xs, us, p, stage_cost, terminal_cost, f1_rows, f2_rows, x_sym, u_sym
+        ),
+    )
+
+
+def _stage_matrices(
+    nx: int,
+    nu: int,
+    step: Callable[[Any, Any, float], Any],
+    ts: float,
+    xs: Sequence[ca.SX],
+    us: Sequence[ca.SX],
+    p: ca.SX,
+    stage_cost: Callable[..., Any] | None,
+    terminal_cost: Callable[..., Any] | None,
+    f1_rows: Sequence[StageRows],
+    f2_rows: Sequence[StageRows],
+    x_sym: ca.SX,
+    u_sym: ca.SX,
+) -> StageMatrices:
     n = len(us)
     params = p[nx:]
     z = ca.vertcat(x_sym, u_sym)
@@ -121,13 +176,7 @@ def stage_structure(
             out.append(_row_major(ca.Function("row_jacobians", [x_sym, u_sym, p], [jac])(xs[k], u_k, p)))
         return ca.vertcat(*out) if out else ca.SX(0, 1)
 
-    def stages(rows: Sequence[StageRows]) -> tuple[int, ...]:
-        return tuple(part.stage for part in rows for _ in range(part.rows.numel()))
-
-    return StageStructure(
-        horizon=n,
-        nx=nx,
-        nu=nu,
+    return StageMatrices(
         a=ca.vertcat(*a_k),
         b=ca.vertcat(*b_k),
         q=ca.vertcat(*(_row_major(m) for m in q_k)),
@@ -135,10 +184,6 @@ def stage_structure(
         s=ca.vertcat(*(_row_major(m) for m in s_k)),
         j1=jacobians(f1_rows),
         j2=jacobians(f2_rows),
-        f1_stages=stages(f1_rows),
-        f2_stages=stages(f2_rows),
-        f1=f1,
-        f2=f2,
     )
 
 
@@ -173,7 +218,8 @@ def build_stage_model(problem: Problem, name: str) -> ca.Function:
     st = problem.stages
     assert st is not None
     # Dense: generated C writes an output's structural nonzeros only, and the runtime reads full matrices.
-    parts = (st.a, st.b, st.q, st.r, st.s, st.j1, st.j2, problem.f1_expr(), problem.f2_expr())
+    m = st.matrices
+    parts = (m.a, m.b, m.q, m.r, m.s, m.j1, m.j2, problem.f1_expr(), problem.f2_expr())
     outputs = [ca.densify(e) for e in parts]
     names = ["a", "b", "q", "r", "s", "j1", "j2", "f1", "f2"]
     return ca.Function(f"{name}_stage_model", [problem.u, problem.p], outputs, ["u", "p"], names, {"cse": True})
