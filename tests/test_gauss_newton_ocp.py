@@ -13,6 +13,7 @@ from pathlib import Path
 import casadi as ca
 import numpy as np
 import pytest
+from test_codegen_integration import ipopt
 
 from atrgen import constraints as C
 from atrgen.build import build_crate
@@ -66,16 +67,6 @@ def crates(tmp_path_factory: pytest.TempPathFactory, require_cargo: str) -> dict
     return out
 
 
-def _ipopt(prob: Problem, p: np.ndarray) -> tuple[np.ndarray, float]:
-    nlp = {"x": prob.u, "p": prob.p, "f": prob.cost, "g": prob.f1}
-    opts = {"ipopt.print_level": 0, "print_time": 0, "ipopt.tol": 1e-12, "ipopt.sb": "yes"}
-    solver = ca.nlpsol("ref", "ipopt", nlp, opts)
-    box = prob.u_set
-    sol = solver(x0=np.zeros(prob.n_u), p=p, lbx=box.xmin, ubx=box.xmax, lbg=-RATE, ubg=RATE)
-    assert solver.stats()["success"]
-    return np.array(sol["x"]).ravel(), float(sol["f"])
-
-
 @pytest.mark.cargo
 @pytest.mark.parametrize("target", [0.8, 1.5, -1.0])
 def test_gauss_newton_crate_matches_ipopt_in_fewer_iterations(crates: dict[bool, Path], target: float) -> None:
@@ -83,7 +74,7 @@ def test_gauss_newton_crate_matches_ipopt_in_fewer_iterations(crates: dict[bool,
 
     prob = pendulum()
     p = np.array([0.1, 0.0, target])  # x_0 = (0.1, 0), the target angle
-    u_ref, cost_ref = _ipopt(prob, p)
+    u_ref, cost_ref, _ = ipopt(prob, p, g=prob.f1, lbg=-RATE, ubg=RATE)
     assert np.isclose(np.abs(u_ref), TORQUE).sum() >= 2, "the torque box should bind"
     iterations = {}
     for gn, crate in crates.items():
