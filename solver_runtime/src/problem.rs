@@ -220,3 +220,24 @@ pub fn scale_penalty_weights(c: f64, f2: &mut [f64]) -> f64 {
     }
     f2_sq
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_stage_model_holds_every_block_of_its_layout() {
+        // N = 4 stages of 3 states and 2 inputs; three F1 rows and one F2 row.
+        let layout = StageLayout {
+            stages: 4,
+            nx: 3,
+            nu: 2,
+            f1_stages: vec![1, 2, 4],
+            f2_stages: vec![0],
+        };
+        let model = StageModel::new(&layout);
+        let per_stage = 3 * 3 + 3 * 2 + 3 * 3 + 2 * 2 + 2 * 3; // A, B, Q, R, S
+        let rows = (3 + 1) * (3 + 2) + 3 + 1; // J1, J2, F1, F2
+        assert_eq!(model.floats(), 4 * per_stage + rows);
+    }
+}

@@ -178,6 +178,15 @@ fn alm_and_penalty_rows_weigh_in_where_active() {
         assert!(x[0] <= P_MAX + 1e-6, "{xs:?}");
         assert!(x[1] <= V_MAX + 1e-3, "{xs:?}");
     }
+    // ψ is piecewise quadratic here (linear dynamics, a quadratic cost, an affine F1 row and a
+    // max(0, affine) F2 row) and the model with every active row's weight is its exact Hessian
+    // on each piece: an inner solve takes a step or two per change of the active rows. A
+    // wrong weight, or a factorization kept across an F2 row switching on or off, converges
+    // linearly instead (118 iterations with the latter, against 23).
+    assert!(
+        gn.num_inner_iterations <= 4 * gn.num_outer_iterations,
+        "Gauss–Newton {gn:?}"
+    );
     assert!(
         gn.num_inner_iterations < lbfgs.num_inner_iterations,
         "Gauss–Newton {} iterations, L-BFGS {}",
@@ -285,6 +294,11 @@ fn a_penalty_only_problem_takes_newton_steps_too() {
     // within 40 × 500 iterations, though it reaches the same cost; the model has the penalty's
     // curvature and converges in about ten.
     assert_eq!(gn.exit_status, ExitStatus::Converged, "{gn:?}");
+    // ψ is piecewise quadratic and the model exact on each piece (see the ALM test above).
+    assert!(
+        gn.num_inner_iterations <= 2 * gn.num_outer_iterations,
+        "Gauss–Newton {gn:?}"
+    );
     assert!(
         (gn.cost - lbfgs.cost).abs() <= 1e-8 * gn.cost,
         "{gn:?} against {lbfgs:?}"

@@ -156,6 +156,10 @@ impl<P> AugmentedCost<'_, P> {
             complete &= self.soft_y.is_none() || w == c * s;
         }
         gn.noted_complete = complete;
+        // f2 holds c·F2 here: nonzero exactly where F2 is.
+        for (active, &f2) in gn.noted_active2.iter_mut().zip(self.f2.iter()) {
+            *active = f2 != 0.0;
+        }
     }
 
     /// The weight of every F1 row in the Gauss–Newton model, from F1 at the model's point

@@ -38,6 +38,12 @@ pub(crate) struct GaussNewton {
     pub(crate) noted_weights1: Vec<f64>,
     pub(crate) noted_complete: bool,
     factored_weights1: Vec<f64>,
+    /// Which F2 rows were nonzero at the last gradient evaluation, and at the kept
+    /// factorization's point: a max(0, ·) row switching on or off changes its ∇F2, and a
+    /// factorization without that row's curvature taken whole again and again converges
+    /// only linearly.
+    pub(crate) noted_active2: Vec<bool>,
+    factored_active2: Vec<bool>,
     factored_c2: f64,
     last_step_whole: bool,
     /// The last Newton-type direction was cut short by the line search: the next iteration
@@ -64,6 +70,8 @@ impl GaussNewton {
             noted_weights1: vec![0.0; n1],
             noted_complete: false,
             factored_weights1: vec![0.0; n1],
+            noted_active2: vec![false; n2],
+            factored_active2: vec![false; n2],
             factored_c2: f64::NAN,
             last_step_whole: false,
             rest_next: false,
@@ -76,7 +84,7 @@ impl GaussNewton {
     pub(crate) fn floats(&self) -> usize {
         self.model.floats()
             + self.weights1.len() * 5
-            + self.weights2.len()
+            + self.weights2.len() * 3
             + self.q.len()
             + self.r.len()
             + self.s.len()
@@ -114,7 +122,8 @@ impl GaussNewton {
         if !(self.last_step_whole
             && self.noted_complete
             && self.factored_c2 == c2
-            && self.noted_weights1 == self.factored_weights1)
+            && self.noted_weights1 == self.factored_weights1
+            && self.noted_active2 == self.factored_active2)
         {
             return false;
         }
@@ -148,6 +157,9 @@ impl GaussNewton {
             return false;
         }
         self.factored_weights1.copy_from_slice(&self.weights1);
+        for (active, &f2) in self.factored_active2.iter_mut().zip(&self.model.f2) {
+            *active = f2 != 0.0;
+        }
         self.factored_c2 = c2;
         self.negated_step_into(d)
     }
@@ -237,14 +249,15 @@ mod tests {
     use super::*;
 
     /// Two stages of one unicycle's sizes (the compiled recursion), identity dynamics and
-    /// weights, one F1 row at stage 1, its model made once (`direction`), its step taken whole.
+    /// weights, one F1 row at stage 1 and an inactive F2 row at stage 2, its model made once
+    /// (`direction`), its step taken whole.
     fn factored() -> (GaussNewton, Vec<f64>) {
         let layout = StageLayout {
             stages: 2,
             nx: 3,
             nu: 2,
             f1_stages: vec![1],
-            f2_stages: vec![],
+            f2_stages: vec![2],
         };
         let mut gn = GaussNewton::new(layout);
         for k in 0..2 {
@@ -300,6 +313,12 @@ mod tests {
         assert!(
             !gn.direction_reusing(&grad, 5.0, &mut d),
             "with a row no longer active"
+        );
+        let (mut gn, _) = factored();
+        gn.noted_active2[0] = true;
+        assert!(
+            !gn.direction_reusing(&grad, 5.0, &mut d),
+            "with an F2 row switched on"
         );
         let (mut gn, _) = factored();
         gn.noted_complete = false;
