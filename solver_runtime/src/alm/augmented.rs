@@ -305,3 +305,92 @@ impl<P: ProblemFunctions> Oracle for AugmentedCost<'_, P> {
         Ok((f + 0.5 * self.c * (dist_sq + f2_sq), f))
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::constraints::{BallInf, Rectangle};
+    use crate::problem::StageLayout;
+
+    /// Three F1 rows, C = {F1 ≤ 1} (a box), per-row penalties, multipliers y.
+    const Y: [f64; 3] = [0.0, 2.0, 0.0];
+    const C1: [f64; 3] = [10.0, 4.0, 100.0];
+
+    fn gauss_newton() -> GaussNewton {
+        GaussNewton::new(StageLayout {
+            stages: 1,
+            nx: 1,
+            nu: 1,
+            f1_stages: vec![1, 1, 1],
+            f2_stages: vec![1],
+        })
+    }
+
+    fn cost<'a>(
+        unit: &'a mut (),
+        set_c: &'a Rectangle,
+        soft_y: Option<&'a BallInf>,
+        bufs: &'a mut ([f64; 3], [f64; 3], [f64; 1]),
+        gn: Option<&'a mut GaussNewton>,
+    ) -> AugmentedCost<'a, ()> {
+        let (f1, w1, f2) = bufs;
+        AugmentedCost {
+            problem: unit,
+            p: &[],
+            set_c: Some(set_c),
+            soft_y: soft_y.map(|y| y as &dyn Constraint),
+            c: 10.0,
+            c1: Some(&C1),
+            c1_all: &C1,
+            f1,
+            w1,
+            y: &Y,
+            f2,
+            last_terms: (0.0, 0.0),
+            gauss_newton: gn,
+        }
+    }
+
+    #[test]
+    fn a_row_weighs_its_own_penalty_where_its_term_is_curved_and_nothing_where_flat() {
+        let c_box = Rectangle::new(None, Some(vec![1.0; 3])).unwrap();
+        let (mut unit, mut bufs) = ((), ([0.0; 3], [0.0; 3], [0.0]));
+        let ac = cost(&mut unit, &c_box, None, &mut bufs, None);
+        // t = F1 + y/c_k = (1.5, 0.5 + 0.5, 0.9): outside C, on its edge, inside.
+        let f1 = [1.5, 0.5, 0.9];
+        let (mut t, mut w, mut weights) = ([0.0; 3], [0.0; 3], [7.0; 3]);
+        assert!(ac.gauss_newton_weights(&f1, &mut t, &mut w, &mut weights));
+        assert_eq!(t, [1.5, 1.0, 0.9]);
+        assert_eq!(weights, [10.0, 0.0, 0.0]);
+        // w = c_k (t − Π_C t), ψ's gradient weight of each row.
+        assert_eq!(w, [10.0 * 0.5, 0.0, 0.0]);
+
+        // With the exact penalty Y = [−5, 5]: row 0's weight c s = 5 is Y's bound, kept; at
+        // F1 = 2 it is 10, clipped, and the model (which lacks that term's curvature) is refused.
+        let y_box = BallInf::new(None, 5.0).unwrap();
+        let ac = cost(&mut unit, &c_box, Some(&y_box), &mut bufs, None);
+        assert!(ac.gauss_newton_weights(&f1, &mut t, &mut w, &mut weights));
+        assert!(!ac.gauss_newton_weights(&[2.0, 0.5, 0.9], &mut t, &mut w, &mut weights));
+    }
+
+    #[test]
+    fn the_weights_noted_at_an_evaluation_are_the_rows_penalties_where_active() {
+        let c_box = Rectangle::new(None, Some(vec![1.0; 3])).unwrap();
+        let y_box = BallInf::new(None, 5.0).unwrap();
+        let mut gn = gauss_newton();
+        // After an evaluation f1 holds s = t − Π_C t and w1 the weights c_k s, clipped to Y.
+        let mut bufs = ([0.5, 0.0, 0.1], [5.0, 0.0, 5.0], [0.0]);
+        let mut unit = ();
+        cost(&mut unit, &c_box, Some(&y_box), &mut bufs, Some(&mut gn)).note_weights();
+        assert_eq!(gn.noted_weights1, [10.0, 0.0, 100.0]);
+        // Row 2's c s = 10 was clipped to 5: the model there is incomplete.
+        assert!(!gn.noted_complete);
+        assert_eq!(gn.noted_active2, [false]);
+
+        let mut bufs = ([0.5, 0.0, 0.0], [5.0, 0.0, 0.0], [3.0]);
+        cost(&mut unit, &c_box, Some(&y_box), &mut bufs, Some(&mut gn)).note_weights();
+        assert_eq!(gn.noted_weights1, [10.0, 0.0, 0.0]);
+        assert!(gn.noted_complete);
+        assert_eq!(gn.noted_active2, [true]);
+    }
+}
