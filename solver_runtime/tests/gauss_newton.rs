@@ -6,7 +6,7 @@
 mod common;
 
 use atrgen_runtime::constraints::{Ball2, BallInf, Rectangle};
-use atrgen_runtime::{AlmSets, ExitStatus, Optimizer, Settings, SolverError};
+use atrgen_runtime::{AlmSets, ExitStatus, Optimizer, Settings, SolverError, StageLayout};
 use common::staged::{DoubleIntegrator, NX, N_U, P_MAX, Q, RHO, STAGES, V_MAX};
 
 const P: [f64; 6] = [0.0, 0.2, 0.1, 1.0, 0.0, 0.3]; // x_0 = (0, 0.2, 0.1), x_ref = (1, 0, 0.3)
@@ -230,6 +230,71 @@ fn gauss_newton_needs_a_stage_layout_and_a_box() {
         ..DoubleIntegrator::new(false)
     };
     assert!(Optimizer::new(unstaged, u_box(), None, settings(false)).is_ok());
+}
+
+#[test]
+fn a_stage_layout_that_does_not_fit_the_problem_is_refused() {
+    let u_box = || Box::new(Rectangle::new(Some(vec![-1.0; N_U]), Some(vec![1.0; N_U])).unwrap());
+    let alm = || AlmSets {
+        c: Box::new(Rectangle::new(None, Some(vec![P_MAX; STAGES])).unwrap()),
+        y: Box::new(BallInf::new(None, 1e6).unwrap()),
+    };
+    type Edit = fn(&mut StageLayout);
+    let edits: [(&str, Edit); 7] = [
+        ("no states", |l| l.nx = 0),
+        ("no inputs", |l| l.nu = 0),
+        ("stages * nu != n_u", |l| l.stages -= 1),
+        ("an F1 row too few", |l| {
+            l.f1_stages.pop();
+        }),
+        ("an F2 row too many", |l| l.f2_stages.push(1)),
+        ("an F1 row after the last stage", |l| {
+            l.f1_stages[0] = STAGES + 1
+        }),
+        ("an F2 row after the last stage", |l| {
+            l.f2_stages[0] = STAGES + 1
+        }),
+    ];
+    for (what, edit) in edits {
+        let problem = DoubleIntegrator {
+            edit_layout: edit,
+            ..DoubleIntegrator::new(true)
+        };
+        let result = Optimizer::new(problem, u_box(), Some(alm()), settings(true));
+        assert_eq!(invalid_field(result), "gauss_newton", "{what}");
+    }
+    // The layout as given is accepted, with its rows at stages 1..=N (N itself included).
+    let at_last = DoubleIntegrator {
+        edit_layout: |l| l.f1_stages[0] = STAGES,
+        ..DoubleIntegrator::new(true)
+    };
+    assert!(Optimizer::new(at_last, u_box(), Some(alm()), settings(true)).is_ok());
+    // C and Y must both be boxes for the rows' weights.
+    for (c, y) in [(true, false), (false, true)] {
+        let sets = AlmSets {
+            c: if c {
+                Box::new(Rectangle::new(None, Some(vec![P_MAX; STAGES])).unwrap())
+            } else {
+                Box::new(Ball2::new(None, 1.0).unwrap())
+            },
+            y: if y {
+                Box::new(BallInf::new(None, 1e6).unwrap())
+            } else {
+                Box::new(Ball2::new(None, 1e6).unwrap())
+            },
+        };
+        let result = Optimizer::new(
+            DoubleIntegrator::new(true),
+            u_box(),
+            Some(sets),
+            settings(true),
+        );
+        assert_eq!(
+            invalid_field(result),
+            "gauss_newton",
+            "C box {c}, Y box {y}"
+        );
+    }
 }
 
 #[test]

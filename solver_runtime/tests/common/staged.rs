@@ -37,6 +37,8 @@ pub struct DoubleIntegrator {
     pub speed_only: bool,
     /// Gives the stage layout (false: a problem without one).
     pub staged: bool,
+    /// Changes the layout it gives (for the tests of a layout that does not fit).
+    pub edit_layout: fn(&mut StageLayout),
     pub evaluations: usize,
     /// Calls of `stage_model`.
     pub models: usize,
@@ -48,6 +50,7 @@ impl DoubleIntegrator {
             limits,
             speed_only: false,
             staged: true,
+            edit_layout: |_| {},
             evaluations: 0,
             models: 0,
         }
@@ -147,16 +150,20 @@ impl ProblemFunctions for DoubleIntegrator {
         } else {
             Vec::new()
         };
-        self.staged.then(|| StageLayout {
-            stages: STAGES,
-            nx: NX,
-            nu: NU,
-            f1_stages: if self.speed_only {
-                Vec::new()
-            } else {
-                rows.clone()
-            },
-            f2_stages: rows,
+        self.staged.then(|| {
+            let mut layout = StageLayout {
+                stages: STAGES,
+                nx: NX,
+                nu: NU,
+                f1_stages: if self.speed_only {
+                    Vec::new()
+                } else {
+                    rows.clone()
+                },
+                f2_stages: rows,
+            };
+            (self.edit_layout)(&mut layout);
+            layout
         })
     }
 
