@@ -7,7 +7,7 @@ mod common;
 
 use atrgen_runtime::constraints::{Ball2, BallInf, Rectangle};
 use atrgen_runtime::{AlmSets, ExitStatus, Optimizer, Settings, SolverError, StageLayout};
-use common::staged::{DoubleIntegrator, NX, N_U, P_MAX, Q, RHO, STAGES, V_MAX};
+use common::staged::{DoubleIntegrator, NU, NX, N_U, P_MAX, Q, RHO, STAGES, V_MAX};
 
 const P: [f64; 6] = [0.0, 0.2, 0.1, 1.0, 0.0, 0.3]; // x_0 = (0, 0.2, 0.1), x_ref = (1, 0, 0.3)
 
@@ -295,6 +295,22 @@ fn a_stage_layout_that_does_not_fit_the_problem_is_refused() {
             "C box {c}, Y box {y}"
         );
     }
+}
+
+#[test]
+fn the_cache_size_counts_the_gauss_newton_buffers() {
+    let (n, nx, nu, rows) = (STAGES, NX, NU, STAGES); // an F1 and an F2 row at every stage
+    let model = n * (2 * nx * nx + 2 * nx * nu + nu * nu) + 2 * rows * (nx + nu) + 2 * rows;
+    let with_rows_added = n * (nx * nx + nu * nu + nu * nx); // Q, R, S
+    let weights = 5 * rows + 3 * rows; // F1: weights, t, w, noted, factored; F2: weights, noted, factored
+    let fixed_and_step = 2 * n * nu;
+    let recursion = 3 * nx * nx + 4 * nx + 3 * nu * nx + nu * nu + 2 * nu // one stage's workspace
+        + n * nu * (nx + 1) // the gains and offsets
+        + n * (2 * nu * nu + 2 * nu * nx); // the kept factorization
+    let extra = model + with_rows_added + weights + fixed_and_step + recursion;
+    let gn = optimizer(true, true, 1.0).cache_size_floats();
+    let lbfgs = optimizer(false, true, 1.0).cache_size_floats();
+    assert_eq!(gn - lbfgs, extra);
 }
 
 #[test]

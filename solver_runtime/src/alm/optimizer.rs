@@ -506,7 +506,9 @@ impl<P: ProblemFunctions> Optimizer<P> {
         &self.alm.y
     }
 
-    /// Size of the cache in `f64`s: (13 + 2m)·n_u + 2m + 5·n_f1 + n_f2, m the L-BFGS memory.
+    /// Size of the cache in `f64`s: (13 + 2m)·n_u + 2m + 5·n_f1 + n_f2, m the L-BFGS memory;
+    /// with `Settings::gauss_newton` also the stage model, its factorization and the rows'
+    /// weights, O(N (nx² + nu² + nx·nu) + (n_f1 + n_f2)(nx + nu)).
     pub fn cache_size_floats(&self) -> usize {
         self.panoc.floats()
             + self.alm.floats()
