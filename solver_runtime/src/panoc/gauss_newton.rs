@@ -336,4 +336,178 @@ mod tests {
         gn.forget();
         assert!(!gn.direction_reusing(&grad, 5.0, &mut d), "after forget");
     }
+
+    /// A reproducible pseudo-random number in [−1, 1) (a linear congruential step of `seed`).
+    fn noise(seed: &mut u64) -> f64 {
+        *seed = seed
+            .wrapping_mul(6364136223846793005)
+            .wrapping_add(1442695040888963407);
+        (*seed >> 11) as f64 / (1u64 << 52) as f64 - 1.0
+    }
+
+    /// Solves m x = b (m symmetric positive definite, row-major) by Gaussian elimination.
+    fn dense_solve(mut m: Vec<f64>, mut b: Vec<f64>) -> Vec<f64> {
+        let n = b.len();
+        for col in 0..n {
+            for row in col + 1..n {
+                let f = m[row * n + col] / m[col * n + col];
+                for j in col..n {
+                    m[row * n + j] -= f * m[col * n + j];
+                }
+                b[row] -= f * b[col];
+            }
+        }
+        for row in (0..n).rev() {
+            let tail: f64 = (row + 1..n).map(|j| m[row * n + j] * b[j]).sum();
+            b[row] = (b[row] - tail) / m[row * n + row];
+        }
+        b
+    }
+
+    /// The direction against the model's Hessian formed densely over Δu: with the sensitivities
+    /// X = ∂(Δx_1..Δx_N)/∂Δu from A and B, H = Xᵀ Q X + R + (Sᵀ-terms) + Σ_i ω_i v_i v_iᵀ,
+    /// v_i = X_{s_i}ᵀ Jx_i + E_{s_i}ᵀ Ju_i for row i at stage s_i, and d = H_FF⁻¹ (g_F + H_FJ s_J)
+    /// on the free inputs, for both recursions (compiled sizes 3 × 2, general 2 × 1).
+    #[test]
+    fn the_direction_is_the_dense_gauss_newton_step_with_every_weighted_row() {
+        for (nx, nu) in [(3, 2), (2, 1)] {
+            let n = 4;
+            let f1_stages = vec![0, 1, 2, 4, 4];
+            let f2_stages = vec![0, 3, 4];
+            let layout = StageLayout {
+                stages: n,
+                nx,
+                nu,
+                f1_stages: f1_stages.clone(),
+                f2_stages: f2_stages.clone(),
+            };
+            let mut gn = GaussNewton::new(layout);
+            let mut seed = 7 + nx as u64;
+            let m = &mut gn.model;
+            for v in m.a.iter_mut().chain(m.b.iter_mut()) {
+                *v = 0.5 * noise(&mut seed);
+            }
+            for v in m.j1.iter_mut().chain(m.j2.iter_mut()) {
+                *v = noise(&mut seed);
+            }
+            for v in m.s.iter_mut() {
+                *v = 0.1 * noise(&mut seed);
+            }
+            for k in 0..n {
+                for i in 0..nx {
+                    m.q[k * nx * nx + i * nx + i] = 1.0 + 0.5 * noise(&mut seed).abs();
+                }
+                for i in 0..nu {
+                    m.r[k * nu * nu + i * nu + i] = 1.0;
+                }
+            }
+            // Some rows flat (weight 0), the others at different weights.
+            gn.weights1.copy_from_slice(&[3.0, 0.0, 10.0, 2.0, 0.0]);
+            gn.weights2.copy_from_slice(&[5.0, 1.0, 0.0]);
+            let nu_all = n * nu;
+            let grad: Vec<f64> = (0..nu_all).map(|_| noise(&mut seed)).collect();
+            let u = vec![0.0; nu_all];
+            // γ = 0.1; input 1 sits on a bound (ū differs from u − γ g there by −0.05).
+            let mut u_bar: Vec<f64> = grad.iter().map(|g| -0.1 * g).collect();
+            u_bar[1] -= 0.05;
+            gn.fix_inputs(&u, &grad, &u_bar, 0.1);
+            let mut d = vec![0.0; nu_all];
+            assert!(gn.direction(&grad, 1.0, &mut d));
+
+            // The dense reference.
+            let m = &gn.model;
+            let mut sens = vec![vec![0.0; nu_all]; (n + 1) * nx]; // rows of Δx_0..Δx_N
+            for k in 0..n {
+                for i in 0..nx {
+                    let mut row = vec![0.0; nu_all];
+                    for j in 0..nx {
+                        let aij = m.a[k * nx * nx + i * nx + j];
+                        for (r, &v) in row.iter_mut().zip(&sens[k * nx + j]) {
+                            *r += aij * v;
+                        }
+                    }
+                    for j in 0..nu {
+                        row[k * nu + j] += m.b[k * nx * nu + i * nu + j];
+                    }
+                    sens[(k + 1) * nx + i] = row;
+                }
+            }
+            let mut h = vec![0.0; nu_all * nu_all];
+            let add_outer = |h: &mut Vec<f64>, w: f64, x: &[f64], y: &[f64]| {
+                for a in 0..nu_all {
+                    for b in 0..nu_all {
+                        h[a * nu_all + b] += w * x[a] * y[b];
+                    }
+                }
+            };
+            let unit = |i: usize| -> Vec<f64> { (0..nu_all).map(|j| f64::from(j == i)).collect() };
+            for k in 1..=n {
+                for i in 0..nx {
+                    for j in 0..nx {
+                        let qij = m.q[(k - 1) * nx * nx + i * nx + j];
+                        add_outer(&mut h, qij, &sens[k * nx + i], &sens[k * nx + j]);
+                    }
+                }
+            }
+            for k in 0..n {
+                for i in 0..nu {
+                    for j in 0..nu {
+                        let rij = m.r[k * nu * nu + i * nu + j];
+                        add_outer(&mut h, rij, &unit(k * nu + i), &unit(k * nu + j));
+                    }
+                    for j in 0..nx {
+                        let sij = m.s[k * nu * nx + i * nx + j];
+                        add_outer(&mut h, sij, &unit(k * nu + i), &sens[k * nx + j]);
+                        add_outer(&mut h, sij, &sens[k * nx + j], &unit(k * nu + i));
+                    }
+                }
+            }
+            let rows1 = f1_stages
+                .iter()
+                .zip(&gn.weights1)
+                .zip(m.j1.chunks_exact(nx + nu));
+            let rows2 = f2_stages
+                .iter()
+                .zip(&gn.weights2)
+                .zip(m.j2.chunks_exact(nx + nu));
+            for ((&k, &w), row) in rows1.chain(rows2) {
+                let mut v = vec![0.0; nu_all];
+                for i in 0..nx {
+                    for (vj, &sj) in v.iter_mut().zip(&sens[k * nx + i]) {
+                        *vj += row[i] * sj;
+                    }
+                }
+                if k < n {
+                    for j in 0..nu {
+                        v[k * nu + j] += row[nx + j];
+                    }
+                }
+                add_outer(&mut h, w, &v, &v);
+            }
+            // Minimise ½ sᵀ H s + gᵀ s with s_1 = ū_1 − u_1 held: the free block's system.
+            let free: Vec<usize> = (0..nu_all).filter(|&i| i != 1).collect();
+            let s_fixed = u_bar[1] - u[1];
+            let h_ff: Vec<f64> = free
+                .iter()
+                .flat_map(|&a| free.iter().map(move |&b| (a, b)))
+                .map(|(a, b)| h[a * nu_all + b])
+                .collect();
+            let rhs: Vec<f64> = free
+                .iter()
+                .map(|&a| -(grad[a] + h[a * nu_all + 1] * s_fixed))
+                .collect();
+            let s_free = dense_solve(h_ff, rhs);
+            let mut reference = vec![0.0; nu_all];
+            reference[1] = -s_fixed;
+            for (&i, &si) in free.iter().zip(&s_free) {
+                reference[i] = -si;
+            }
+            for (a, b) in d.iter().zip(&reference) {
+                assert!(
+                    (a - b).abs() <= 1e-10 * b.abs().max(1.0),
+                    "nx {nx}, nu {nu}: {d:?} against {reference:?}"
+                );
+            }
+        }
+    }
 }
