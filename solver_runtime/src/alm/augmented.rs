@@ -310,7 +310,7 @@ impl<P: ProblemFunctions> Oracle for AugmentedCost<'_, P> {
 mod tests {
     use super::*;
     use crate::constraints::{BallInf, Rectangle};
-    use crate::problem::StageLayout;
+    use crate::problem::{StageLayout, StageModel};
 
     /// Three F1 rows, C = {F1 ≤ 1} (a box), per-row penalties, multipliers y.
     const Y: [f64; 3] = [0.0, 2.0, 0.0];
@@ -326,16 +326,16 @@ mod tests {
         })
     }
 
-    fn cost<'a>(
-        unit: &'a mut (),
+    fn cost<'a, P>(
+        problem: &'a mut P,
         set_c: &'a Rectangle,
         soft_y: Option<&'a BallInf>,
         bufs: &'a mut ([f64; 3], [f64; 3], [f64; 1]),
         gn: Option<&'a mut GaussNewton>,
-    ) -> AugmentedCost<'a, ()> {
+    ) -> AugmentedCost<'a, P> {
         let (f1, w1, f2) = bufs;
         AugmentedCost {
-            problem: unit,
+            problem,
             p: &[],
             set_c: Some(set_c),
             soft_y: soft_y.map(|y| y as &dyn Constraint),
@@ -392,5 +392,76 @@ mod tests {
         assert_eq!(gn.noted_weights1, [10.0, 0.0, 0.0]);
         assert!(gn.noted_complete);
         assert_eq!(gn.noted_active2, [true]);
+    }
+
+    /// A problem whose functions the test expects never to be called.
+    struct Untouched;
+
+    impl ProblemFunctions for Untouched {
+        fn dimensions(&self) -> crate::Dimensions {
+            crate::Dimensions {
+                n_u: 1,
+                n_p: 0,
+                n_f1: 3,
+                n_f2: 1,
+            }
+        }
+        fn constraints(
+            &mut self,
+            _: &[f64],
+            _: &[f64],
+            _: &mut [f64],
+            _: &mut [f64],
+        ) -> Result<(), SolverError> {
+            panic!("the problem was evaluated")
+        }
+        fn cost_gradient(
+            &mut self,
+            _: &[f64],
+            _: &[f64],
+            _: &[f64],
+            _: &[f64],
+            _: &mut [f64],
+        ) -> Result<f64, SolverError> {
+            panic!("the problem was evaluated")
+        }
+        fn stage_model(
+            &mut self,
+            _: &[f64],
+            _: &[f64],
+            _: &mut StageModel,
+        ) -> Result<bool, SolverError> {
+            panic!("the stage model was computed")
+        }
+    }
+
+    #[test]
+    fn no_model_is_computed_while_resting_or_where_a_row_is_at_its_bound() {
+        let c_box = Rectangle::new(None, Some(vec![1.0; 3])).unwrap();
+        let mut bufs = ([0.0; 3], [0.0; 3], [0.0]);
+        let mut problem = Untouched;
+        let (u, grad, u_bar) = ([0.0], [1.0], [-0.1]);
+        let mut d = [0.0];
+        // Without the Gauss–Newton buffers there is no such direction at all.
+        let plain = cost(&mut problem, &c_box, None, &mut bufs, None);
+        assert!(!plain.has_newton_direction());
+        // After a Newton step the line search cut short: one iteration on L-BFGS's direction.
+        let mut gn = gauss_newton();
+        gn.noted_complete = true;
+        gn.step_taken(true, false);
+        let mut ac = cost(&mut problem, &c_box, None, &mut bufs, Some(&mut gn));
+        assert!(ac.has_newton_direction());
+        assert_eq!(
+            ac.newton_direction(&u, &grad, &u_bar, 0.1, &mut d),
+            Ok(false)
+        );
+        // A row at its exact-penalty bound at u: the model would miss its curvature.
+        let mut gn = gauss_newton();
+        gn.noted_complete = false;
+        let mut ac = cost(&mut problem, &c_box, None, &mut bufs, Some(&mut gn));
+        assert_eq!(
+            ac.newton_direction(&u, &grad, &u_bar, 0.1, &mut d),
+            Ok(false)
+        );
     }
 }

@@ -337,6 +337,17 @@ mod tests {
         assert!(!gn.direction_reusing(&grad, 5.0, &mut d), "after forget");
     }
 
+    #[test]
+    fn a_newton_step_cut_short_rests_the_next_iteration_only() {
+        let (mut gn, _) = factored();
+        assert!(!gn.resting(), "after a whole step");
+        gn.step_taken(true, false);
+        assert!(gn.resting(), "after a step the line search cut short");
+        assert!(!gn.resting(), "one iteration only");
+        gn.step_taken(false, false);
+        assert!(!gn.resting(), "after an L-BFGS step");
+    }
+
     /// A reproducible pseudo-random number in [−1, 1) (a linear congruential step of `seed`).
     fn noise(seed: &mut u64) -> f64 {
         *seed = seed
