@@ -141,7 +141,16 @@ def test_sim_uses_the_crate_as_built_and_rebuilds_only_for_config(
     cfg = _formation_config(None, True, console)
     assert cfg.N == 15 and cfg.solver.max_outer_iterations == 20
     assert lines == [
-        "using generated/atr_formation as built (N = 15, Ts = 0.01, from its atrgen.json); "
+        "using generated/atr_formation as built (N = 15, solver.max_outer_iterations = 20, from its atrgen.json); "
+        "pass --config to simulate another configuration"
+    ]
+    # A solver setting alone is named too (it was not, and a run looked like the built-in config's).
+    (tmp_path / "gn.toml").write_text("[solver]\ngauss_newton = true\n")
+    assert CliRunner().invoke(atrgen, ["build", "--config", "gn.toml", "--no-build"]).exit_code == 0
+    lines.clear()
+    assert _formation_config(None, True, console).solver.gauss_newton
+    assert lines == [
+        "using generated/atr_formation as built (solver.gauss_newton = true, from its atrgen.json); "
         "pass --config to simulate another configuration"
     ]
     (tmp_path / "n5.toml").write_text("N = 5\n")

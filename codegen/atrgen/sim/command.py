@@ -52,6 +52,19 @@ def _crate_config(crate_dir: Path) -> FormationConfig | None:
         return None  # written by another atrgen version: rebuilt from the defaults below
 
 
+def _differences(built: dict[str, Any], default: dict[str, Any], prefix: str = "") -> list[str]:
+    """`key = value` for every setting of `built` that is not the default's (a [solver] one as solver.key)."""
+    out = []
+    for key, value in built.items():
+        other = default.get(key)
+        if isinstance(value, dict) and isinstance(other, dict):
+            out += _differences(value, other, f"{prefix}{key}.")
+        elif value != other:
+            shown = str(value).lower() if isinstance(value, bool) else value
+            out.append(f"{prefix}{key} = {shown}")
+    return out
+
+
 def _formation_config(config_path: Path | None, uses_default_crate: bool, console: Console) -> FormationConfig:
     """--config if given; else, when the default crate is used, the configuration it was built with."""
     from atrgen.formation import FormationConfig
@@ -61,9 +74,10 @@ def _formation_config(config_path: Path | None, uses_default_crate: bool, consol
     if uses_default_crate:
         built = _crate_config(DEFAULT_CRATE)
         if built is not None:
-            if built != FormationConfig():
+            changed = _differences(built.to_dict(), FormationConfig().to_dict())
+            if changed:
                 console.echo(
-                    f"using {DEFAULT_CRATE} as built (N = {built.N}, Ts = {built.Ts}, from its atrgen.json); "
+                    f"using {DEFAULT_CRATE} as built ({', '.join(changed)}, from its atrgen.json); "
                     f"pass --config to simulate another configuration"
                 )
             return built
