@@ -931,6 +931,32 @@ mod tests {
     }
 
     #[test]
+    fn a_block_singular_to_working_precision_is_rejected_at_any_scale() {
+        // R_1 = σ [[1, 2], [2, 4 + ε]], Q = S = 0, so H_FF = R_1: its second pivot is σ ε, and
+        // its ratio to the largest diagonal entry σ (4 + ε) is ε / 4, against the relative
+        // tolerance 1e-12. Both recursions run (3 × 2 is a compiled size).
+        for sigma in [1e-3, 1.0, 1e3] {
+            for (epsilon, singular) in [(3e-12, true), (1e-11, false)] {
+                let mut problem = Problem::random(54, 3, 3, 2, 0.0);
+                problem.q.fill(0.0);
+                problem.s.fill(0.0);
+                problem.r[4..8].copy_from_slice(&[
+                    sigma,
+                    2.0 * sigma,
+                    2.0 * sigma,
+                    sigma * (4.0 + epsilon),
+                ]);
+                let result = problem.riccati();
+                assert_eq!(
+                    result.is_err(),
+                    singular,
+                    "σ {sigma}, ε {epsilon}: {result:?}"
+                );
+            }
+        }
+    }
+
+    #[test]
     fn non_finite_data_are_never_ok() {
         let mut problem = Problem::random(52, 10, 6, 4, 0.3);
         let free = problem.fixed.iter().position(|&f| !f).unwrap();
