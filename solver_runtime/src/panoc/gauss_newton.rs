@@ -128,9 +128,15 @@ impl GaussNewton {
             return false;
         }
         let m = &self.model;
-        let reused = self
-            .riccati
-            .solve_frozen(&m.a, &m.b, grad, &self.fixed, &mut self.step);
+        let reused = self.riccati.solve_frozen(
+            &m.a,
+            &m.b,
+            &self.r,
+            &self.s,
+            grad,
+            &self.fixed,
+            &mut self.step,
+        );
         matches!(reused, Some(Ok(()))) && self.negated_step_into(d)
     }
 

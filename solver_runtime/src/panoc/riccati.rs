@@ -64,8 +64,8 @@ pub(crate) struct Riccati {
     fixed_values: Vec<f64>,
     /// Indices of the free inputs of the current stage.
     free: Vec<usize>,
-    /// What the compiled-size recursion keeps for `solve_frozen`: each stage's factors, whether
-    /// they are valid, and the fixed set they are for.
+    /// What a recursion keeps for `solve_frozen`: each stage's factors (`factor_len` floats a
+    /// stage), whether they are valid, and the fixed set they are for.
     factors: Vec<f64>,
     factored: bool,
     factored_fixed: Vec<bool>,
@@ -87,6 +87,12 @@ macro_rules! formation_sizes {
             _ => None,
         }
     };
+}
+
+/// Floats kept per stage for `solve_frozen`: the compiled recursion's at its sizes, else the
+/// general one's (P_{k+1}, the factor L of H_FF and M = L⁻¹ H_Fx).
+fn factor_len(nx: usize, nu: usize) -> usize {
+    formation_sizes!(nx, nu, factor_len()).unwrap_or(nx * nx + nu * nu + nu * nx)
 }
 
 impl Riccati {
@@ -116,13 +122,15 @@ impl Riccati {
             offsets: vec![0.0; stages * nu],
             fixed_values: vec![0.0; nu],
             free: vec![0; nu],
-            factors: vec![0.0; stages * (2 * nu * nu + 2 * nu * nx)],
+            factors: vec![0.0; stages * factor_len(nx, nu)],
             factored: false,
             factored_fixed: vec![false; stages * nu],
         }
     }
 
     /// Floats held by the buffers (the `nu` free-input indices come on top).
+    ///
+    /// The kept factors are the compiled recursion's at its sizes, else the general one's.
     pub(crate) fn floats(&self) -> usize {
         let (nx, nu) = (self.nx, self.nu);
         3 * nx * nx
@@ -170,24 +178,28 @@ impl Riccati {
                 &mut self.factors
             )
         );
-        if let Some(result) = sized {
-            if result.is_ok() {
-                self.factored = true;
-                self.factored_fixed.copy_from_slice(fixed);
-            }
-            return result;
+        let result = match sized {
+            Some(result) => result,
+            None => self.solve_general(a, b, q, r, s, g, fixed, step),
+        };
+        if result.is_ok() {
+            self.factored = true;
+            self.factored_fixed.copy_from_slice(fixed);
         }
-        self.solve_general(a, b, q, r, s, g, fixed, step)
+        result
     }
 
     /// The minimiser for a new gradient `g` and fixed values with the matrices of the last
-    /// successful [`solve`](Self::solve), whose A and B are passed again (the caller kept them):
-    /// `None` where there are none to reuse (no such solve since [`forget`](Self::forget), another
-    /// fixed set, or sizes the general recursion serves).
+    /// successful [`solve`](Self::solve), whose A, B, R and S are passed again (the caller kept
+    /// them): `None` where there are none to reuse (no such solve since
+    /// [`forget`](Self::forget), or another fixed set).
+    #[allow(clippy::too_many_arguments)] // A, B, R, S, the gradient, the free set and the step
     pub(crate) fn solve_frozen(
         &mut self,
         a: &[f64],
         b: &[f64],
+        r: &[f64],
+        s: &[f64],
         g: &[f64],
         fixed: &[bool],
         step: &mut [f64],
@@ -195,7 +207,7 @@ impl Riccati {
         if !self.factored || self.factored_fixed != fixed {
             return None;
         }
-        formation_sizes!(
+        let sized = formation_sizes!(
             self.nx,
             self.nu,
             solve_frozen(
@@ -208,7 +220,8 @@ impl Riccati {
                 &mut self.offsets,
                 &self.factors
             )
-        )
+        );
+        Some(sized.unwrap_or_else(|| self.frozen_general(a, b, r, s, g, fixed, step)))
     }
 
     /// Drops the kept matrices: the next direction is computed afresh.
@@ -287,6 +300,8 @@ impl Riccati {
         let (nx, nu) = (self.nx, self.nu);
         let p_mat = &self.value_hessian[..];
         let p_vec = &self.value_gradient[..];
+        let kept = &mut self.factors[k * factor_len(nx, nu)..(k + 1) * factor_len(nx, nu)];
+        kept[..nx * nx].copy_from_slice(p_mat);
 
         let mut nf = 0;
         for (j, &is_fixed) in fixed.iter().enumerate() {
@@ -346,6 +361,7 @@ impl Riccati {
             }
             cholesky(&mut self.h_ff, nu, nf)?;
             forward_substitute(&self.h_ff, nu, nf, &mut self.h_f, 1);
+            self.factors[k * factor_len(nx, nu) + nx * nx..][..nu * nu].copy_from_slice(&self.h_ff);
         }
 
         let offsets = &mut self.offsets[k * nu..k * nu + nf];
@@ -371,6 +387,8 @@ impl Riccati {
                 }
             }
             forward_substitute(&self.h_ff, nu, nf, &mut self.h_fx, nx);
+            self.factors[k * factor_len(nx, nu) + nx * nx + nu * nu..][..nu * nx]
+                .copy_from_slice(&self.h_fx);
             let gains = &mut self.gains[k * nu * nx..(k * nu + nf) * nx];
             for (kv, &m) in gains.iter_mut().zip(&self.h_fx[..nf * nx]) {
                 *kv = -m;
@@ -422,6 +440,103 @@ impl Riccati {
         std::mem::swap(&mut self.value_hessian, &mut self.next_value_hessian);
         std::mem::swap(&mut self.value_gradient, &mut self.next_value_gradient);
         Ok(())
+    }
+
+    /// `solve_frozen` for the sizes the general recursion serves: the vector half of
+    /// `backward_stage` (h_F, m = L⁻¹ h_F, κ and p_k) from the kept P_{k+1}, L and M, then the
+    /// forward pass with the kept gains.
+    #[allow(clippy::too_many_arguments)]
+    fn frozen_general(
+        &mut self,
+        a: &[f64],
+        b: &[f64],
+        r: &[f64],
+        s: &[f64],
+        g: &[f64],
+        fixed: &[bool],
+        step: &mut [f64],
+    ) -> Result<(), NotPositiveDefinite> {
+        let (n, nx, nu) = (self.stages, self.nx, self.nu);
+        self.value_gradient.fill(0.0);
+        for k in (0..n).rev() {
+            let (a_k, b_k) = (
+                &a[k * nx * nx..(k + 1) * nx * nx],
+                &b[k * nx * nu..(k + 1) * nx * nu],
+            );
+            let (r_k, s_k) = (
+                &r[k * nu * nu..(k + 1) * nu * nu],
+                &s[k * nu * nx..(k + 1) * nu * nx],
+            );
+            let (fixed_k, d) = (&fixed[k * nu..(k + 1) * nu], &step[k * nu..(k + 1) * nu]);
+            let kept = &self.factors[k * factor_len(nx, nu)..(k + 1) * factor_len(nx, nu)];
+            let (p_mat, rest) = kept.split_at(nx * nx);
+            let (l, m_rows) = rest.split_at(nu * nu);
+            let mut nf = 0;
+            for (j, &is_fixed) in fixed_k.iter().enumerate() {
+                if !is_fixed {
+                    self.free[nf] = j;
+                    nf += 1;
+                }
+            }
+            let any_fixed = nf < nu;
+            // P e + p, e = B_J d_J.
+            self.affine.copy_from_slice(&self.value_gradient);
+            if any_fixed {
+                for ((v, &is_fixed), &dj) in self.fixed_values.iter_mut().zip(fixed_k).zip(d) {
+                    *v = if is_fixed { dj } else { 0.0 };
+                }
+                for (e_i, b_row) in self.fixed_effect.iter_mut().zip(b_k.chunks_exact(nu)) {
+                    *e_i = dot(b_row, &self.fixed_values);
+                }
+                for (w, p_row) in self.affine.iter_mut().zip(p_mat.chunks_exact(nx)) {
+                    *w += dot(p_row, &self.fixed_effect);
+                }
+            }
+            for (f, &jf) in self.free[..nf].iter().enumerate() {
+                let column: f64 = b_k
+                    .chunks_exact(nu)
+                    .zip(&self.affine)
+                    .map(|(row, &w)| row[jf] * w)
+                    .sum();
+                let mut h = g[k * nu + jf] + column;
+                if any_fixed {
+                    h += dot(&r_k[jf * nu..(jf + 1) * nu], &self.fixed_values);
+                }
+                self.h_f[f] = h;
+            }
+            forward_substitute(l, nu, nf, &mut self.h_f, 1);
+            let offsets = &mut self.offsets[k * nu..k * nu + nf];
+            for (o, &m) in offsets.iter_mut().zip(&self.h_f[..nf]) {
+                *o = -m;
+            }
+            back_substitute(l, nu, nf, offsets, 1);
+            if k == 0 {
+                break;
+            }
+            // p_k = Aᵀ (P e + p) + S_Jᵀ d_J − Mᵀ m.
+            let next_p = &mut self.next_value_gradient;
+            next_p.fill(0.0);
+            for (&w, a_row) in self.affine.iter().zip(a_k.chunks_exact(nx)) {
+                add_scaled(next_p, w, a_row);
+            }
+            if any_fixed {
+                for ((&dj, &is_fixed), s_row) in self
+                    .fixed_values
+                    .iter()
+                    .zip(fixed_k)
+                    .zip(s_k.chunks_exact(nx))
+                {
+                    if is_fixed {
+                        add_scaled(next_p, dj, s_row);
+                    }
+                }
+            }
+            for (&m, m_row) in self.h_f[..nf].iter().zip(m_rows.chunks_exact(nx)) {
+                add_scaled(next_p, -m, m_row);
+            }
+            std::mem::swap(&mut self.value_gradient, &mut self.next_value_gradient);
+        }
+        self.forward(a, b, fixed, step)
     }
 
     /// Rolls the dynamics out from Δx_0 = 0 with Δu_F = K Δx + κ.
@@ -1042,45 +1157,40 @@ mod tests {
     #[test]
     fn a_frozen_solve_with_the_same_matrices_is_the_full_one() {
         // Same A, B, Q, R, S and fixed set, a new gradient and new fixed values: the kept
-        // factorization gives the minimiser of the new problem exactly (to rounding).
-        let first = Problem::random(71, 10, 6, 4, 0.3);
-        let mut second = Problem::random(72, 10, 6, 4, 0.3);
-        second.a.clone_from(&first.a);
-        second.b.clone_from(&first.b);
-        second.q.clone_from(&first.q);
-        second.r.clone_from(&first.r);
-        second.s.clone_from(&first.s);
-        second.fixed.clone_from(&first.fixed);
-        let mut solver = Riccati::new(10, 6, 4);
-        let mut step = first.step.clone();
-        let p = &first;
-        solver
-            .solve(&p.a, &p.b, &p.q, &p.r, &p.s, &p.g, &p.fixed, &mut step)
-            .unwrap();
-        let mut frozen = second.step.clone();
-        solver
-            .solve_frozen(&second.a, &second.b, &second.g, &second.fixed, &mut frozen)
-            .expect("kept")
-            .unwrap();
-        assert_close(&frozen, &second.dense(), 1e-10);
-        // another fixed set, or after `forget`, or at sizes without a compiled recursion: none kept
-        let mut other = second.fixed.clone();
-        other[3] = !other[3];
-        assert!(solver
-            .solve_frozen(&second.a, &second.b, &second.g, &other, &mut frozen)
-            .is_none());
-        solver.forget();
-        assert!(solver
-            .solve_frozen(&second.a, &second.b, &second.g, &second.fixed, &mut frozen)
-            .is_none());
-        let q = Problem::random(73, 4, 3, 5, 0.3);
-        let mut general = Riccati::new(4, 3, 5);
-        let mut step = q.step.clone();
-        general
-            .solve(&q.a, &q.b, &q.q, &q.r, &q.s, &q.g, &q.fixed, &mut step)
-            .unwrap();
-        assert!(general
-            .solve_frozen(&q.a, &q.b, &q.g, &q.fixed, &mut step)
-            .is_none());
+        // factorization gives the minimiser of the new problem exactly (to rounding), from the
+        // compiled recursion (6 × 4) and from the general one (3 × 5, 2 × 1).
+        for (seed, n, nx, nu) in [(71, 10, 6, 4), (73, 4, 3, 5), (75, 6, 2, 1)] {
+            let first = Problem::random(seed, n, nx, nu, 0.3);
+            let mut second = Problem::random(seed + 1, n, nx, nu, 0.3);
+            second.a.clone_from(&first.a);
+            second.b.clone_from(&first.b);
+            second.q.clone_from(&first.q);
+            second.r.clone_from(&first.r);
+            second.s.clone_from(&first.s);
+            second.fixed.clone_from(&first.fixed);
+            let mut solver = Riccati::new(n, nx, nu);
+            let mut step = first.step.clone();
+            let p = &first;
+            solver
+                .solve(&p.a, &p.b, &p.q, &p.r, &p.s, &p.g, &p.fixed, &mut step)
+                .unwrap();
+            let q = &second;
+            let mut frozen = second.step.clone();
+            solver
+                .solve_frozen(&q.a, &q.b, &q.r, &q.s, &q.g, &q.fixed, &mut frozen)
+                .expect("kept")
+                .unwrap();
+            assert_close(&frozen, &second.dense(), 1e-10);
+            // another fixed set, or after `forget`: none kept
+            let mut other = second.fixed.clone();
+            other[0] = !other[0];
+            assert!(solver
+                .solve_frozen(&q.a, &q.b, &q.r, &q.s, &q.g, &other, &mut frozen)
+                .is_none());
+            solver.forget();
+            assert!(solver
+                .solve_frozen(&q.a, &q.b, &q.r, &q.s, &q.g, &q.fixed, &mut frozen)
+                .is_none());
+        }
     }
 }
