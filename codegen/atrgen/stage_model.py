@@ -108,6 +108,55 @@ def stage_structure(
     """
     n = len(us)
 
+    def derive() -> StageMatrices:
+        """The Jacobians and Hessians, derived only when a Gauss–Newton crate reads `matrices`."""
+        params = p[nx:]
+        z = ca.vertcat(x_sym, u_sym)
+        x_next = step(x_sym, u_sym, ts)
+        jac_step = ca.Function(
+            "step_jacobians", [x_sym, u_sym], [ca.jacobian(x_next, x_sym), ca.jacobian(x_next, u_sym)]
+        )
+        a_k, b_k = [], []
+        for k in range(n):
+            ak, bk = jac_step(xs[k], us[k])
+            a_k.append(_row_major(ak))
+            b_k.append(_row_major(bk))
+
+        q_k: list[ca.SX] = [ca.SX.zeros(nx, nx) for _ in range(n)]  # for x_1 .. x_N
+        r_k: list[ca.SX] = [ca.SX.zeros(nu, nu) for _ in range(n)]
+        s_k: list[ca.SX] = [ca.SX.zeros(nu, nx) for _ in range(n)]
+        for k in range(n):
+            if stage_cost is None:
+                break
+            cost = stage_cost(x_sym, u_sym, params, k)
+            hess = ca.Function("stage_hessian", [x_sym, u_sym, p], [ca.hessian(cost, z)[0]])(xs[k], us[k], p)
+            if k >= 1:
+                q_k[k - 1] += hess[:nx, :nx]
+            r_k[k] += hess[nx:, nx:]
+            s_k[k] += hess[nx:, :nx]
+        if terminal_cost is not None:
+            cost = terminal_cost(x_sym, params)
+            q_k[n - 1] += ca.Function("terminal_hessian", [x_sym, p], [ca.hessian(cost, x_sym)[0]])(xs[n], p)
+
+        def jacobians(rows: Sequence[StageRows]) -> ca.SX:
+            out = []
+            for part in rows:
+                k = part.stage
+                jac = ca.jacobian(part.rows, z)
+                u_k = us[k] if k < n else ca.SX.zeros(nu)
+                out.append(_row_major(ca.Function("row_jacobians", [x_sym, u_sym, p], [jac])(xs[k], u_k, p)))
+            return ca.vertcat(*out) if out else ca.SX(0, 1)
+
+        return StageMatrices(
+            a=ca.vertcat(*a_k),
+            b=ca.vertcat(*b_k),
+            q=ca.vertcat(*(_row_major(m) for m in q_k)),
+            r=ca.vertcat(*(_row_major(m) for m in r_k)),
+            s=ca.vertcat(*(_row_major(m) for m in s_k)),
+            j1=jacobians(f1_rows),
+            j2=jacobians(f2_rows),
+        )
+
     def stages(rows: Sequence[StageRows]) -> tuple[int, ...]:
         return tuple(part.stage for part in rows for _ in range(part.rows.numel()))
 
@@ -119,71 +168,7 @@ def stage_structure(
         f2_stages=stages(f2_rows),
         f1=f1,
         f2=f2,
-        derive=lambda: _stage_matrices(
-            nx, nu, step, ts, xs, us, p, stage_cost, terminal_cost, f1_rows, f2_rows, x_sym, u_sym
-        ),
-    )
-
-
-def _stage_matrices(
-    nx: int,
-    nu: int,
-    step: Callable[[Any, Any, float], Any],
-    ts: float,
-    xs: Sequence[ca.SX],
-    us: Sequence[ca.SX],
-    p: ca.SX,
-    stage_cost: Callable[..., Any] | None,
-    terminal_cost: Callable[..., Any] | None,
-    f1_rows: Sequence[StageRows],
-    f2_rows: Sequence[StageRows],
-    x_sym: ca.SX,
-    u_sym: ca.SX,
-) -> StageMatrices:
-    n = len(us)
-    params = p[nx:]
-    z = ca.vertcat(x_sym, u_sym)
-    x_next = step(x_sym, u_sym, ts)
-    jac_step = ca.Function("step_jacobians", [x_sym, u_sym], [ca.jacobian(x_next, x_sym), ca.jacobian(x_next, u_sym)])
-    a_k, b_k = [], []
-    for k in range(n):
-        ak, bk = jac_step(xs[k], us[k])
-        a_k.append(_row_major(ak))
-        b_k.append(_row_major(bk))
-
-    q_k: list[ca.SX] = [ca.SX.zeros(nx, nx) for _ in range(n)]  # for x_1 .. x_N
-    r_k: list[ca.SX] = [ca.SX.zeros(nu, nu) for _ in range(n)]
-    s_k: list[ca.SX] = [ca.SX.zeros(nu, nx) for _ in range(n)]
-    for k in range(n):
-        if stage_cost is None:
-            break
-        cost = stage_cost(x_sym, u_sym, params, k)
-        hess = ca.Function("stage_hessian", [x_sym, u_sym, p], [ca.hessian(cost, z)[0]])(xs[k], us[k], p)
-        if k >= 1:
-            q_k[k - 1] += hess[:nx, :nx]
-        r_k[k] += hess[nx:, nx:]
-        s_k[k] += hess[nx:, :nx]
-    if terminal_cost is not None:
-        cost = terminal_cost(x_sym, params)
-        q_k[n - 1] += ca.Function("terminal_hessian", [x_sym, p], [ca.hessian(cost, x_sym)[0]])(xs[n], p)
-
-    def jacobians(rows: Sequence[StageRows]) -> ca.SX:
-        out = []
-        for part in rows:
-            k = part.stage
-            jac = ca.jacobian(part.rows, z)
-            u_k = us[k] if k < n else ca.SX.zeros(nu)
-            out.append(_row_major(ca.Function("row_jacobians", [x_sym, u_sym, p], [jac])(xs[k], u_k, p)))
-        return ca.vertcat(*out) if out else ca.SX(0, 1)
-
-    return StageMatrices(
-        a=ca.vertcat(*a_k),
-        b=ca.vertcat(*b_k),
-        q=ca.vertcat(*(_row_major(m) for m in q_k)),
-        r=ca.vertcat(*(_row_major(m) for m in r_k)),
-        s=ca.vertcat(*(_row_major(m) for m in s_k)),
-        j1=jacobians(f1_rows),
-        j2=jacobians(f2_rows),
+        derive=derive,
     )
 
 
