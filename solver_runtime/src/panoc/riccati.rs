@@ -45,23 +45,18 @@ pub(crate) struct Riccati {
     next_value_gradient: Vec<f64>,
     /// P A.
     pa: Vec<f64>,
-    /// P e + p; in the forward pass, Δx_k.
-    affine: Vec<f64>,
-    /// e = B_J d_J; in the forward pass, Δx_{k+1}.
-    fixed_effect: Vec<f64>,
     /// B_Fᵀ (one row per free input) and B_Fᵀ P.
     b_free_t: Vec<f64>,
     b_free_t_p: Vec<f64>,
     /// H_FF, factorised in place to L (lower triangle, row stride nu).
     h_ff: Vec<f64>,
-    /// H_Fx and h_F, overwritten by M = L⁻¹ H_Fx and m = L⁻¹ h_F.
+    /// H_Fx, overwritten by M = L⁻¹ H_Fx.
     h_fx: Vec<f64>,
-    h_f: Vec<f64>,
     /// Feedback K_k (rows of the free inputs, stride nx) and feedforward κ_k of every stage.
     gains: Vec<f64>,
     offsets: Vec<f64>,
-    /// The fixed inputs' values d_J of the current stage, zero at the free inputs.
-    fixed_values: Vec<f64>,
+    /// The current stage's vectors, which the full recursion and its frozen vector half share.
+    work: StageWork,
     /// Indices of the free inputs of the current stage.
     free: Vec<usize>,
     /// What a recursion keeps for `solve_frozen`: each stage's factors (`factor_len` floats a
@@ -89,6 +84,92 @@ macro_rules! formation_sizes {
     };
 }
 
+/// The vectors of one stage of the recursion, and the steps on them that the full recursion and
+/// its frozen vector half (`frozen_general`) share.
+#[derive(Debug)]
+struct StageWork {
+    /// P e + p; in the forward pass, Δx_k.
+    affine: Vec<f64>,
+    /// e = B_J d_J; in the forward pass, Δx_{k+1}.
+    fixed_effect: Vec<f64>,
+    /// h_F, overwritten by m = L⁻¹ h_F.
+    h_f: Vec<f64>,
+    /// The fixed inputs' values d_J of the current stage, zero at the free inputs.
+    fixed_values: Vec<f64>,
+}
+
+/// Gathers the indices of a stage's free inputs into `free`; returns how many there are.
+fn gather_free(fixed: &[bool], free: &mut [usize]) -> usize {
+    let mut nf = 0;
+    for (j, &is_fixed) in fixed.iter().enumerate() {
+        if !is_fixed {
+            free[nf] = j;
+            nf += 1;
+        }
+    }
+    nf
+}
+
+impl StageWork {
+    /// affine = P e + p with e = B_J d_J, d_J padded with zeros (in `fixed_values`) so the
+    /// products need no branches; `d` holds the fixed inputs' values.
+    fn set_affine(&mut self, p_mat: &[f64], p_vec: &[f64], b: &[f64], fixed: &[bool], d: &[f64]) {
+        let (nx, nu) = (p_vec.len(), fixed.len());
+        self.affine.copy_from_slice(p_vec);
+        if fixed.iter().any(|&f| f) {
+            let padded = self.fixed_values.iter_mut().zip(fixed).zip(d);
+            for ((v, &is_fixed), &dj) in padded {
+                *v = if is_fixed { dj } else { 0.0 };
+            }
+            for (e_i, b_row) in self.fixed_effect.iter_mut().zip(b.chunks_exact(nu)) {
+                *e_i = dot(b_row, &self.fixed_values);
+            }
+            for (w, p_row) in self.affine.iter_mut().zip(p_mat.chunks_exact(nx)) {
+                *w += dot(p_row, &self.fixed_effect);
+            }
+        }
+    }
+
+    /// From h_F in `h_f` (nf free inputs) and the factor L of H_FF (row stride nu): m = L⁻¹ h_F
+    /// in `h_f` and the feedforward κ = −L⁻ᵀ m in `offsets`.
+    fn feedforward(&mut self, l: &[f64], nf: usize, offsets: &mut [f64]) {
+        let nu = self.fixed_values.len();
+        forward_substitute(l, nu, nf, &mut self.h_f, 1);
+        for (o, &m) in offsets.iter_mut().zip(&self.h_f[..nf]) {
+            *o = -m;
+        }
+        back_substitute(l, nu, nf, offsets, 1);
+    }
+
+    /// p_k = Aᵀ (P e + p) + S_Jᵀ d_J − Mᵀ m into `next_p`, M's nf rows in `m_rows`.
+    fn next_gradient(
+        &self,
+        next_p: &mut [f64],
+        a: &[f64],
+        s: &[f64],
+        fixed: &[bool],
+        m_rows: &[f64],
+        nf: usize,
+    ) {
+        let nx = next_p.len();
+        next_p.fill(0.0);
+        for (&w, a_row) in self.affine.iter().zip(a.chunks_exact(nx)) {
+            add_scaled(next_p, w, a_row);
+        }
+        if nf < fixed.len() {
+            let rows = self.fixed_values.iter().zip(fixed).zip(s.chunks_exact(nx));
+            for ((&dj, &is_fixed), s_row) in rows {
+                if is_fixed {
+                    add_scaled(next_p, dj, s_row);
+                }
+            }
+        }
+        for (&m, m_row) in self.h_f[..nf].iter().zip(m_rows.chunks_exact(nx)) {
+            add_scaled(next_p, -m, m_row);
+        }
+    }
+}
+
 /// Floats kept per stage for `solve_frozen`: the compiled recursion's at its sizes, else the
 /// general one's (P_{k+1}, the factor L of H_FF and M = L⁻¹ H_Fx).
 fn factor_len(nx: usize, nu: usize) -> usize {
@@ -111,16 +192,18 @@ impl Riccati {
             next_value_hessian: vec![0.0; nx * nx],
             next_value_gradient: vec![0.0; nx],
             pa: vec![0.0; nx * nx],
-            affine: vec![0.0; nx],
-            fixed_effect: vec![0.0; nx],
             b_free_t: vec![0.0; nu * nx],
             b_free_t_p: vec![0.0; nu * nx],
             h_ff: vec![0.0; nu * nu],
             h_fx: vec![0.0; nu * nx],
-            h_f: vec![0.0; nu],
             gains: vec![0.0; stages * nu * nx],
             offsets: vec![0.0; stages * nu],
-            fixed_values: vec![0.0; nu],
+            work: StageWork {
+                affine: vec![0.0; nx],
+                fixed_effect: vec![0.0; nx],
+                h_f: vec![0.0; nu],
+                fixed_values: vec![0.0; nu],
+            },
             free: vec![0; nu],
             factors: vec![0.0; stages * factor_len(nx, nu)],
             factored: false,
@@ -303,31 +386,10 @@ impl Riccati {
         let kept = &mut self.factors[k * factor_len(nx, nu)..(k + 1) * factor_len(nx, nu)];
         kept[..nx * nx].copy_from_slice(p_mat);
 
-        let mut nf = 0;
-        for (j, &is_fixed) in fixed.iter().enumerate() {
-            if !is_fixed {
-                self.free[nf] = j;
-                nf += 1;
-            }
-        }
+        let nf = gather_free(fixed, &mut self.free);
         let free = &self.free[..nf];
         let any_fixed = nf < nu;
-
-        // affine = P e + p with e = B_J d_J, d_J padded with zeros so the products need no
-        // branches.
-        self.affine.copy_from_slice(p_vec);
-        if any_fixed {
-            let padded = self.fixed_values.iter_mut().zip(fixed).zip(d);
-            for ((v, &is_fixed), &dj) in padded {
-                *v = if is_fixed { dj } else { 0.0 };
-            }
-            for (e_i, b_row) in self.fixed_effect.iter_mut().zip(b.chunks_exact(nu)) {
-                *e_i = dot(b_row, &self.fixed_values);
-            }
-            for (w, p_row) in self.affine.iter_mut().zip(p_mat.chunks_exact(nx)) {
-                *w += dot(p_row, &self.fixed_effect);
-            }
-        }
+        self.work.set_affine(p_mat, p_vec, b, fixed, d);
 
         if nf > 0 {
             // Gather B_Fᵀ, then B_Fᵀ P row by row (P symmetric, so rows of P are its columns).
@@ -353,22 +415,17 @@ impl Riccati {
                     self.h_ff[f * nu + f2] = r_row[jf2] + dot(btp_row, bt_row);
                 }
                 let bt_row = &self.b_free_t[f * nx..(f + 1) * nx];
-                let mut h = g[jf] + dot(bt_row, &self.affine);
+                let mut h = g[jf] + dot(bt_row, &self.work.affine);
                 if any_fixed {
-                    h += dot(r_row, &self.fixed_values);
+                    h += dot(r_row, &self.work.fixed_values);
                 }
-                self.h_f[f] = h;
+                self.work.h_f[f] = h;
             }
             cholesky(&mut self.h_ff, nu, nf)?;
-            forward_substitute(&self.h_ff, nu, nf, &mut self.h_f, 1);
             self.factors[k * factor_len(nx, nu) + nx * nx..][..nu * nu].copy_from_slice(&self.h_ff);
         }
-
-        let offsets = &mut self.offsets[k * nu..k * nu + nf];
-        for (o, &m) in offsets.iter_mut().zip(&self.h_f[..nf]) {
-            *o = -m;
-        }
-        back_substitute(&self.h_ff, nu, nf, offsets, 1);
+        self.work
+            .feedforward(&self.h_ff, nf, &mut self.offsets[k * nu..k * nu + nf]);
         if k == 0 {
             return Ok(());
         }
@@ -418,24 +475,8 @@ impl Riccati {
             }
         }
 
-        // p_k = Aᵀ (P e + p) + S_Jᵀ d_J − Mᵀ m.
-        let next_p = &mut self.next_value_gradient;
-        next_p.fill(0.0);
-        for (&w, a_row) in self.affine.iter().zip(a.chunks_exact(nx)) {
-            add_scaled(next_p, w, a_row);
-        }
-        if any_fixed {
-            for ((&dj, &is_fixed), s_row) in
-                self.fixed_values.iter().zip(fixed).zip(s.chunks_exact(nx))
-            {
-                if is_fixed {
-                    add_scaled(next_p, dj, s_row);
-                }
-            }
-        }
-        for (&m, m_row) in self.h_f[..nf].iter().zip(self.h_fx.chunks_exact(nx)) {
-            add_scaled(next_p, -m, m_row);
-        }
+        self.work
+            .next_gradient(&mut self.next_value_gradient, a, s, fixed, &self.h_fx, nf);
 
         std::mem::swap(&mut self.value_hessian, &mut self.next_value_hessian);
         std::mem::swap(&mut self.value_gradient, &mut self.next_value_gradient);
@@ -471,69 +512,29 @@ impl Riccati {
             let kept = &self.factors[k * factor_len(nx, nu)..(k + 1) * factor_len(nx, nu)];
             let (p_mat, rest) = kept.split_at(nx * nx);
             let (l, m_rows) = rest.split_at(nu * nu);
-            let mut nf = 0;
-            for (j, &is_fixed) in fixed_k.iter().enumerate() {
-                if !is_fixed {
-                    self.free[nf] = j;
-                    nf += 1;
-                }
-            }
+            let nf = gather_free(fixed_k, &mut self.free);
             let any_fixed = nf < nu;
-            // P e + p, e = B_J d_J.
-            self.affine.copy_from_slice(&self.value_gradient);
-            if any_fixed {
-                for ((v, &is_fixed), &dj) in self.fixed_values.iter_mut().zip(fixed_k).zip(d) {
-                    *v = if is_fixed { dj } else { 0.0 };
-                }
-                for (e_i, b_row) in self.fixed_effect.iter_mut().zip(b_k.chunks_exact(nu)) {
-                    *e_i = dot(b_row, &self.fixed_values);
-                }
-                for (w, p_row) in self.affine.iter_mut().zip(p_mat.chunks_exact(nx)) {
-                    *w += dot(p_row, &self.fixed_effect);
-                }
-            }
+            self.work
+                .set_affine(p_mat, &self.value_gradient, b_k, fixed_k, d);
             for (f, &jf) in self.free[..nf].iter().enumerate() {
                 let column: f64 = b_k
                     .chunks_exact(nu)
-                    .zip(&self.affine)
+                    .zip(&self.work.affine)
                     .map(|(row, &w)| row[jf] * w)
                     .sum();
                 let mut h = g[k * nu + jf] + column;
                 if any_fixed {
-                    h += dot(&r_k[jf * nu..(jf + 1) * nu], &self.fixed_values);
+                    h += dot(&r_k[jf * nu..(jf + 1) * nu], &self.work.fixed_values);
                 }
-                self.h_f[f] = h;
+                self.work.h_f[f] = h;
             }
-            forward_substitute(l, nu, nf, &mut self.h_f, 1);
-            let offsets = &mut self.offsets[k * nu..k * nu + nf];
-            for (o, &m) in offsets.iter_mut().zip(&self.h_f[..nf]) {
-                *o = -m;
-            }
-            back_substitute(l, nu, nf, offsets, 1);
+            self.work
+                .feedforward(l, nf, &mut self.offsets[k * nu..k * nu + nf]);
             if k == 0 {
                 break;
             }
-            // p_k = Aᵀ (P e + p) + S_Jᵀ d_J − Mᵀ m.
-            let next_p = &mut self.next_value_gradient;
-            next_p.fill(0.0);
-            for (&w, a_row) in self.affine.iter().zip(a_k.chunks_exact(nx)) {
-                add_scaled(next_p, w, a_row);
-            }
-            if any_fixed {
-                for ((&dj, &is_fixed), s_row) in self
-                    .fixed_values
-                    .iter()
-                    .zip(fixed_k)
-                    .zip(s_k.chunks_exact(nx))
-                {
-                    if is_fixed {
-                        add_scaled(next_p, dj, s_row);
-                    }
-                }
-            }
-            for (&m, m_row) in self.h_f[..nf].iter().zip(m_rows.chunks_exact(nx)) {
-                add_scaled(next_p, -m, m_row);
-            }
+            self.work
+                .next_gradient(&mut self.next_value_gradient, a_k, s_k, fixed_k, m_rows, nf);
             std::mem::swap(&mut self.value_gradient, &mut self.next_value_gradient);
         }
         self.forward(a, b, fixed, step)
@@ -548,7 +549,7 @@ impl Riccati {
         step: &mut [f64],
     ) -> Result<(), NotPositiveDefinite> {
         let (n, nx, nu) = (self.stages, self.nx, self.nu);
-        self.affine.fill(0.0);
+        self.work.affine.fill(0.0);
         let mut finite = true;
         for k in 0..n {
             let u = &mut step[k * nu..(k + 1) * nu];
@@ -560,7 +561,7 @@ impl Riccati {
                 let mut v = self.offsets[k * nu + f];
                 if k > 0 {
                     let gain_row = &self.gains[(k * nu + f) * nx..(k * nu + f + 1) * nx];
-                    v += dot(gain_row, &self.affine);
+                    v += dot(gain_row, &self.work.affine);
                 }
                 finite &= v.is_finite();
                 u[j] = v;
@@ -572,10 +573,10 @@ impl Riccati {
             let a_k = &a[k * nx * nx..(k + 1) * nx * nx];
             let b_k = &b[k * nx * nu..(k + 1) * nx * nu];
             let rows = a_k.chunks_exact(nx).zip(b_k.chunks_exact(nu));
-            for (x_next, (a_row, b_row)) in self.fixed_effect.iter_mut().zip(rows) {
-                *x_next = dot(a_row, &self.affine) + dot(b_row, u);
+            for (x_next, (a_row, b_row)) in self.work.fixed_effect.iter_mut().zip(rows) {
+                *x_next = dot(a_row, &self.work.affine) + dot(b_row, u);
             }
-            std::mem::swap(&mut self.affine, &mut self.fixed_effect);
+            std::mem::swap(&mut self.work.affine, &mut self.work.fixed_effect);
         }
         if finite {
             Ok(())
